@@ -1,0 +1,45 @@
+import os
+import subprocess
+import sys
+import textwrap
+import uuid
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE_SEGMENT = REPO.parent / "shared/data/comma2k19/Example_1/b0c9d2329ad1606b|2018-08-02--08-34-47/40"
+
+
+@pytest.fixture(autouse=True)
+def bus_namespace(monkeypatch, tmp_path):
+  """Every test gets its own bus namespace, so tests (and stacks) never see each other."""
+  ns = f"t{uuid.uuid4().hex[:10]}"
+  monkeypatch.setenv("DUALPILOT_NAMESPACE", ns)
+  monkeypatch.delenv("DUALPILOT_ZMQ_TCP", raising=False)
+  yield ns
+
+
+@pytest.fixture
+def spawn():
+  """Start Python code in a real child process (inheriting the test's bus namespace)."""
+  procs: list[subprocess.Popen] = []
+
+  def _spawn(code: str, env: dict | None = None, **kw) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], cwd=REPO,
+                         env={**os.environ, **(env or {})}, **kw)
+    procs.append(p)
+    return p
+
+  yield _spawn
+  for p in procs:
+    if p.poll() is None:
+      p.kill()
+    p.wait()
+
+
+@pytest.fixture
+def example_segment() -> Path:
+  if not EXAMPLE_SEGMENT.is_dir():
+    pytest.skip(f"the comma2k19 example segment is not at {EXAMPLE_SEGMENT}")
+  return EXAMPLE_SEGMENT

@@ -1,0 +1,218 @@
+"""The bus: real ZeroMQ sockets between real processes, real Cap'n Proto messages."""
+import time
+
+import pytest
+
+from msgs.messaging import LIST_SERVICES, SubMaster, decode_event, endpoint, fnv1a64, new_message, sub_sock, tcp_port
+from msgs.services import SERVICES
+from tests.schema_fill import fill
+
+PUBLISH_FILLED = """
+import sys, time
+from msgs.messaging import PubMaster, new_message, LIST_SERVICES
+from msgs.services import SERVICES
+from tests.schema_fill import fill
+pm = PubMaster(SERVICES)
+for s in SERVICES:
+  assert pm.wait_for_subscriber(s, 10)
+for s in SERVICES:
+  m = new_message(s, 2 if s in LIST_SERVICES else None)
+  payload = getattr(m, s)
+  if s in LIST_SERVICES:
+    for item in payload: fill(item)
+  else:
+    fill(payload)
+  m.logMonoTime = 12345
+  pm.send(s, m)
+  sys.stdout.write(m.to_bytes().hex() + "\\n")
+sys.stdout.flush()
+time.sleep(1)
+"""
+
+PUBLISH_AT = """
+import sys, time
+from msgs.messaging import PubMaster, new_message
+service, rate, seconds, valid = {service!r}, {rate}, {seconds}, {valid}
+pm = PubMaster([service])
+t0 = time.monotonic(); n = 0
+while time.monotonic() - t0 < seconds:
+  pm.send(service, new_message(service, valid=valid))
+  n += 1
+  time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
+"""
+
+
+def publish_at(service, rate, seconds, valid):
+  return PUBLISH_AT.format(service=service, rate=rate, seconds=seconds, valid=valid)
+
+
+def test_fnv1a64_matches_openpilot_bridge_mapping():
+  # reference values of the 64-bit FNV-1a hash
+  assert fnv1a64("") == 0xcbf29ce484222325
+  assert fnv1a64("a") == 0xaf63dc4c8601ec8c
+  assert all(8023 <= tcp_port(s) < 2**16 for s in SERVICES)
+
+
+def test_every_service_has_a_payload_of_its_name():
+  for s in SERVICES:
+    m = new_message(s, 1 if s in LIST_SERVICES else None)
+    assert m.which() == s
+
+
+def test_round_trip_of_every_payload_between_processes(spawn):
+  import subprocess
+  sm = SubMaster(SERVICES)
+  p = spawn(PUBLISH_FILLED, stdout=subprocess.PIPE, text=True)
+  sent = {}
+  deadline = time.monotonic() + 20
+  while len([s for s in SERVICES if sm.seen[s]]) < len(SERVICES) and time.monotonic() < deadline:
+    sm.update(100)
+  out, _ = p.communicate(timeout=20)
+  for line in out.split():
+    msg = decode_event(bytes.fromhex(line))
+    sent[msg.which()] = msg
+  assert set(sent) == set(SERVICES)
+  for s in SERVICES:
+    assert sm.seen[s], f"{s} never arrived"
+    assert sm.logMonoTime[s] == 12345
+    got = sm[s]
+    want = getattr(sent[s], s)
+    if s in LIST_SERVICES:
+      assert [x.to_dict() for x in got] == [x.to_dict() for x in want]
+      assert len(got) == 2
+    else:
+      assert got.to_dict() == want.to_dict()
+      assert got.to_dict()  # filled, not defaults
+
+
+def _run_checks(sm, seconds):
+  """Update for `seconds`, returning the last alive/freq_ok/valid of the service."""
+  t_end = time.monotonic() + seconds
+  while time.monotonic() < t_end:
+    sm.update(20)
+  s = sm.services[0]
+  return sm.alive[s], sm.freq_ok[s], sm.valid[s]
+
+
+def test_submaster_checks_right_rate_wrong_rate_invalid_and_dead(spawn):
+  s = "modelV2"  # 20 Hz in the services table
+  sm = SubMaster([s])
+  assert not sm.alive[s] and not sm.all_checks()
+
+  pub = spawn(publish_at(s, 20.0, 3.0, True))
+  assert _run_checks(sm, 2.0) == (True, True, True)
+  assert sm.all_checks()
+  pub.wait(10)
+  # dead publisher: not alive once 10 periods (0.5 s) have passed without a message
+  t_dead = time.monotonic()
+  while sm.alive[s] and time.monotonic() - t_dead < 3:
+    sm.update(20)
+  assert not sm.alive[s] and not sm.all_checks()
+  assert time.monotonic() - t_dead < 1.5
+
+  # half the rate: alive, but freq_ok fails
+  sm2 = SubMaster([s])
+  slow = spawn(publish_at(s, 10.0, 3.0, True))
+  alive, freq_ok, valid = _run_checks(sm2, 2.0)
+  assert alive and not freq_ok and valid and not sm2.all_checks()
+  slow.wait(10)
+
+  # right rate, but the publisher says its output is not valid
+  sm3 = SubMaster([s])
+  spawn(publish_at(s, 20.0, 3.0, False))
+  assert _run_checks(sm3, 2.0) == (True, True, False)
+  assert not sm3.all_checks() and sm3.all_alive() and sm3.all_freq_ok()
+
+
+def test_two_namespaces_do_not_see_each_other(spawn):
+  s = "carState"
+  code = """
+import os, time
+from msgs.messaging import PubMaster, new_message
+pm = PubMaster(["carState"])
+v = float(os.environ["DUALPILOT_NAMESPACE"][-1])
+t0 = time.monotonic()
+while time.monotonic() - t0 < 3:
+  m = new_message("carState"); m.carState.vEgo = v; pm.send("carState", m); time.sleep(0.01)
+"""
+  import os
+  seen = {}
+  for ns in ("stackA1", "stackB2"):
+    spawn(code, env={"DUALPILOT_NAMESPACE": ns})
+  subs = {}
+  for ns in ("stackA1", "stackB2"):
+    os.environ["DUALPILOT_NAMESPACE"] = ns
+    subs[ns] = SubMaster([s])
+    assert endpoint(s).endswith(f"dualpilot-{ns}/{s}")
+  t_end = time.monotonic() + 1.5
+  while time.monotonic() < t_end:
+    for ns, sm in subs.items():
+      sm.update(10)
+      if sm.updated[s]:
+        seen.setdefault(ns, set()).add(sm[s].vEgo)
+  assert seen == {"stackA1": {1.0}, "stackB2": {2.0}}
+
+
+def test_garbage_on_a_service_is_dropped_and_counted(spawn):
+  s = "carState"
+  code = """
+import time, zmq
+from msgs.messaging import PubMaster, new_message
+pm = PubMaster(["carState"])
+pm.wait_for_subscriber("carState", 10); time.sleep(0.2)
+good = new_message("carState"); good.carState.vEgo = 7.0
+wrong = new_message("can", 1)
+for payload in [b"garbage", good.to_bytes()[:24], b"", wrong.to_bytes(), b"\\x00" * 64]:
+  pm.send("carState", payload)
+pm.send("carState", good)
+time.sleep(1)
+"""
+  sm = SubMaster([s])
+  spawn(code)
+  t_end = time.monotonic() + 10
+  while not sm.seen[s] and time.monotonic() < t_end:
+    sm.update(50)
+  assert sm.seen[s] and sm[s].vEgo == 7.0
+  assert sm.malformed[s] == 5
+  assert sm.received[s] == 1
+
+
+def test_conflate_keeps_only_the_newest(spawn):
+  sock = sub_sock("carState", conflate=True)
+  code = """
+import time
+from msgs.messaging import PubMaster, new_message
+pm = PubMaster(["carState"]); pm.wait_for_subscriber("carState", 10); time.sleep(0.2)
+for i in range(50):
+  m = new_message("carState"); m.carState.vEgo = i; pm.send("carState", m)
+time.sleep(2)
+"""
+  p = spawn(code)
+  time.sleep(1.5)
+  msgs = []
+  while True:
+    try:
+      import zmq
+      msgs.append(decode_event(sock.recv(zmq.NOBLOCK)))
+    except zmq.Again:
+      break
+  p.kill()
+  assert [m.carState.vEgo for m in msgs] == [49.0]
+
+
+@pytest.mark.parametrize("tcp", [True])
+def test_tcp_mode_uses_bridge_ports(spawn, monkeypatch, tcp):
+  monkeypatch.setenv("DUALPILOT_ZMQ_TCP", "1")
+  assert endpoint("modelV2") == f"tcp://127.0.0.1:{tcp_port('modelV2')}"
+  sm = SubMaster(["modelV2"])
+  spawn(publish_at('modelV2', 20.0, 2.0, True))
+  t_end = time.monotonic() + 5
+  while not sm.seen["modelV2"] and time.monotonic() < t_end:
+    sm.update(50)
+  assert sm.seen["modelV2"]
+
+
+def test_fill_helper_really_fills():
+  m = new_message("carState")
+  fill(m.carState)
+  assert m.carState.vEgo != 0 and m.carState.cruiseState.speed != 0

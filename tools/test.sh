@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Install dualpilot with its test and model extras, then run the whole test suite.
+# This is the README's test command; .ci/run calls exactly this.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 -m pip install -q --disable-pip-version-check -e ".[test,models]"
+python3 -m ruff check .
+set +e
+python3 -m pytest -q "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then
+  echo "pytest collected no tests: failing (exit code 5 is not a pass)" >&2
+  exit 1
+fi
+exit "$rc"
