@@ -77,17 +77,20 @@ class VisionIpcServer:
     self.next_index = 0
     atexit.register(self.close)
 
-  def send(self, y: np.ndarray, uv: np.ndarray, frame_id: int, timestamp_sof: int, timestamp_eof: int) -> tuple[int, int]:
-    """Write one NV12 frame into the next buffer; returns (bufferIndex, bufferSequence)."""
+  def send(self, y: np.ndarray, uv: np.ndarray, frame_id: int, timestamp_sof: int,
+           timestamp_eof: int | None = None) -> tuple[int, int, int]:
+    """Write one NV12 frame into the next buffer; returns (bufferIndex, bufferSequence,
+    timestampEof). Without a given EOF, the frame's end is the moment its copy completed."""
     i = self.next_index
     self.next_index = (i + 1) % self.seg.num_buffers
     meta = self.seg.meta[i]
     meta[0] += 1  # odd: being written
     self.seg.y[i][...] = y
     self.seg.uv[i][...] = uv
-    meta[1:] = (frame_id, timestamp_sof, timestamp_eof)
+    eof = time.monotonic_ns() if timestamp_eof is None else timestamp_eof
+    meta[1:] = (frame_id, timestamp_sof, eof)
     meta[0] += 1  # even: complete
-    return i, int(meta[0])
+    return i, int(meta[0]), eof
 
   def close(self) -> None:
     self.path.unlink(missing_ok=True)

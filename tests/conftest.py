@@ -43,3 +43,12 @@ def example_segment() -> Path:
   if not EXAMPLE_SEGMENT.is_dir():
     pytest.skip(f"the comma2k19 example segment is not at {EXAMPLE_SEGMENT}")
   return EXAMPLE_SEGMENT
+
+
+@pytest.fixture(scope="session")
+def synth_drive_10s(tmp_path_factory) -> Path:
+  """A real 10 s drive: the bundled example poses and CAN, with rendered HEVC video."""
+  from tools.synth_drive import DEFAULT_DRIVE, synth_drive
+  out = tmp_path_factory.mktemp("drive") / "synth10"
+  synth_drive(DEFAULT_DRIVE, out, seconds=10.0, progress=False)
+  return out

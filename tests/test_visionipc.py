@@ -19,7 +19,7 @@ pm = PubMaster(["roadCameraState"])
 pm.wait_for_subscriber("roadCameraState", 10); time.sleep(0.2)
 for fid in range({frames}):
   y = np.full((H, W), fid % 256, np.uint8); uv = np.full(((H + 1) // 2, W), (fid * 7) % 256, np.uint8)
-  idx, seq = srv.send(y, uv, fid, time.monotonic_ns(), time.monotonic_ns())
+  idx, seq, _ = srv.send(y, uv, fid, time.monotonic_ns(), time.monotonic_ns())
   m = new_message("roadCameraState"); f = m.roadCameraState
   f.frameId, f.bufferIndex, f.bufferSequence, f.width, f.height = fid, idx, seq, W, H
   pm.send("roadCameraState", m)
@@ -106,9 +106,9 @@ def test_client_follows_a_restarted_server(bus_namespace):
   srv = VisionIpcServer("road", 64, 32, num_buffers=2)
   client = VisionIpcClient("road")
   assert client.connect(timeout=1)
-  idx, seq = srv.send(np.full((32, 64), 5, np.uint8), np.zeros((16, 64), np.uint8), 1, 0, 0)
+  idx, seq, _ = srv.send(np.full((32, 64), 5, np.uint8), np.zeros((16, 64), np.uint8), 1, 0, 0)
   assert int(client.get(idx, 1, seq).y[0, 0]) == 5
   srv2 = VisionIpcServer("road", 64, 32, num_buffers=2)  # restarted: a new segment
-  idx, seq = srv2.send(np.full((32, 64), 9, np.uint8), np.zeros((16, 64), np.uint8), 1, 0, 0)
+  idx, seq, _ = srv2.send(np.full((32, 64), 9, np.uint8), np.zeros((16, 64), np.uint8), 1, 0, 0)
   assert int(client.get(idx, 1, seq).y[0, 0]) == 9
   srv2.close()

@@ -70,7 +70,7 @@ def _frame_server(count: int, ns: str) -> None:
   write_ms = []
   for fid in range(count + 1):
     t0 = time.monotonic_ns()
-    idx, seq = srv.send(y, uv, fid, t0, t0)
+    idx, seq, _ = srv.send(y, uv, fid, t0, t0)
     write_ms.append((time.monotonic_ns() - t0) / 1e6)
     m = new_message("roadCameraState")
     f = m.roadCameraState

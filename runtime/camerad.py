@@ -1,0 +1,127 @@
+"""camerad: replays a logged drive's video as the EON road camera.
+
+Frames go into the VisionIPC-like ring (stream "road"); `roadCameraState` announces each one.
+realtime: frames are paced by the drive's own frame times / --speed, whatever the consumers do.
+lockstep: frame N+1 is published only once the merged `modelV2` of frame N arrived (or a
+timeout passed, which is counted). At the end, `cameraReplayState.done` says so, and camerad
+exits 0. Undecodable frames are skipped and reported; their frameIds stay unused downstream.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from msgs.messaging import PubMaster, SubMaster, new_message
+from msgs.visionipc import VisionIpcServer
+from runtime.lib.camera import FULL_H, FULL_W
+from runtime.lib.daemon import exit_on_sigterm, fatal
+from tools.lib.comma2k19 import DriveError, Segment
+
+STREAM = "road"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+  p = argparse.ArgumentParser(prog="camerad", description=__doc__)
+  p.add_argument("--drive", required=True, help="comma2k19-layout segment folder")
+  p.add_argument("--speed", type=float, default=1.0, help="replay speed in realtime mode")
+  p.add_argument("--lockstep", action="store_true", help="wait for each frame's merged modelV2")
+  p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for modelV2 in lockstep")
+  p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
+  p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
+  p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for a first subscriber")
+  return p.parse_args(argv)
+
+
+class Replay:
+  def __init__(self, seg: Segment, args: argparse.Namespace):
+    self.seg, self.args = seg, args
+    times = seg.frame_times
+    self.first = int((times < times[0] + args.start - 1e-3).sum())  # 1 ms: frame times jitter
+    self.last = len(times) if args.seconds is None else int((times < times[self.first] + args.seconds - 1e-3).sum())
+    self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
+    self.pm = PubMaster(["roadCameraState", "cameraReplayState"])
+    self.sm = SubMaster(["modelV2"]) if args.lockstep else None
+    self.sent = self.skipped = self.timeouts = 0
+    self.errors: list[str] = []
+    self.last_frame_id = 0
+
+  def publish_state(self, done: bool) -> None:
+    msg = new_message("cameraReplayState")
+    st = msg.cameraReplayState
+    st.framesSent, st.framesSkipped, st.lockstepTimeouts = self.sent, self.skipped, self.timeouts
+    st.decodeErrors = self.errors[-20:]
+    st.done, st.lastFrameId, st.lockstep, st.speed = done, self.last_frame_id, self.args.lockstep, self.args.speed
+    self.pm.send("cameraReplayState", msg)
+
+  def wait_for_model(self, frame_id: int) -> None:
+    deadline = time.monotonic() + self.args.lockstep_timeout
+    while time.monotonic() < deadline:
+      self.sm.update(20)
+      if self.sm.updated["modelV2"] and self.sm["modelV2"].frameId >= frame_id:
+        return
+    self.timeouts += 1
+    print(f"camerad: lockstep: no modelV2 for frame {frame_id} within {self.args.lockstep_timeout} s", file=sys.stderr)
+
+  def run(self) -> None:
+    times = self.seg.frame_times
+    self.pm.wait_for_subscriber("roadCameraState", self.args.wait_subscriber)
+    t0_mono, t0_drive = 0, times[self.first]
+    last_state = time.monotonic()
+    for frame in self.seg.frames(start=self.first):
+      if not t0_mono:  # the clock starts once the decoder has produced its first frame
+        t0_mono = time.monotonic_ns()
+      fid = frame.index
+      if fid >= self.last:
+        break
+      if fid >= len(times):
+        self.errors.append(f"frame {fid}: beyond global_pose/frame_times ({len(times)} frames); stopping")
+        break
+      if frame.y is None:
+        self.skipped += 1
+        self.errors.append(frame.error)
+        print(f"camerad: skipping undecodable {frame.error}", file=sys.stderr)
+        continue
+      sof = t0_mono + int((times[fid] - t0_drive) / self.args.speed * 1e9)
+      if not self.args.lockstep:
+        delay = (sof - time.monotonic_ns()) / 1e9
+        if delay > 0:
+          time.sleep(delay)
+      else:
+        sof = time.monotonic_ns()
+      idx, seq, eof = self.server.send(frame.y, frame.uv, fid, sof)
+      msg = new_message("roadCameraState")
+      f = msg.roadCameraState
+      f.frameId, f.timestampSof, f.timestampEof, f.bufferIndex, f.bufferSequence = fid, sof, eof, idx, seq
+      f.width, f.height, f.stride, f.driveTime = FULL_W, FULL_H, FULL_W, float(times[fid])
+      self.pm.send("roadCameraState", msg)
+      self.sent += 1
+      self.last_frame_id = fid
+      if time.monotonic() - last_state > 1.0:
+        self.publish_state(False)
+        last_state = time.monotonic()
+      if self.args.lockstep:
+        self.wait_for_model(fid)
+    if self.sent < self.last - self.first:
+      print(f"camerad: {self.seg.video_path}: replayed {self.sent} of {self.last - self.first} frames "
+            f"({self.skipped} undecodable; the video may be truncated)", file=sys.stderr)
+    for _ in range(3):  # subscribers conflating or just connecting should not miss the end
+      self.publish_state(True)
+      time.sleep(0.05)
+
+
+def main(argv: list[str] | None = None) -> int:
+  exit_on_sigterm()
+  args = parse_args(argv)
+  try:
+    seg = Segment(args.drive)
+    if not seg.has_video():
+      raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {args.drive}`")
+  except DriveError as e:
+    fatal("camerad", str(e))
+  Replay(seg, args).run()
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

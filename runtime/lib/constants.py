@@ -1,0 +1,7 @@
+"""Shared constants of the model contracts (openpilot 0.8.x and OP-Deepdive)."""
+import numpy as np
+
+TRAJECTORY_SIZE = 33
+T_IDXS = np.array([10.0 * (i / 32) ** 2 for i in range(TRAJECTORY_SIZE)], dtype=np.float32)  # s
+X_IDXS = np.array([192.0 * (i / 32) ** 2 for i in range(TRAJECTORY_SIZE)], dtype=np.float32)  # m
+MODEL_FREQ = 20  # Hz

@@ -1,0 +1,94 @@
+"""Synthetic road video consistent with a drive's poses: a flat three-lane road laid along the
+driven path (the car keeps the middle lane), seen by the EON road camera (1164x874, focal 910,
+1.22 m above the road). Rendered straight into YUV 4:2:0.
+
+Markings: lane lines 0.15 m wide at ±LANE_WIDTH/2 (dashed: 3 m paint, 9 m gap) and solid road
+edges at ±1.5·LANE_WIDTH. The asphalt carries a fixed grain pattern in road coordinates, so the
+image moves with the car as a real road does.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.lib.camera import EON_FOCAL, FULL_H, FULL_W, ground_from_pixels
+
+LANE_WIDTH = 3.7
+LINE_WIDTH = 0.15
+DASH, GAP = 3.0, 9.0
+MAX_RANGE = 300.0  # m; beyond it the road fades into haze
+LANE_LINES = (-LANE_WIDTH / 2, LANE_WIDTH / 2)
+ROAD_EDGES = (-1.5 * LANE_WIDTH, 1.5 * LANE_WIDTH)
+
+Y_ASPHALT, Y_PAINT, Y_GRASS, Y_SKY, Y_HAZE = 85.0, 215.0, 95.0, 185.0, 150.0
+
+
+class RoadRenderer:
+  def __init__(self, width: int = FULL_W, height: int = FULL_H):
+    self.w, self.h = width, height
+    gx, gy = ground_from_pixels(width, height)
+    self.rows = np.nonzero(np.isfinite(gx).any(axis=1) & (np.nanmax(np.nan_to_num(gx, nan=np.inf), axis=1) > 0))[0]
+    self.top = int(self.rows[0])  # first row below the horizon
+    gx, gy = gx[self.top:], gy[self.top:]
+    self.gx = np.minimum(gx, MAX_RANGE).astype(np.float32)
+    self.gy = gy.astype(np.float32)
+    self.texture = np.random.default_rng(2019).uniform(-6.0, 6.0, (4096, 256)).astype(np.float32)
+    self.footprint = (self.gx / EON_FOCAL).astype(np.float32)  # metres one pixel spans across, at that range
+    self.haze = np.clip((gx - 120.0) / (MAX_RANGE - 120.0), 0.0, 1.0).astype(np.float32)
+    sky_rows = np.arange(self.top, dtype=np.float64)
+    self.sky = (Y_SKY + 40.0 * (1 - sky_rows / max(self.top, 1)))[:, None] * np.ones((1, width))
+
+  def render(self, path_xy: np.ndarray, s0: float) -> np.ndarray:
+    """One frame as yuv420p (H*3/2, W) uint8. `path_xy`: (N,2) driven path ahead in this frame's
+    device frame (x forward, y right), x increasing; `s0`: distance driven so far (m)."""
+    px, py = path_xy[:, 0], path_xy[:, 1]
+    ps = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(px), np.diff(py)))])
+    d = self.gy - np.interp(self.gx, px, py).astype(np.float32)  # lateral distance from the lane centre
+    s = (s0 + np.interp(self.gx, px, ps)).astype(np.float32)      # distance along the road
+    abs_d = np.abs(d)
+
+    grain = self.texture[(s * 6.0).astype(np.int32) & (self.texture.shape[0] - 1),
+                         (d * 6.0).astype(np.int32) & (self.texture.shape[1] - 1)]
+    lum = Y_ASPHALT + grain
+    on_road = abs_d < ROAD_EDGES[1] + 0.3
+    lum = np.where(on_road, lum, Y_GRASS + 0.5 * grain)
+
+    # the road is symmetric about its centre line: one distance per kind of marking
+    dashed = np.fmod(s, DASH + GAP) < DASH
+    lines = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - LANE_LINES[1])) / self.footprint, 0.0, 1.0)
+    edges = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - ROAD_EDGES[1])) / self.footprint, 0.0, 1.0)
+    paint = np.maximum(lines * dashed, edges)
+    lum = lum * (1 - paint) + Y_PAINT * paint
+    lum = lum * (1 - self.haze) + Y_HAZE * self.haze
+
+    y = np.empty((self.h, self.w), np.uint8)
+    y[:self.top] = self.sky.astype(np.uint8)
+    y[self.top:] = np.clip(lum, 0, 255).astype(np.uint8)
+
+    # chroma at half resolution: green verge, grey road, pale blue sky
+    u = np.full((self.h // 2, self.w // 2), 128, np.uint8)
+    v = np.full((self.h // 2, self.w // 2), 128, np.uint8)
+    grass = np.zeros((self.h, self.w), bool)
+    grass[self.top:] = ~on_road & (self.haze < 0.5)
+    grass_half = grass[::2, ::2]
+    u[grass_half], v[grass_half] = 105, 110
+    u[: self.top // 2] = 140
+    return np.concatenate([y, np.concatenate([u.ravel(), v.ravel()]).reshape(-1, self.w)], axis=0)
+
+
+def path_ahead(local: np.ndarray, extend_m: float = MAX_RANGE + 20.0) -> np.ndarray:
+  """The driven path (x, y) ahead of the car from positions in its device frame: kept while x
+  increases, then extended straight along its last heading so the road reaches the horizon."""
+  xy = local[:, :2]
+  keep = np.concatenate([[True], np.diff(np.maximum.accumulate(xy[:, 0])) > 1e-3])
+  xy = xy[keep & (xy[:, 0] >= np.maximum.accumulate(xy[:, 0]) - 1e-9)]
+  if len(xy) < 2:
+    heading = np.array([1.0, 0.0])
+    xy = np.array([[0.0, 0.0]])
+  else:
+    heading = xy[-1] - xy[max(len(xy) - 10, 0)]
+    heading = heading / max(np.linalg.norm(heading), 1e-6)
+    if heading[0] <= 0.05:
+      heading = np.array([1.0, 0.0])
+  start = np.array([[-50.0, 0.0]])  # behind the camera: a straight stub so interp is defined
+  tail = xy[-1] + heading * max(extend_m - xy[-1, 0], 1.0)
+  return np.vstack([start, xy, tail])
