@@ -276,6 +276,7 @@ struct ControlsState {
   modelMonoTime @13 :UInt64;
   planSource @14 :PlanProvenance.PlanSource;
   cumLagMs @15 :Float32;
+  desire @16 :UInt8;            # openpilot's Desire: 0 none, 3 laneChangeLeft, 4 laneChangeRight
 
   enum OpenpilotState {
     disabled @0;

@@ -1,0 +1,33 @@
+"""onnxruntime on the CPU, checked against its contract when it is created (never at frame 1)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from runtime.lib.model_contract import STAND_IN_KEY, Contract, ContractError, check
+
+
+class ModelRunner:
+  def __init__(self, path: str | Path, contract: Contract, threads: int = 1):
+    import onnxruntime as ort
+    self.path, self.contract = Path(path), contract
+    if not self.path.is_file():
+      raise ContractError(f"{self.path}: no such model file; build stand-ins with `dualpilot models build DIR`")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3
+    try:
+      self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types for unreadable files
+      raise ContractError(f"{self.path}: not a loadable ONNX model ({str(e).splitlines()[0][:200]})") from None
+    check(self.session, contract, self.path)
+    meta = self.session.get_modelmeta().custom_metadata_map
+    self.stand_in = meta.get(STAND_IN_KEY, "false") == "true"
+    self.output_names = [o.name for o in self.session.get_outputs()]
+
+  def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    outs = self.session.run(self.output_names, inputs)
+    return dict(zip(self.output_names, outs, strict=True))

@@ -1,0 +1,128 @@
+"""The frame loop both model daemons share: take the newest announced frame, count the ones
+skipped, check the buffer survived preprocessing, time everything (as openpilot's modeld)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from msgs.messaging import SubMaster
+from msgs.visionipc import VisionBuf, VisionIpcClient
+from runtime.lib.camera import camera_frame_from_model_frame
+from runtime.lib.constants import MODEL_FREQ
+from runtime.lib.daemon import fatal
+from runtime.lib.model_contract import Contract, ContractError
+from runtime.lib.model_runner import ModelRunner
+
+MAX_FRAME_DROP = 0.05  # outputs are valid while the filtered drop ratio stays below this
+
+
+class FirstOrderFilter:
+  def __init__(self, x0: float, rc: float, dt: float):
+    self.x, self.alpha = x0, dt / (rc + dt)
+
+  def update(self, x: float) -> float:
+    self.x = (1.0 - self.alpha) * self.x + self.alpha * x
+    return self.x
+
+
+def add_model_arguments(p: argparse.ArgumentParser, default_model: str) -> None:
+  p.add_argument("--model", default=default_model, help="ONNX file matching the model's contract")
+  p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+
+
+def load_model(daemon: str, path: str, contract: Contract, threads: int) -> ModelRunner:
+  """The model, checked against its contract before the daemon touches the bus."""
+  try:
+    return ModelRunner(path, contract, threads)
+  except ContractError as e:
+    fatal(daemon, str(e))
+
+
+@dataclass
+class Frame:
+  buf: VisionBuf
+  frame_id: int
+  timestamp_eof: int
+  dropped: int         # frames announced since the previous one we took, that we never ran
+  camera_valid: bool
+
+
+class FrameLoop:
+  def __init__(self, daemon: str):
+    self.daemon = daemon
+    self.sm = SubMaster(["roadCameraState", "liveCalibration"], conflate=True)
+    self.vipc = VisionIpcClient("road")
+    self.last_frame_id = -1
+    self.run_count = 0
+    self.drop_filter = FirstOrderFilter(0.0, 10.0, 1.0 / MODEL_FREQ)
+    self.frame_drop_ratio = 0.0
+    self.overwritten = 0
+    self._calib: tuple[float, ...] | None = None
+    self.cam_from_model = camera_frame_from_model_frame()
+
+  def _update_calibration(self) -> None:
+    if self.sm.updated["liveCalibration"]:
+      rpy = tuple(self.sm["liveCalibration"].rpyCalib)
+      if len(rpy) == 3 and rpy != self._calib:
+        self._calib = rpy
+        self.cam_from_model = camera_frame_from_model_frame(rpy)
+
+  def next_frame(self, timeout_ms: int = 100) -> Frame | None:
+    self.sm.update(timeout_ms)
+    self._update_calibration()
+    if not self.sm.updated["roadCameraState"]:
+      return None
+    f = self.sm["roadCameraState"]
+    buf = self.vipc.get(f.bufferIndex, f.frameId, f.bufferSequence)
+    dropped = max(0, f.frameId - self.last_frame_id - 1) if self.last_frame_id >= 0 else 0
+    if buf is None:  # overwritten before we could look: this frame is lost too
+      self.overwritten += 1
+      self.last_frame_id = f.frameId
+      self._count_drops(dropped + 1)
+      return None
+    self.last_frame_id = f.frameId
+    self._count_drops(dropped)
+    return Frame(buf, f.frameId, f.timestampEof, dropped, self.sm.valid["roadCameraState"])
+
+  def _count_drops(self, dropped: int) -> None:
+    filtered = self.drop_filter.update(min(dropped, 10))
+    self.run_count += 1
+    if self.run_count < 10:  # openpilot ignores drops while the stack starts
+      self.drop_filter.x = filtered = 0.0
+    self.frame_drop_ratio = filtered / (1 + filtered)
+
+  def lost_while_reading(self, frame: Frame) -> bool:
+    """True when camerad overwrote the buffer while we preprocessed it: the input is garbage."""
+    if frame.buf.intact():
+      return False
+    self.overwritten += 1
+    self._count_drops(1)
+    print(f"{self.daemon}: frame {frame.frame_id} overwritten while reading it (model slower than the ring)",
+          file=sys.stderr)
+    return True
+
+  def frame_age(self, frame: Frame) -> int:
+    """How many newer frames camerad announced while this one was processed."""
+    newest = self.sm["roadCameraState"].frameId
+    return max(0, newest - frame.frame_id)
+
+  def valid(self, frame: Frame) -> bool:
+    return frame.camera_valid and self.frame_drop_ratio < MAX_FRAME_DROP
+
+
+class Timer:
+  def __init__(self):
+    self.t = time.perf_counter()
+
+  def lap(self) -> float:
+    now = time.perf_counter()
+    dt, self.t = now - self.t, now
+    return dt
+
+
+def as_f32(x: np.ndarray) -> np.ndarray:
+  return np.ascontiguousarray(x, dtype=np.float32)

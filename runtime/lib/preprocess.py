@@ -1,0 +1,82 @@
+"""Model inputs from NV12 camera frames.
+
+Supercombo (openpilot 0.8.x): Y and U/V warped into the 512x256 model frame (U/V at half
+resolution), Y split into 4 phase-shifted 128x256 channels + U + V = 6 channels, uint8 values
+as float; two consecutive frames make the 12 input channels.
+
+OP-Deepdive (its repo's loader): the BGR camera image warped into the same 512x256 frame with
+the fixed calibration, BGR->RGB, resized to 256x128, scaled to [0, 1] and normalised with its
+mean/std; previous + current frame make the 6 channels.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from runtime.lib.camera import MODEL_H, MODEL_W, camera_frame_from_model_frame
+
+DEEPDIVE_MEAN = np.array([0.3890, 0.3937, 0.3851], np.float32)
+DEEPDIVE_STD = np.array([0.2172, 0.2141, 0.2209], np.float32)
+WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+
+_HALF = np.diag([0.5, 0.5, 1.0])
+_DOUBLE = np.diag([2.0, 2.0, 1.0])
+
+
+def warp_nv12(y: np.ndarray, uv: np.ndarray, cam_from_model: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Y (256, 512), U and V (128, 256) in the model frame. The chroma transform is the luma one
+  conjugated by the 2x subsampling (pixel-centre offsets ignored, as openpilot's loadyuv does)."""
+  y_m = cv2.warpPerspective(y, cam_from_model, (MODEL_W, MODEL_H), flags=WARP_FLAGS, borderMode=cv2.BORDER_REPLICATE)
+  uv_t = _HALF @ cam_from_model @ _DOUBLE
+  u = np.ascontiguousarray(uv[:, 0::2])
+  v = np.ascontiguousarray(uv[:, 1::2])
+  size = (MODEL_W // 2, MODEL_H // 2)
+  u_m = cv2.warpPerspective(u, uv_t, size, flags=WARP_FLAGS, borderMode=cv2.BORDER_REPLICATE)
+  v_m = cv2.warpPerspective(v, uv_t, size, flags=WARP_FLAGS, borderMode=cv2.BORDER_REPLICATE)
+  return y_m, u_m, v_m
+
+
+def yuv_6ch(y_m: np.ndarray, u_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+  """(6, 128, 256): Y[0::2,0::2], Y[1::2,0::2], Y[0::2,1::2], Y[1::2,1::2], U, V."""
+  return np.stack([y_m[0::2, 0::2], y_m[1::2, 0::2], y_m[0::2, 1::2], y_m[1::2, 1::2], u_m, v_m]).astype(np.float32)
+
+
+class SupercomboInput:
+  def __init__(self):
+    self.frames = np.zeros((1, 12, 128, 256), np.float32)  # zeros before the first frame, as on device
+
+  def update(self, y: np.ndarray, uv: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
+    self.frames[0, :6] = self.frames[0, 6:]
+    self.frames[0, 6:] = yuv_6ch(*warp_nv12(y, uv, cam_from_model))
+    return self.frames
+
+
+def nv12_to_bgr(y: np.ndarray, uv: np.ndarray) -> np.ndarray:
+  return cv2.cvtColor(np.concatenate([y, uv], axis=0), cv2.COLOR_YUV2BGR_NV12)
+
+
+def deepdive_frame(bgr: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
+  """(3, 128, 256) normalised RGB of one camera image, as the OP-Deepdive loader makes it."""
+  warped = cv2.warpPerspective(bgr, cam_from_model, (MODEL_W, MODEL_H), flags=WARP_FLAGS, borderMode=cv2.BORDER_REPLICATE)
+  rgb = cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
+  small = cv2.resize(rgb, (MODEL_W // 2, MODEL_H // 2))
+  norm = (small.astype(np.float32) / 255.0 - DEEPDIVE_MEAN) / DEEPDIVE_STD
+  return norm.transpose(2, 0, 1)
+
+
+class DeepdiveInput:
+  def __init__(self):
+    self.frames = np.zeros((1, 6, 128, 256), np.float32)
+    self.started = False
+
+  def update(self, y: np.ndarray, uv: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
+    cur = deepdive_frame(nv12_to_bgr(y, uv), cam_from_model)
+    # the repo's sequences always pair a frame with its predecessor; the first frame pairs with itself
+    self.frames[0, :3] = self.frames[0, 3:] if self.started else cur
+    self.frames[0, 3:] = cur
+    self.started = True
+    return self.frames
+
+
+def default_cam_from_model() -> np.ndarray:
+  return camera_frame_from_model_frame()

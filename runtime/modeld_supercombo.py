@@ -1,0 +1,93 @@
+"""modeld_supercombo: openpilot 0.8.x Supercombo on every frame it can keep up with.
+
+Publishes `modelV2Supercombo` (the plan and everything else) and `cameraOdometry` (pose).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from msgs.messaging import PubMaster, SubMaster, new_message
+from runtime.lib.daemon import exit_on_sigterm
+from runtime.lib.model_contract import SUPERCOMBO
+from runtime.lib.modeld_loop import FrameLoop, Timer, add_model_arguments, load_model
+from runtime.lib.parse_supercombo import HardBrakePredictor, fill_model, fill_odometry, parse
+from runtime.lib.preprocess import SupercomboInput
+from runtime.lib.supercombo_layout import DESIRE_LEN
+
+DAEMON = "modeld_supercombo"
+
+
+class DesireInput:
+  """One-hot desire from controlsState, pulsed on its rising edge as 0.8.x modeld does."""
+
+  def __init__(self):
+    self.prev = np.zeros(DESIRE_LEN, np.float32)
+
+  def update(self, desire: int) -> np.ndarray:
+    cur = np.zeros(DESIRE_LEN, np.float32)
+    if 0 < desire < DESIRE_LEN:
+      cur[desire] = 1.0
+    pulse = np.where(cur - self.prev > 0.99, cur, 0.0).astype(np.float32)
+    self.prev = cur
+    return pulse[None]
+
+
+def traffic_convention(left_hand: bool) -> np.ndarray:
+  return np.array([[0.0, 1.0]] if left_hand else [[1.0, 0.0]], np.float32)
+
+
+def main(argv: list[str] | None = None) -> int:
+  exit_on_sigterm()
+  p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
+  add_model_arguments(p, "models/supercombo.onnx")
+  p.add_argument("--left-hand-traffic", action="store_true", help="the car drives on the left (RHD countries)")
+  args = p.parse_args(argv)
+
+  model = load_model(DAEMON, args.model, SUPERCOMBO, args.threads)
+  loop = FrameLoop(DAEMON)
+  controls = SubMaster(["controlsState"], conflate=True)
+  pm = PubMaster(["modelV2Supercombo", "cameraOdometry"])
+  inputs = SupercomboInput()
+  desire = DesireInput()
+  state = np.zeros((1, 512), np.float32)
+  traffic = traffic_convention(args.left_hand_traffic)
+  hard_brake = HardBrakePredictor()
+
+  while True:
+    frame = loop.next_frame()
+    if frame is None:
+      continue
+    timer = Timer()
+    controls.update(0)
+    imgs = inputs.update(frame.buf.y, frame.buf.uv, loop.cam_from_model)
+    if loop.lost_while_reading(frame):
+      continue
+    t_pre = timer.lap()
+    out = model.run({"input_imgs": imgs, "desire": desire.update(controls["controlsState"].desire),
+                     "traffic_convention": traffic, "initial_state": state})["outputs"]
+    t_exec = timer.lap()
+    parsed = parse(out)
+    state = parsed.state[None].astype(np.float32)  # the recurrent state feeds the next frame
+
+    valid = loop.valid(frame)
+    msg = new_message("modelV2Supercombo", valid=valid)
+    md = msg.modelV2Supercombo
+    md.frameId, md.frameAge, md.frameDropPerc = frame.frame_id, loop.frame_age(frame), loop.frame_drop_ratio * 100
+    md.timestampEof, md.modelExecutionTime, md.preprocessTime = frame.timestamp_eof, t_exec, t_pre
+    md.standIn = model.stand_in
+    brake = parsed.disengage
+    fill_model(md, parsed, hard_brake.update(float(brake["brake3MetersPerSecondSquaredProbs"][0]),
+                                             float(brake["brake5MetersPerSecondSquaredProbs"][0])))
+    pm.send("modelV2Supercombo", msg)
+
+    odo = new_message("cameraOdometry", valid=valid and frame.dropped < 1)
+    odo.cameraOdometry.frameId, odo.cameraOdometry.timestampEof = frame.frame_id, frame.timestamp_eof
+    fill_odometry(odo.cameraOdometry, parsed)
+    pm.send("cameraOdometry", odo)
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,306 @@
+"""Model contracts, preprocessing, output parsing, and the two model daemons as real processes
+running real ONNX models through onnxruntime."""
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from msgs.messaging import PubMaster, SubMaster, ipc_dir, new_message
+from msgs.visionipc import VisionIpcServer
+from runtime.lib import parse_deepdive, parse_supercombo
+from runtime.lib.camera import EON_INTRINSICS, FULL_H, FULL_W, MODEL_INTRINSICS, camera_frame_from_model_frame, view_frame_from_road_frame
+from runtime.lib.constants import T_IDXS, X_IDXS
+from runtime.lib.model_contract import DEEPDIVE, SUPERCOMBO, ContractError
+from runtime.lib.model_runner import ModelRunner
+from runtime.lib.preprocess import DEEPDIVE_MEAN, DEEPDIVE_STD, DeepdiveInput, warp_nv12, yuv_6ch
+from runtime.lib.supercombo_layout import (
+  DESIRE_STATE_IDX,
+  LEAD_IDX,
+  LEAD_PROB_IDX,
+  LL_IDX,
+  LL_PROB_IDX,
+  META_IDX,
+  PLAN_MHP_GROUP_SIZE,
+  POSE_IDX,
+  RE_IDX,
+  STATE_IDX,
+)
+from tests.conftest import REPO
+from tests.echo_models import deepdive_echo, supercombo_echo
+
+# --- preprocessing -------------------------------------------------------------------------------
+
+
+def _pixel(k, extrinsic, road_point):
+  p = k @ extrinsic @ np.append(road_point, 1.0)
+  return p[:2] / p[2]
+
+
+@pytest.mark.parametrize("rpy", [(0.0, 0.0, 0.0), (0.0, 0.02, -0.03)])
+def test_warp_puts_a_road_point_where_the_model_intrinsics_say(rpy):
+  road_point = np.array([20.0, -1.5, 0.0])  # road frame: 20 m ahead, 1.5 m to the right, on the road
+  u, v = _pixel(EON_INTRINSICS, view_frame_from_road_frame(rpy), road_point)
+  y = np.zeros((FULL_H, FULL_W), np.uint8)
+  y[int(round(v)) - 3:int(round(v)) + 4, int(round(u)) - 3:int(round(u)) + 4] = 255
+  uv = np.full((FULL_H // 2, FULL_W), 128, np.uint8)
+  y_m, u_m, v_m = warp_nv12(y, uv, camera_frame_from_model_frame(rpy))
+  assert y_m.shape == (256, 512) and u_m.shape == v_m.shape == (128, 256)
+  rows, cols = np.nonzero(y_m > 128)
+  want = _pixel(MODEL_INTRINSICS, view_frame_from_road_frame(), road_point)
+  # 1 px: the dot is drawn at the rounded camera pixel (<= 0.5 px off), then resampled
+  assert abs(cols.mean() - want[0]) < 1.0 and abs(rows.mean() - want[1]) < 1.0
+  assert np.all(u_m == 128) and np.all(v_m == 128)
+
+
+def test_model_frame_without_calibration_is_a_crop_of_the_camera():
+  m = camera_frame_from_model_frame()
+  assert np.allclose(m / m[2, 2], [[1, 0, 582 - 256], [0, 1, 437 - 47.6], [0, 0, 1]], atol=1e-9)
+
+
+def test_six_channel_yuv_layout_pixel_by_pixel():
+  rng = np.random.default_rng(1)
+  y_m = rng.integers(0, 256, (256, 512), dtype=np.uint8)
+  u_m = rng.integers(0, 256, (128, 256), dtype=np.uint8)
+  v_m = rng.integers(0, 256, (128, 256), dtype=np.uint8)
+  ch = yuv_6ch(y_m, u_m, v_m)
+  assert ch.shape == (6, 128, 256) and ch.dtype == np.float32
+  for r, c in [(0, 0), (5, 7), (127, 255), (64, 100)]:
+    assert ch[0, r, c] == y_m[2 * r, 2 * c]
+    assert ch[1, r, c] == y_m[2 * r + 1, 2 * c]
+    assert ch[2, r, c] == y_m[2 * r, 2 * c + 1]
+    assert ch[3, r, c] == y_m[2 * r + 1, 2 * c + 1]
+    assert ch[4, r, c] == u_m[r, c] and ch[5, r, c] == v_m[r, c]
+
+
+def test_deepdive_input_is_normalised_rgb_of_previous_and_current_frame():
+  cam_from_model = camera_frame_from_model_frame()
+  inp = DeepdiveInput()
+  gray = np.full((FULL_H, FULL_W), 128, np.uint8)
+  neutral = np.full((FULL_H // 2, FULL_W), 128, np.uint8)
+  x = inp.update(gray, neutral, cam_from_model).copy()
+  gray_rgb = 1.164 * (128 - 16)  # NV12 is BT.601 video range: Y 128 with neutral chroma is RGB 130
+  want = (gray_rgb / 255.0 - DEEPDIVE_MEAN) / DEEPDIVE_STD
+  assert x.shape == (1, 6, 128, 256)
+  for c in range(3):
+    assert np.allclose(x[0, c], want[c], atol=0.03) and np.allclose(x[0, 3 + c], want[c], atol=0.03)
+  # a red frame (V high): R is channel 0 of the current half; the previous half holds the gray one
+  red_uv = neutral.copy()
+  red_uv[:, 1::2] = 240
+  x = inp.update(gray, red_uv, cam_from_model)
+  assert x[0, 3].mean() > x[0, 4].mean() + 1 and x[0, 3].mean() > x[0, 5].mean() + 1
+  assert np.allclose(x[0, 0], want[0], atol=0.03)
+
+
+# --- parsing -------------------------------------------------------------------------------------
+
+def test_supercombo_output_blocks_are_where_the_contract_puts_them():
+  out = np.zeros(6472, np.float32)
+  for h in range(5):  # hypothesis 3 is the most probable
+    g = out[h * PLAN_MHP_GROUP_SIZE:(h + 1) * PLAN_MHP_GROUP_SIZE]
+    g[-1] = 5.0 if h == 3 else 0.0
+    g[:495] = h * 1000 + np.arange(495) * 0.5
+    g[495:990] = np.log(0.1 + (np.arange(495) % 15) * 0.01)
+  ll = np.arange(528, dtype=np.float32) * 0.01
+  out[LL_IDX:LL_PROB_IDX] = ll
+  out[LL_PROB_IDX:RE_IDX] = [9, 0, 9, 1, 9, 2, 9, -1]  # (other, prob) pairs
+  re = (1 + np.arange(264) * 0.001).astype(np.float32)
+  out[RE_IDX:LEAD_IDX] = re
+  leads = np.zeros((2, 51), np.float32)
+  leads[0, :24] = np.arange(24)
+  leads[1, :24] = 100 + np.arange(24)
+  leads[:, 24:48] = np.log(2.0)
+  leads[1, 48], leads[0, 49], leads[0, 50] = 1.0, 1.0, 1.0  # hypothesis 1 best at t=0, hypothesis 0 at 2 s, 4 s
+  out[LEAD_IDX:LEAD_PROB_IDX] = leads.reshape(-1)
+  out[LEAD_PROB_IDX:DESIRE_STATE_IDX] = [0.0, 2.0, -2.0]
+  out[DESIRE_STATE_IDX:META_IDX] = np.log(np.arange(1, 9))
+  other = np.zeros(48, np.float32)
+  other[0] = 3.0  # engaged
+  other[:35].reshape(5, 7)[:, 6] = np.arange(5) - 2.0  # brake 5 m/s^2 column
+  out[META_IDX:META_IDX + 48] = other
+  out[META_IDX + 48:POSE_IDX] = np.tile(np.log(np.arange(1, 9)), 4)
+  out[POSE_IDX:POSE_IDX + 12] = np.concatenate([np.arange(6) * 0.1, np.log(np.full(6, 0.5))])
+  out[STATE_IDX:] = np.arange(512) * 0.001
+
+  o = parse_supercombo.parse(out)
+  assert o.plan_index == 3
+  assert o.plan[0, 0] == 3000 and o.plan[1, 0] == 3000 + 15 * 0.5 and o.plan[32, 14] == 3000 + 494 * 0.5
+  assert np.allclose(o.plan_std[0, :3], [0.1, 0.11, 0.12])
+  assert o.plan_prob == pytest.approx(np.exp(5) / (np.exp(5) + 4))
+  assert o.lane_lines[0, 0, 0] == ll[0] and o.lane_lines[0, 0, 1] == ll[1] and o.lane_lines[1, 0, 0] == ll[66]
+  assert o.lane_lines[3, 32, 1] == ll[263]
+  assert np.allclose(o.lane_line_stds, np.exp(ll[264::66]))
+  assert np.allclose(o.lane_line_probs, 1 / (1 + np.exp(-np.array([0, 1, 2, -1.0]))))
+  assert o.road_edges[1, 0, 0] == re[66] and o.road_edges[0, 5, 1] == re[11]
+  assert np.allclose(o.road_edge_stds, np.exp(re[[132, 198]]))
+  assert np.allclose(o.leads[0, :, 0], 100 + np.arange(0, 24, 4)) and np.allclose(o.leads[1, :, 0], np.arange(0, 24, 4))
+  assert np.allclose(o.leads[2, 1], [4, 5, 6, 7]) and np.allclose(o.lead_stds, 2.0)
+  assert np.allclose(o.lead_probs, 1 / (1 + np.exp(-np.array([0, 2, -2.0]))))
+  assert np.allclose(o.desire_state, np.arange(1, 9) / 36) and np.allclose(o.desire_pred[2], np.arange(1, 9) / 36)
+  assert o.engaged_prob == pytest.approx(1 / (1 + np.exp(-3)))
+  assert np.allclose(o.disengage["brake5MetersPerSecondSquaredProbs"], 1 / (1 + np.exp(-(np.arange(5) - 2.0))))
+  assert np.allclose(o.pose, np.arange(6) * 0.1) and np.allclose(o.pose_std, 0.5)
+  assert np.allclose(o.state, np.arange(512) * 0.001)
+
+  msg = new_message("modelV2Supercombo")
+  parse_supercombo.fill_model(msg.modelV2Supercombo, o, hard_brake=False)
+  md = msg.modelV2Supercombo
+  assert np.allclose(md.position.x, o.plan[:, 0]) and np.allclose(md.velocity.y, o.plan[:, 4])
+  assert np.allclose(md.acceleration.z, o.plan[:, 8]) and np.allclose(md.orientationRate.x, o.plan[:, 12])
+  assert np.allclose(md.position.t, T_IDXS) and np.allclose(md.laneLines[2].x, X_IDXS)
+  assert len(md.leadsV3) == 3 and md.leadsV3[1].probTime == 2.0
+
+
+def test_lane_line_times_follow_the_plan():
+  plan_x = 20.0 * T_IDXS  # 20 m/s: reaches 192 m at 9.6 s
+  t = parse_supercombo.plan_t_from_x(plan_x)
+  assert t[0] == 0 and np.allclose(t[1:], X_IDXS[1:] / 20.0, atol=1e-4)
+  t_short = parse_supercombo.plan_t_from_x(5.0 * T_IDXS)  # reaches only 50 m
+  reach = np.nonzero(X_IDXS > 50)[0][0]
+  assert t_short[reach] == 10.0 and np.isnan(t_short[reach + 1:]).all()
+
+
+def test_deepdive_parse_applies_exp_sinh_and_argmax():
+  raw = np.zeros(500)
+  raw[:5] = [0.0, 3.0, 1.0, 0.0, -1.0]
+  traj = raw[5:].reshape(5, 33, 3)
+  traj[1, :, 0] = np.log(np.arange(1, 34))
+  traj[1, :, 1] = np.arcsinh(np.linspace(-2, 2, 33))
+  traj[1, :, 2] = 0.25
+  o = parse_deepdive.parse(raw)
+  assert o.best == 1
+  assert np.allclose(o.probs, np.exp(raw[:5]) / np.exp(raw[:5]).sum())
+  assert np.allclose(o.plan[:, 0], np.arange(1, 34), rtol=1e-5)
+  assert np.allclose(o.plan[:, 1], np.linspace(-2, 2, 33), atol=1e-5)
+  assert np.allclose(o.plan[:, 2], 0.25)
+  assert np.allclose(o.trajectories[0, :, 0], 1.0)  # exp(0)
+
+
+# --- contracts and stand-ins ----------------------------------------------------------------------
+
+def test_stand_ins_match_contracts_and_say_so(tmp_path):
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "models", "build", str(tmp_path), "--size", "tiny"], cwd=REPO,
+                     capture_output=True, text=True, timeout=120)
+  assert r.returncode == 0, r.stderr
+  for name, contract in (("supercombo", SUPERCOMBO), ("deepdive", DEEPDIVE)):
+    runner = ModelRunner(tmp_path / f"{name}.onnx", contract)
+    assert runner.stand_in
+    outs = runner.run({n: np.zeros(s, np.float32) for n, s in contract.inputs.items()})
+    assert all(np.isfinite(v).all() and v.shape == contract.outputs[k] for k, v in outs.items())
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "models", "check", str(tmp_path / "deepdive.onnx"), "--runs", "3"],
+                     cwd=REPO, capture_output=True, text=True, timeout=120)
+  assert r.returncode == 0 and "contract:  deepdive" in r.stdout and "stand-in weights" in r.stdout
+
+
+def test_wrong_model_is_refused_in_one_line_before_the_bus(tmp_path, bus_namespace):
+  bad = supercombo_echo(tmp_path / "bad.onnx", shape_override={"input_imgs": (1, 12, 128, 128)})
+  with pytest.raises(ContractError):
+    ModelRunner(bad, SUPERCOMBO)
+  r = subprocess.run([sys.executable, "-m", "runtime.modeld_supercombo", "--model", str(bad)], cwd=REPO,
+                     capture_output=True, text=True, timeout=60)
+  assert r.returncode != 0
+  lines = r.stderr.strip().splitlines()
+  assert len(lines) == 1, r.stderr
+  assert "expected inputs input_imgs(1, 12, 128, 256)" in lines[0] and "got inputs input_imgs(1, 12, 128, 128)" in lines[0]
+  assert not (ipc_dir() / "modelV2Supercombo").exists()  # it never bound its socket
+
+  junk = tmp_path / "junk.onnx"
+  junk.write_bytes(b"this is not a model")
+  r = subprocess.run([sys.executable, "-m", "runtime.modeld_deepdive", "--model", str(junk)], cwd=REPO,
+                     capture_output=True, text=True, timeout=60)
+  assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "not a loadable ONNX model" in r.stderr
+  r = subprocess.run([sys.executable, "-m", "runtime.modeld_deepdive", "--model", str(bad)], cwd=REPO,
+                     capture_output=True, text=True, timeout=60)
+  assert r.returncode != 0 and "does not match the deepdive contract" in r.stderr
+
+
+# --- the daemons ---------------------------------------------------------------------------------
+
+def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, chroma=None):
+  """Be camerad for a model daemon: one frame at a time, each only after the previous output."""
+  daemon = subprocess.Popen([sys.executable, "-m", module, "--model", str(model)], cwd=REPO)
+  try:
+    server = VisionIpcServer("road", FULL_W, FULL_H, num_buffers=4)
+    pm = PubMaster(["roadCameraState"])
+    sm = SubMaster([service])
+    assert pm.wait_for_subscriber("roadCameraState", 30)
+    time.sleep(0.3)
+    outputs = []
+    for k in range(frames):
+      g = gray(k)
+      uv = np.full((FULL_H // 2, FULL_W), g if chroma is None else chroma, np.uint8)
+      idx, seq, eof = server.send(np.full((FULL_H, FULL_W), g, np.uint8), uv, k, time.monotonic_ns())
+      m = new_message("roadCameraState")
+      f = m.roadCameraState
+      f.frameId, f.bufferIndex, f.bufferSequence, f.timestampEof = k, idx, seq, eof
+      pm.send("roadCameraState", m)
+      deadline = time.monotonic() + 20
+      while time.monotonic() < deadline:
+        sm.update(50)
+        if sm.updated[service] and sm[service].frameId == k:
+          outputs.append(sm[service])
+          break
+      else:
+        pytest.fail(f"no {service} for frame {k}")
+    return outputs
+  finally:
+    daemon.terminate()
+    daemon.wait(10)
+    server.close()
+
+
+def test_supercombo_daemon_carries_state_and_stacks_two_frames(tmp_path):
+  outs = _drive_daemon("runtime.modeld_supercombo", supercombo_echo(tmp_path / "echo.onnx"), "modelV2Supercombo")
+  # the state fed at frame N is the one the model returned at frame N-1: zeros, then +1 per frame
+  assert [round(o.position.x[0], 4) for o in outs] == [0.0, 1.0, 2.0, 3.0, 4.0]
+  # input: previous frame's 6 channels (zeros at start), then the current one's; gray frames 20, 30, ...
+  assert [round(o.position.y[0], 3) for o in outs] == [10.0, 25.0, 35.0, 45.0, 55.0]
+  assert all(o.timestampEof > 0 and o.modelExecutionTime > 0 and not o.standIn for o in outs)
+
+
+def test_deepdive_daemon_carries_the_gru_state(tmp_path):
+  outs = _drive_daemon("runtime.modeld_deepdive", deepdive_echo(tmp_path / "echo.onnx"), "deepdivePlan", chroma=128)
+  assert [round(o.trajectories[0].x[0], 4) for o in outs] == [1.0, 2.0, 3.0, 4.0, 5.0]
+  assert all(len(o.trajectories) == 5 and len(o.t) == 33 for o in outs)
+  # frame 0 is paired with itself; the normalised gray level shows in the mean input
+  g = 1.164 * (20 - 16) / 255.0  # Y 20 with neutral chroma, BT.601 video range
+  assert outs[0].trajectories[0].y[0] == pytest.approx(np.mean((g - DEEPDIVE_MEAN) / DEEPDIVE_STD), abs=0.02)
+
+
+# --- the real OP-Deepdive architecture -------------------------------------------------------------
+
+def test_exported_deepdive_equals_torch(tmp_path):
+  torch = pytest.importorskip("torch", reason="the `models` extra (torch 2.13.0) is installed by .ci/run")
+  from tools.lib.deepdive_torch import load_network
+  from tools.lib.onnx_flops import estimate_flops
+  net = load_network(seed=5)
+  ckpt = tmp_path / "ckpt.pth"
+  torch.save({"state_dict": {f"module.{k}": v for k, v in net.state_dict().items()}}, ckpt)  # as DDP saves it
+  out = tmp_path / "deepdive.onnx"
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "models", "export-deepdive", str(out), "--checkpoint", str(ckpt)],
+                     cwd=REPO, capture_output=True, text=True, timeout=300)
+  assert r.returncode == 0, r.stderr
+  runner = ModelRunner(out, DEEPDIVE)
+  assert not runner.stand_in
+  rng = np.random.default_rng(0)
+  hidden = np.zeros((2, 1, 512), np.float32)
+  for _ in range(2):  # a second frame checks the carried GRU state too
+    x = rng.standard_normal((1, 6, 128, 256)).astype(np.float32)
+    onnx_out = runner.run({"input_imgs": x, "hidden_state": hidden})
+    with torch.no_grad():
+      cls, xyz, h = net(torch.from_numpy(x), torch.from_numpy(hidden))
+    parsed = parse_deepdive.parse(onnx_out["plan"])
+    assert np.abs(onnx_out["plan"][0, :5] - cls.numpy()[0]).max() <= 1e-4
+    raw_traj = onnx_out["plan"][0, 5:].reshape(5, 33, 3)
+    want_raw = np.stack([np.log(xyz.numpy()[0, ..., 0]), np.arcsinh(xyz.numpy()[0, ..., 1]), xyz.numpy()[0, ..., 2]], -1)
+    assert np.abs(raw_traj - want_raw).max() <= 1e-4
+    assert np.allclose(parsed.trajectories, xyz.numpy()[0], rtol=1e-4, atol=1e-4)
+    assert np.abs(onnx_out["hidden_state_out"] - h.numpy()).max() <= 1e-4
+    hidden = onnx_out["hidden_state_out"]
+
+  # the full stand-ins cost what this real architecture costs, within 30%
+  from tools.lib.standin import build_all
+  real = estimate_flops(out)
+  for path in build_all(tmp_path / "standin", "full").values():
+    assert abs(estimate_flops(path) - real) / real < 0.30

@@ -1,0 +1,152 @@
+"""Stand-in models with the exact I/O contracts, built with onnx.helper (no torch needed).
+
+No trained weights for either model can be had here, so these carry random weights, scaled so
+that outputs stay finite, plus output biases that make the plan a plausible one (straight ahead
+at ~20 m/s), so that the stack downstream behaves as it would on a highway. `full` matches the
+compute of an EfficientNet-B2 at 128x256 (about 1 GFLOP, checked by `dualpilot models check`);
+`tiny` has the same I/O and costs almost nothing, for tests.
+
+Every stand-in carries the metadata `dualpilot_stand_in=true`; reports say "stand-in weights".
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from runtime.lib.constants import T_IDXS
+from runtime.lib.model_contract import CONTRACT_KEY, DEEPDIVE, STAND_IN_KEY, SUPERCOMBO, Contract
+from runtime.lib.supercombo_layout import PLAN_MHP_GROUP_SIZE, PLAN_MHP_N, POSE_IDX, STATE_IDX, TRAJECTORY_SIZE
+
+OPSET = 17
+STAND_IN_SPEED = 20.0  # m/s of the biased plan
+
+# (out channels, stride) of the 3x3 conv stack; `full` is ~0.5 GMAC at 128x256 like EfficientNet-B2
+BACKBONES = {
+  "full": [(32, 2), (64, 2), (64, 1), (128, 2), (128, 1), (256, 2), (256, 1), (512, 2), (512, 1)],
+  "tiny": [(8, 4), (16, 4), (32, 2)],
+}
+
+
+class GraphBuilder:
+  def __init__(self, seed: int):
+    self.rng = np.random.default_rng(seed)
+    self.nodes: list[onnx.NodeProto] = []
+    self.inits: list[onnx.TensorProto] = []
+    self.n = 0
+
+  def name(self, prefix: str) -> str:
+    self.n += 1
+    return f"{prefix}_{self.n}"
+
+  def const(self, arr: np.ndarray, prefix: str = "w") -> str:
+    n = self.name(prefix)
+    self.inits.append(numpy_helper.from_array(np.asarray(arr), n))
+    return n
+
+  def op(self, op_type: str, inputs: list[str], n_out: int = 1, **attrs) -> str | list[str]:
+    outs = [self.name(op_type.lower()) for _ in range(n_out)]
+    self.nodes.append(helper.make_node(op_type, inputs, outs, **attrs))
+    return outs[0] if n_out == 1 else outs
+
+  def conv(self, x: str, cin: int, cout: int, k: int, stride: int) -> str:
+    w = self.rng.normal(0, np.sqrt(2.0 / (cin * k * k)), (cout, cin, k, k)).astype(np.float32)
+    b = np.zeros(cout, np.float32)
+    y = self.op("Conv", [x, self.const(w), self.const(b)], kernel_shape=[k, k], strides=[stride, stride],
+                pads=[k // 2] * 4)
+    return self.op("Relu", [y])
+
+  def dense(self, x: str, nin: int, nout: int, scale: float = 1.0, bias: np.ndarray | None = None) -> str:
+    w = (self.rng.normal(0, np.sqrt(1.0 / nin), (nin, nout)) * scale).astype(np.float32)
+    b = np.zeros(nout, np.float32) if bias is None else bias.astype(np.float32)
+    return self.op("Gemm", [x, self.const(w), self.const(b)])
+
+  def backbone(self, x: str, cin: int, size: str) -> tuple[str, int]:
+    """Conv stack on (1, cin, 128, 256) -> a 1024-float feature vector (like OP-Deepdive's head)."""
+    c = cin
+    for cout, stride in BACKBONES[size]:
+      x = self.conv(x, c, cout, 3, stride)
+      c = cout
+    if size == "tiny":
+      x = self.op("AveragePool", [x], kernel_shape=[1, 2], strides=[1, 2])  # (32, 4, 8) -> (32, 4, 4)
+    x = self.conv(x, c, 32, 1, 1)  # 1x1 to 32 channels: 32 x 4 x 8 = 1024 (tiny: 32 x 4 x 4 = 512)
+    feat = self.op("Flatten", [x], axis=1)
+    return feat, (1024 if size == "full" else 512)
+
+  def model(self, contract: Contract, outputs: list[str], size: str) -> onnx.ModelProto:
+    ins = [helper.make_tensor_value_info(n, TensorProto.FLOAT, list(s)) for n, s in contract.inputs.items()]
+    outs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, list(contract.outputs[n])) for n in contract.outputs]
+    for internal, public in zip(outputs, contract.outputs, strict=True):
+      self.nodes.append(helper.make_node("Identity", [internal], [public]))
+    graph = helper.make_graph(self.nodes, f"{contract.name}_stand_in_{size}", ins, outs, self.inits)
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="dualpilot")
+    m.ir_version = 8
+    helper.set_model_props(m, {STAND_IN_KEY: "true", CONTRACT_KEY: contract.name, "dualpilot_size": size})
+    onnx.checker.check_model(m)
+    return m
+
+
+def supercombo_bias() -> np.ndarray:
+  """Output bias: each plan hypothesis drives straight at STAND_IN_SPEED; the rest is zero."""
+  bias = np.zeros(SUPERCOMBO.outputs["outputs"][1], np.float32)
+  for h in range(PLAN_MHP_N):
+    plan = bias[h * PLAN_MHP_GROUP_SIZE:(h + 1) * PLAN_MHP_GROUP_SIZE]
+    means = plan[:TRAJECTORY_SIZE * 15].reshape(TRAJECTORY_SIZE, 15)
+    means[:, 0] = STAND_IN_SPEED * T_IDXS
+    means[:, 3] = STAND_IN_SPEED
+    plan[TRAJECTORY_SIZE * 15:2 * TRAJECTORY_SIZE * 15] = -2.0  # log std
+  bias[POSE_IDX] = STAND_IN_SPEED / 20.0  # forward translation per frame
+  return bias
+
+
+def deepdive_bias() -> np.ndarray:
+  """Output bias: raw values whose exp/sinh give a straight plan at STAND_IN_SPEED."""
+  bias = np.zeros(DEEPDIVE.outputs["plan"][1], np.float32)
+  traj = bias[5:].reshape(5, TRAJECTORY_SIZE, 3)
+  traj[:, :, 0] = np.log(np.maximum(STAND_IN_SPEED * T_IDXS, 0.05))
+  return bias
+
+
+def build_supercombo(size: str = "full", seed: int = 8) -> onnx.ModelProto:
+  g = GraphBuilder(seed)
+  feat, nfeat = g.backbone("input_imgs", 12, size)
+  x = g.op("Concat", [feat, "desire", "traffic_convention", "initial_state"], axis=1)
+  hidden = g.op("Relu", [g.dense(x, nfeat + 8 + 2 + 512, 1024 if size == "full" else 128)])
+  nhidden = 1024 if size == "full" else 128
+  out = g.dense(hidden, nhidden, SUPERCOMBO.outputs["outputs"][1], scale=0.05, bias=supercombo_bias())
+  # the recurrent state must stay bounded when fed back frame after frame
+  head = g.op("Slice", [out, g.const(np.array([0], np.int64)), g.const(np.array([STATE_IDX], np.int64)),
+                        g.const(np.array([1], np.int64))])
+  state = g.op("Slice", [out, g.const(np.array([STATE_IDX], np.int64)), g.const(np.array([STATE_IDX + 512], np.int64)),
+                         g.const(np.array([1], np.int64))])
+  state = g.op("Tanh", [state])
+  out = g.op("Concat", [head, state], axis=1)
+  return g.model(SUPERCOMBO, [out], size)
+
+
+def build_deepdive(size: str = "full", seed: int = 9) -> onnx.ModelProto:
+  g = GraphBuilder(seed)
+  feat, nfeat = g.backbone("input_imgs", 6, size)
+  feat = g.op("Elu", [feat])
+  seq = g.op("Unsqueeze", [feat, g.const(np.array([0], np.int64))])  # (seq 1, batch 1, features)
+  hidden = 512
+  w = g.rng.normal(0, np.sqrt(1.0 / nfeat), (2, 3 * hidden, nfeat)).astype(np.float32)
+  r = g.rng.normal(0, np.sqrt(1.0 / hidden), (2, 3 * hidden, hidden)).astype(np.float32)
+  b = np.zeros((2, 6 * hidden), np.float32)
+  y, y_h = g.op("GRU", [seq, g.const(w), g.const(r), g.const(b), "", "hidden_state"], n_out=2,
+                direction="bidirectional", hidden_size=hidden, linear_before_reset=1)
+  # Y (1, 2, 1, 512) -> (1, 1024): both directions side by side, as torch's batch_first GRU output
+  y = g.op("Reshape", [g.op("Transpose", [y], perm=[0, 2, 1, 3]), g.const(np.array([1, 2 * hidden], np.int64))])
+  x = g.op("Relu", [g.dense(g.op("Elu", [y]), 2 * hidden, 4096 if size == "full" else 256)])
+  out = g.dense(x, 4096 if size == "full" else 256, 500, scale=0.05, bias=deepdive_bias())
+  return g.model(DEEPDIVE, [out, y_h], size)
+
+
+def build_all(out_dir: Path, size: str = "full") -> dict[str, Path]:
+  out_dir.mkdir(parents=True, exist_ok=True)
+  paths = {"supercombo": out_dir / "supercombo.onnx", "deepdive": out_dir / "deepdive.onnx"}
+  onnx.save(build_supercombo(size), str(paths["supercombo"]))
+  onnx.save(build_deepdive(size), str(paths["deepdive"]))
+  return paths

@@ -1,0 +1,94 @@
+"""`dualpilot models build|export-deepdive|check`: stand-in models, the real OP-Deepdive
+architecture exported from its checkpoint, and what a model file is."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+  sub = p.add_subparsers(dest="models_command", required=True, metavar="SUBCOMMAND")
+  b = sub.add_parser("build", help="stand-in supercombo.onnx and deepdive.onnx with the exact contracts (no torch)")
+  b.add_argument("dir", type=Path)
+  b.add_argument("--size", choices=("full", "tiny"), default="full",
+                 help="full: EfficientNet-B2-like compute; tiny: same I/O, fast, for tests")
+  e = sub.add_parser("export-deepdive", help="OP-Deepdive's SequencePlanningNetwork to ONNX (extra `models`)")
+  e.add_argument("out", type=Path)
+  e.add_argument("--checkpoint", type=Path, default=None, help="the repo's .pth state_dict; random weights without")
+  c = sub.add_parser("check", help="which contract a file matches, its I/O, FLOPs and latency here")
+  c.add_argument("file", type=Path)
+  c.add_argument("--threads", type=int, default=1)
+  c.add_argument("--runs", type=int, default=30)
+
+
+def run(args: argparse.Namespace) -> int:
+  return {"build": build, "export-deepdive": export_deepdive, "check": check}[args.models_command](args)
+
+
+def build(args: argparse.Namespace) -> int:
+  from tools.lib.standin import build_all
+  for name, path in build_all(args.dir, args.size).items():
+    print(f"{name}: {path} ({path.stat().st_size / 1e6:.1f} MB, stand-in weights, size {args.size})")
+  return 0
+
+
+def export_deepdive(args: argparse.Namespace) -> int:
+  try:
+    from tools.lib.deepdive_torch import export_onnx, load_network
+  except ImportError as e:
+    print(f"export-deepdive: needs PyTorch and efficientnet-pytorch ({e.name} missing): pip install -e '.[models]'",
+          file=sys.stderr)
+    return 1
+  if args.checkpoint is not None and not args.checkpoint.is_file():
+    print(f"export-deepdive: {args.checkpoint}: no such checkpoint file", file=sys.stderr)
+    return 1
+  try:
+    net = load_network(args.checkpoint)
+  except (RuntimeError, KeyError, ValueError, OSError) as e:
+    print(f"export-deepdive: {args.checkpoint}: not a SequencePlanningNetwork state_dict "
+          f"({str(e).splitlines()[0][:200]})", file=sys.stderr)
+    return 1
+  args.out.parent.mkdir(parents=True, exist_ok=True)
+  export_onnx(net, args.out, stand_in=args.checkpoint is None)
+  weights = f"weights from {args.checkpoint}" if args.checkpoint else "random weights (stand-in: no checkpoint given)"
+  print(f"{args.out}: OP-Deepdive SequencePlanningNetwork, {weights}")
+  return 0
+
+
+def check(args: argparse.Namespace) -> int:
+  import onnxruntime as ort
+
+  from runtime.lib.model_contract import CONTRACTS, STAND_IN_KEY, matches, session_io
+  from tools.lib.onnx_flops import estimate_flops
+  opts = ort.SessionOptions()
+  opts.intra_op_num_threads, opts.inter_op_num_threads, opts.log_severity_level = args.threads, 1, 3
+  try:
+    sess = ort.InferenceSession(str(args.file), opts, providers=["CPUExecutionProvider"])
+  except Exception as e:  # onnxruntime's own exception types
+    print(f"check: {args.file}: not a loadable ONNX model ({str(e).splitlines()[0][:200]})", file=sys.stderr)
+    return 1
+  ins, outs = session_io(sess)
+  found = [c.name for c in CONTRACTS.values() if matches(sess, c)]
+  stand_in = sess.get_modelmeta().custom_metadata_map.get(STAND_IN_KEY) == "true"
+  print(f"file:      {args.file}")
+  print(f"contract:  {', '.join(found) if found else 'none (matches neither supercombo-0.8 nor deepdive)'}")
+  print(f"weights:   {'stand-in weights' if stand_in else 'as shipped in the file'}")
+  print("inputs:    " + "  ".join(f"{n}{s}" for n, s in ins.items()))
+  print("outputs:   " + "  ".join(f"{n}{s}" for n, s in outs.items()))
+  print(f"compute:   {estimate_flops(args.file) / 1e9:.3f} GFLOPs (Conv/Gemm/MatMul/GRU)")
+  feeds = {i.name: np.random.default_rng(0).standard_normal([d if isinstance(d, int) else 1 for d in i.shape])
+           .astype(np.float32) for i in sess.get_inputs()}
+  for _ in range(3):
+    sess.run(None, feeds)
+  times = []
+  for _ in range(args.runs):
+    t = time.perf_counter()
+    sess.run(None, feeds)
+    times.append((time.perf_counter() - t) * 1e3)
+  print(f"latency:   p50 {np.median(times):.2f} ms, p99 {np.percentile(times, 99):.2f} ms "
+        f"({args.threads} thread{'s' if args.threads > 1 else ''}, {args.runs} runs)")
+  return 0 if found else 2
