@@ -145,6 +145,7 @@ struct PlanProvenance {
   countNewest @6 :UInt32;
   countFallback @7 :UInt32;
   countSupercomboOnly @8 :UInt32;
+  countNoPlan @12 :UInt32;
   waitNs @9 :UInt64;            # how long the merger waited for the matching OP-Deepdive plan
   supercomboLogMonoTime @10 :UInt64;
   deepdiveLogMonoTime @11 :UInt64;
@@ -154,6 +155,7 @@ struct PlanProvenance {
     deepdiveNewest @1;        # same-frame plan late: newest OP-Deepdive plan within the max age
     supercomboFallback @2;    # no usable OP-Deepdive plan: Supercombo's own plan
     supercombo @3;            # supercombo mode: nothing was merged
+    noPlan @4;                # deepdive mode, no usable OP-Deepdive plan: modelV2 is sent invalid, without a plan
   }
 }
 

@@ -1,0 +1,118 @@
+"""The merge policy of the dual-model scheme: OP-Deepdive's plan replaces Supercombo's plan in
+modelV2; everything else (lane lines, road edges, leads, meta, pose) stays Supercombo's.
+
+Plans are paired by frameId. When the OP-Deepdive plan of a frame is late past the wait budget,
+the newest OP-Deepdive plan within the maximum age is used; failing that, Supercombo's own plan.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from runtime.lib.constants import T_IDXS
+from runtime.lib.parse_supercombo import fill_plan
+
+MODES = ("dual", "supercombo", "deepdive")
+SOURCES = ("deepdiveSameFrame", "deepdiveNewest", "supercomboFallback", "supercombo", "noPlan")
+
+
+def plan_from_points(xyz: np.ndarray, t: np.ndarray = T_IDXS) -> np.ndarray:
+  """A (33, 15) modelV2 plan from trajectory points alone: velocity and acceleration are the
+  derivatives of the points over t; yaw is the heading of the velocity, yaw rate its derivative
+  (device frame: x forward, y right, z down, so positive yaw turns right)."""
+  xyz = np.asarray(xyz, np.float64)
+  vel = np.gradient(xyz, t, axis=0, edge_order=2)
+  acc = np.gradient(vel, t, axis=0, edge_order=2)
+  yaw = np.unwrap(np.arctan2(vel[:, 1], np.maximum(vel[:, 0], 1e-3)))
+  yaw_rate = np.gradient(yaw, t, edge_order=2)
+  plan = np.zeros((len(t), 15), np.float32)
+  plan[:, 0:3], plan[:, 3:6], plan[:, 6:9] = xyz, vel, acc
+  plan[:, 11], plan[:, 14] = yaw, yaw_rate
+  return plan
+
+
+def deepdive_points(dp: Any) -> np.ndarray:
+  best = dp.trajectories[dp.bestIndex]
+  return np.stack([np.asarray(best.x), np.asarray(best.y), np.asarray(best.z)], axis=1)
+
+
+@dataclass
+class Decision:
+  source: str
+  deepdive: Any | None  # the deepdivePlan event used, if any
+
+  @property
+  def plan(self) -> Any | None:
+    return self.deepdive.deepdivePlan if self.deepdive is not None else None
+
+
+@dataclass
+class MergePolicy:
+  mode: str = "dual"
+  max_age_ns: int = 200_000_000  # an OP-Deepdive plan older than this (from its frame's EOF) is not used
+  keep: int = 64                 # plans remembered, by frameId
+  plans: OrderedDict = field(default_factory=OrderedDict)
+  counts: dict = field(default_factory=lambda: dict.fromkeys(SOURCES, 0))
+
+  def add_deepdive(self, ev: Any) -> None:
+    """Remember a deepdivePlan event by its frameId."""
+    fid = ev.deepdivePlan.frameId
+    self.plans[fid] = ev
+    self.plans.move_to_end(fid)
+    while len(self.plans) > self.keep:
+      self.plans.popitem(last=False)
+
+  def same_frame(self, frame_id: int) -> Any | None:
+    return self.plans.get(frame_id)
+
+  def decide(self, frame_id: int, now_ns: int) -> Decision:
+    """What to merge into the Supercombo output of `frame_id`, once the wait is over."""
+    if self.mode == "supercombo":
+      d = Decision("supercombo", None)
+    elif (dp := self.same_frame(frame_id)) is not None:
+      d = Decision("deepdiveSameFrame", dp)
+    else:
+      newest = next(reversed(self.plans.values()), None)
+      fresh = newest is not None and now_ns - newest.deepdivePlan.timestampEof <= self.max_age_ns
+      if fresh:
+        d = Decision("deepdiveNewest", newest)
+      else:  # deepdive mode has no fallback: the message goes out without a plan, invalid
+        d = Decision("supercomboFallback" if self.mode == "dual" else "noPlan", None)
+    self.counts[d.source] += 1
+    return d
+
+
+def build_merged(msg_md: Any, sc_event: Any, decision: Decision, policy: MergePolicy, now_ns: int, wait_ns: int) -> None:
+  """Fill modelV2 (`msg_md`) from the modelV2Supercombo event and the decision's plan."""
+  sc = sc_event.modelV2Supercombo
+  msg_md.frameId, msg_md.frameAge, msg_md.frameDropPerc = sc.frameId, sc.frameAge, sc.frameDropPerc
+  msg_md.timestampEof, msg_md.modelExecutionTime, msg_md.preprocessTime = sc.timestampEof, sc.modelExecutionTime, sc.preprocessTime
+  msg_md.standIn = sc.standIn
+  msg_md.laneLines, msg_md.laneLineProbs, msg_md.laneLineStds = sc.laneLines, sc.laneLineProbs, sc.laneLineStds
+  msg_md.roadEdges, msg_md.roadEdgeStds, msg_md.leadsV3, msg_md.meta = sc.roadEdges, sc.roadEdgeStds, sc.leadsV3, sc.meta
+  dp = decision.plan
+  if decision.source == "noPlan":
+    pass
+  elif dp is None:
+    msg_md.position, msg_md.velocity, msg_md.acceleration = sc.position, sc.velocity, sc.acceleration
+    msg_md.orientation, msg_md.orientationRate, msg_md.confidence = sc.orientation, sc.orientationRate, sc.confidence
+  else:
+    fill_plan(msg_md, plan_from_points(deepdive_points(dp)))
+    msg_md.confidence = dp.trajectories[dp.bestIndex].prob
+    msg_md.standIn = sc.standIn or dp.standIn
+  prov = msg_md.init("provenance")
+  prov.source = decision.source
+  prov.mode = policy.mode
+  prov.supercomboFrameId = sc.frameId
+  prov.deepdiveFrameId = dp.frameId if dp is not None else 0
+  plan_eof = dp.timestampEof if dp is not None else sc.timestampEof
+  prov.planAgeNs = max(0, now_ns - plan_eof)
+  prov.waitNs = wait_ns
+  prov.supercomboLogMonoTime = sc_event.logMonoTime
+  prov.deepdiveLogMonoTime = decision.deepdive.logMonoTime if decision.deepdive is not None else 0
+  c = policy.counts
+  prov.countSameFrame, prov.countNewest = c["deepdiveSameFrame"], c["deepdiveNewest"]
+  prov.countFallback, prov.countSupercomboOnly, prov.countNoPlan = c["supercomboFallback"], c["supercombo"], c["noPlan"]

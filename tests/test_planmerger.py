@@ -1,0 +1,144 @@
+"""planmerger as a real process: pairing by frameId under reordered, late and missing inputs."""
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
+from runtime.lib.constants import T_IDXS
+from runtime.lib.merge import plan_from_points
+from tests.conftest import REPO
+
+BUDGET = 0.25  # s: generous, so that a loaded machine still tells "in time" from "late"
+
+
+@pytest.fixture
+def merger(request):
+  mode = getattr(request, "param", "dual")
+  p = subprocess.Popen([sys.executable, "-m", "runtime.planmerger", "--mode", mode, "--wait-budget", str(BUDGET),
+                        "--max-age", "1.0"], cwd=REPO)
+  pm = PubMaster(["modelV2Supercombo", "deepdivePlan"])
+  out = sub_sock("modelV2", timeout_ms=100)
+  assert pm.wait_for_subscriber("modelV2Supercombo", 30) and pm.wait_for_subscriber("deepdivePlan", 30)
+  time.sleep(0.3)
+  yield pm, out
+  p.terminate()
+  p.wait(10)
+
+
+def sc_msg(frame_id, lane_y=1.5):
+  m = new_message("modelV2Supercombo")
+  md = m.modelV2Supercombo
+  md.frameId, md.timestampEof = frame_id, time.monotonic_ns()
+  pos = md.init("position")
+  pos.x, pos.y, pos.z, pos.t = (20 * T_IDXS).tolist(), [0.0] * 33, [0.0] * 33, T_IDXS.tolist()
+  lines = md.init("laneLines", 4)
+  for i in range(4):
+    lines[i].y = [lane_y * (i - 1.5)] * 33
+  md.laneLineProbs = [0.9] * 4
+  return m
+
+
+def dd_msg(frame_id, curve=0.0, valid=True):
+  m = new_message("deepdivePlan", valid=valid)
+  dp = m.deepdivePlan
+  dp.frameId, dp.timestampEof, dp.bestIndex = frame_id, time.monotonic_ns(), 2
+  trajs = dp.init("trajectories", 5)
+  for i in range(5):
+    x = 15.0 * T_IDXS
+    trajs[i].x, trajs[i].y, trajs[i].z = x.tolist(), (curve * x**2 + frame_id * (i == 2)).tolist(), [0.0] * 33
+    trajs[i].prob = 0.6 if i == 2 else 0.1
+  return m
+
+
+def receive(out, n, timeout=10.0):
+  got = []
+  deadline = time.monotonic() + timeout
+  while len(got) < n and time.monotonic() < deadline:
+    got += drain_sock(out, "modelV2", wait_for_one=True)[0]
+  return got
+
+
+@pytest.mark.parametrize("merger", ["dual"], indirect=True)
+def test_same_frame_pairing_in_any_order(merger):
+  pm, out = merger
+  # plan first, then Supercombo; Supercombo first, plan within the budget; plans out of order
+  pm.send("deepdivePlan", dd_msg(1))
+  pm.send("modelV2Supercombo", sc_msg(1))
+  pm.send("modelV2Supercombo", sc_msg(2))
+  time.sleep(0.05)
+  pm.send("deepdivePlan", dd_msg(2))
+  pm.send("deepdivePlan", dd_msg(4))
+  pm.send("deepdivePlan", dd_msg(3))
+  pm.send("modelV2Supercombo", sc_msg(3))
+  pm.send("modelV2Supercombo", sc_msg(4))
+  got = receive(out, 4)
+  assert [m.modelV2.frameId for m in got] == [1, 2, 3, 4]
+  for m in got:
+    md = m.modelV2
+    assert md.provenance.source == "deepdiveSameFrame"
+    assert md.provenance.deepdiveFrameId == md.provenance.supercomboFrameId == md.frameId
+    # the plan is OP-Deepdive's best trajectory of that frame; the lanes are Supercombo's
+    assert np.allclose(md.position.y, md.frameId) and np.allclose(md.position.x, 15.0 * T_IDXS, atol=1e-4)
+    assert np.allclose(md.velocity.x, 15.0, atol=1e-3) and np.allclose(md.acceleration.x, 0.0, atol=1e-3)
+    assert md.laneLines[0].y[0] == pytest.approx(-2.25) and md.confidence == pytest.approx(0.6)
+    assert m.valid
+  assert got[1].modelV2.provenance.waitNs >= 40e6  # frame 2 waited for its plan
+  assert got[-1].modelV2.provenance.countSameFrame == 4
+
+
+@pytest.mark.parametrize("merger", ["dual"], indirect=True)
+def test_late_plan_uses_newest_then_falls_back(merger):
+  pm, out = merger
+  pm.send("deepdivePlan", dd_msg(10))
+  pm.send("modelV2Supercombo", sc_msg(10))
+  assert receive(out, 1)[0].modelV2.provenance.source == "deepdiveSameFrame"
+  pm.send("modelV2Supercombo", sc_msg(11))  # its plan never comes: the newest one (frame 10) is used
+  m = receive(out, 1)[0].modelV2
+  assert m.frameId == 11 and m.provenance.source == "deepdiveNewest" and m.provenance.deepdiveFrameId == 10
+  assert m.provenance.waitNs >= BUDGET * 1e9 * 0.9
+  time.sleep(1.1)  # now frame 10's plan is older than the maximum age
+  pm.send("modelV2Supercombo", sc_msg(12))
+  m = receive(out, 1)[0].modelV2
+  assert m.provenance.source == "supercomboFallback" and np.allclose(m.position.x, 20 * T_IDXS, atol=1e-4)
+  assert (m.provenance.countSameFrame, m.provenance.countNewest, m.provenance.countFallback) == (1, 1, 1)
+  pm.send("deepdivePlan", dd_msg(11))  # arrives after its frame was published: used for nothing
+  pm.send("deepdivePlan", dd_msg(13))
+  pm.send("modelV2Supercombo", sc_msg(13))
+  assert receive(out, 1)[0].modelV2.provenance.deepdiveFrameId == 13
+
+
+@pytest.mark.parametrize("merger", ["supercombo"], indirect=True)
+def test_supercombo_mode_passes_its_plan_through(merger):
+  pm, out = merger
+  pm.send("deepdivePlan", dd_msg(1))
+  pm.send("modelV2Supercombo", sc_msg(1))
+  m = receive(out, 1)[0].modelV2
+  assert m.provenance.source == "supercombo" and np.allclose(m.position.x, 20 * T_IDXS, atol=1e-4)
+
+
+@pytest.mark.parametrize("merger", ["deepdive"], indirect=True)
+def test_deepdive_mode_has_no_fallback(merger):
+  pm, out = merger
+  pm.send("modelV2Supercombo", sc_msg(1))
+  ev = receive(out, 1)[0]
+  assert ev.modelV2.provenance.source == "noPlan" and not ev.valid and len(ev.modelV2.position.x) == 0
+  pm.send("deepdivePlan", dd_msg(2, valid=False))
+  pm.send("modelV2Supercombo", sc_msg(2))
+  ev = receive(out, 1)[0]
+  assert ev.modelV2.provenance.source == "deepdiveSameFrame" and not ev.valid  # an invalid plan stays invalid
+
+
+def test_plan_from_points_derives_velocity_acceleration_and_yaw_rate():
+  a = 1.5
+  pts = np.stack([10 * T_IDXS + 0.5 * a * T_IDXS**2, 0 * T_IDXS, 0 * T_IDXS], 1)
+  plan = plan_from_points(pts)
+  assert np.allclose(plan[:, 3], 10 + a * T_IDXS, atol=1e-3) and np.allclose(plan[:, 6], a, atol=1e-3)
+  v, radius = 20.0, 200.0
+  w = v / radius
+  circle = np.stack([radius * np.sin(w * T_IDXS), radius * (1 - np.cos(w * T_IDXS)), 0 * T_IDXS], 1)
+  plan = plan_from_points(circle)
+  assert np.allclose(plan[:, 11], w * T_IDXS, atol=2e-3)  # yaw: turning right is positive
+  assert np.allclose(plan[:, 14], w, atol=2e-3)
