@@ -1,0 +1,167 @@
+"""controlsd: at 100 Hz, car state from `can`, commands from the merged plan, CAN out on `sendcan`.
+
+Engagement follows the car's cruise (PCM) state, or is forced with --engage for replays. A stale
+or invalid plan and invalid CAN disengage at once with an alert; a lagging model alerts.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from car.interface import DEFAULT_CAR, CarError, CarInterface, Controls, fill_car_state
+from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, sub_sock
+from runtime.lib.controls import (
+  ALERTS,
+  Engagement,
+  LaneChange,
+  LatControlTorque,
+  Plan,
+  desired_accel,
+  desired_curvature,
+  forward_collision_warning,
+)
+from runtime.lib.daemon import exit_on_sigterm, fatal
+from runtime.lib.ratekeeper import Ratekeeper
+
+DAEMON = "controlsd"
+CAN_TIMEOUT_S = 0.5
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+  p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
+  p.add_argument("--car", default=DEFAULT_CAR, help="opendbc platform, e.g. LEXUS_ES_TSS2, TOYOTA_RAV4")
+  p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state (replays)")
+  p.add_argument("--plan-timeout", type=float, default=0.12, help="s without a modelV2 before the plan is stale")
+  p.add_argument("--lockstep", action="store_true", help="plans come when the replay steps: no staleness by time")
+  return p.parse_args(argv)
+
+
+class Controlsd:
+  def __init__(self, args: argparse.Namespace):
+    try:
+      self.car = CarInterface(args.car)
+    except CarError as e:
+      fatal(DAEMON, str(e))
+    self.args = args
+    cp = self.car.CP
+    tune = cp.lateralTuning.torque if cp.lateralTuning.which() == "torque" else None
+    self.lat = LatControlTorque(tune.latAccelFactor if tune else 2.5, cp.steerRatio, cp.wheelbase)
+    self.lat_delay = cp.steerActuatorDelay + 0.2
+    self.long_delay = max(cp.longitudinalActuatorDelay, 0.15)
+    self.engagement = Engagement(forced=args.engage)
+    self.lane_change = LaneChange()
+    self.can_sock = sub_sock("can")
+    self.sm = SubMaster(["modelV2"], conflate=True)
+    self.pm = PubMaster(["carState", "carControl", "controlsState", "sendcan"])
+    self.curvature = 0.0
+    self.last_can_time = 0.0
+    self.last_can_mono = 0
+    self.start = time.monotonic()
+
+  def read_can(self):
+    events, _ = drain_sock(self.can_sock, "can")
+    cs = None
+    for ev in events:  # every batch, in order: the parsers judge counters and timing per message
+      frames = [(f.address, bytes(f.dat), f.src) for f in ev.can if f.src < 128]
+      cs = self.car.update(ev.logMonoTime, frames)
+      self.last_can_time, self.last_can_mono = time.monotonic(), ev.logMonoTime
+    if cs is None:  # no CAN this tick: let the parsers see time pass
+      cs = self.car.update(time.monotonic_ns(), [])
+    return cs
+
+  def alerts(self, cs, plan_ok: bool, md_valid: bool, frame_drop: float, fcw: bool) -> list:
+    out = []
+    now = time.monotonic()
+    can_ok = cs.canValid and now - self.last_can_time < CAN_TIMEOUT_S
+    if not can_ok and now - self.start > 1.0:
+      out.append(ALERTS["canError"])
+    if not plan_ok:
+      out.append(ALERTS["planStale"])
+    elif not md_valid:
+      out.append(ALERTS["planInvalid"])
+    if frame_drop > 1.0:  # openpilot's modeldLagging threshold
+      out.append(ALERTS["modeldLagging"])
+    if fcw:
+      out.append(ALERTS["fcw"])
+    return out
+
+  def step(self, rk: Ratekeeper) -> None:
+    cs = self.read_can()
+    self.sm.update(0)
+    md = self.sm["modelV2"]
+    fresh = self.sm.seen["modelV2"] and (self.args.lockstep or time.monotonic() - self.sm.recv_time["modelV2"] < self.args.plan_timeout)
+    plan = Plan.from_model(md) if fresh else None
+    v_ego = cs.vEgo
+    fcw = plan is not None and forward_collision_warning(plan, v_ego)
+    alerts = self.alerts(cs, plan is not None, self.sm.valid["modelV2"], md.frameDropPerc, fcw)
+    state = self.engagement.update(cs.cruiseState.enabled, cs.brakePressed, alerts)
+    enabled = state == "enabled"
+    desire = self.lane_change.update(enabled, v_ego, cs.leftBlinker, cs.rightBlinker,
+                                     plan.lane_change_prob if plan else 0.0)
+
+    c = Controls(enabled=enabled, lat_active=enabled and plan is not None,
+                 long_active=enabled and plan is not None and self.car.CP.openpilotLongitudinalControl,
+                 left_blinker=cs.leftBlinker, right_blinker=cs.rightBlinker, fcw=fcw,
+                 set_speed=cs.cruiseState.speed, lead_visible=plan is not None and plan.lead_prob > 0.5)
+    accel = 0.0
+    if plan is not None:
+      self.curvature = desired_curvature(plan, v_ego, self.lat_delay, self.curvature)
+      accel = desired_accel(plan, v_ego, self.long_delay)
+    else:
+      self.curvature = 0.0
+    c.curvature, c.accel = self.curvature, accel
+    c.torque = self.lat.update(c.lat_active, v_ego, cs.steeringAngleDeg, self.curvature)
+    now_ns = time.monotonic_ns()
+    actuators, sends = self.car.apply(c, now_ns)
+    self.publish(cs, c, actuators, sends, md, alerts, state, desire, rk)
+
+  def publish(self, cs, c: Controls, actuators, sends, md, alerts, state, desire, rk) -> None:
+    valid = cs.canValid
+    msg = new_message("carState", valid=valid)
+    fill_car_state(msg.carState, cs)
+    msg.carState.canMonoTime = self.last_can_mono
+    self.pm.send("carState", msg)
+
+    model_mono = self.sm.logMonoTime["modelV2"]
+    msg = new_message("carControl", valid=valid)
+    cc = msg.carControl
+    cc.enabled, cc.latActive, cc.longActive = c.enabled, c.lat_active, c.long_active
+    cc.leftBlinker, cc.rightBlinker = c.left_blinker, c.right_blinker
+    a = cc.init("actuators")
+    a.accel, a.torque, a.curvature = c.accel, actuators.torque, c.curvature
+    a.longControlState = "pid" if c.long_active else "off"
+    hud = cc.init("hudControl")
+    hud.setSpeed, hud.leadVisible, hud.visualAlert = c.set_speed, c.lead_visible, "fcw" if c.fcw else ""
+    cc.modelMonoTime, cc.modelFrameId = model_mono, md.frameId
+    self.pm.send("carControl", msg)
+
+    msg = new_message("controlsState")
+    st = msg.controlsState
+    st.state, st.enabled, st.active = state, c.enabled, c.lat_active
+    st.desiredCurvature, st.desiredAccel, st.curvature = c.curvature, c.accel, c.curvature
+    st.forwardCollisionWarning, st.laneChangeState, st.desire = c.fcw, self.lane_change.state, desire
+    st.modelFrameId, st.modelMonoTime, st.cumLagMs = md.frameId, model_mono, rk.lag * 1e3
+    st.planSource = md.provenance.source
+    if alerts:
+      top = max(alerts, key=lambda al: (al.status == "critical", al.disengage))
+      st.alertText1, st.alertText2, st.alertType, st.alertStatus = top.text1, top.text2, top.name, top.status
+    self.pm.send("controlsState", msg)
+
+    msg = new_message("sendcan", len(sends), valid=valid)
+    for f, (addr, dat, bus) in zip(msg.sendcan, sends, strict=True):
+      f.address, f.dat, f.src = addr, dat, bus
+    self.pm.send("sendcan", msg)
+
+
+def main(argv: list[str] | None = None) -> int:
+  exit_on_sigterm()
+  controls = Controlsd(parse_args(argv))
+  rk = Ratekeeper(100)
+  while True:
+    controls.step(rk)
+    rk.keep_time()
+
+
+if __name__ == "__main__":
+  sys.exit(main())

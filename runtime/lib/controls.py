@@ -1,0 +1,181 @@
+"""What controlsd computes, without sockets: lateral and longitudinal commands from the merged
+plan, forward-collision warning, lane changes, and the engagement state machine.
+
+Conventions: plans are in the device frame (x forward, y right, z down; positive yaw turns
+right). Commands follow openpilot: positive curvature, torque and steering angle turn left.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from runtime.lib.constants import T_IDXS
+
+MIN_SPEED = 1.0          # m/s, below it curvature is computed as if at this speed
+MAX_LAT_ACCEL = 3.0      # m/s^2, ISO 11270's limit, as openpilot
+MAX_LAT_JERK = 5.0       # m/s^3
+ACCEL_MIN, ACCEL_MAX = -3.5, 2.0  # m/s^2, openpilot's longitudinal limits
+FOLLOW_TIME = 1.45       # s, time gap kept to the lead
+STOP_DISTANCE = 4.0      # m, gap kept at standstill
+LEAD_PROB = 0.5
+FCW_TTC = 2.5            # s
+LANE_CHANGE_MIN_SPEED = 50 / 3.6
+LANE_CHANGE_TIME = 5.0   # s a lane change is given before it is called finished
+DT_CTRL = 0.01
+DT_MDL = 0.05
+
+
+@dataclass
+class Plan:
+  """The parts of a modelV2 controls use, as arrays."""
+  yaw: np.ndarray
+  yaw_rate: np.ndarray
+  vel_x: np.ndarray
+  acc_x: np.ndarray
+  lead_prob: float = 0.0
+  lead_x: float = 0.0
+  lead_v: float = 0.0
+  hard_brake: bool = False
+  lane_change_prob: float = 0.0
+
+  @classmethod
+  def from_model(cls, md) -> Plan | None:
+    if len(md.position.x) != len(T_IDXS):
+      return None
+    lead = md.leadsV3[0] if len(md.leadsV3) else None
+    desire = list(md.meta.desireState)
+    return cls(yaw=np.asarray(md.orientation.z), yaw_rate=np.asarray(md.orientationRate.z),
+               vel_x=np.asarray(md.velocity.x), acc_x=np.asarray(md.acceleration.x),
+               lead_prob=lead.prob if lead is not None else 0.0,
+               lead_x=lead.x[0] if lead is not None and len(lead.x) else 0.0,
+               lead_v=lead.v[0] if lead is not None and len(lead.v) else 0.0,
+               hard_brake=md.meta.hardBrakePredicted,
+               lane_change_prob=max(desire[3:5]) if len(desire) >= 5 else 0.0)
+
+
+def desired_curvature(plan: Plan, v_ego: float, delay: float, prev: float) -> float:
+  """openpilot's lag-adjusted curvature: the heading the plan reaches after the actuator delay,
+  as an average curvature, extrapolated from the current one; then limited in lateral
+  acceleration and jerk. Returned with openpilot's sign: positive turns left."""
+  v = max(v_ego, MIN_SPEED)
+  current = -plan.yaw_rate[0] / v
+  psi = -np.interp(delay, T_IDXS, plan.yaw)
+  desired = 2.0 * psi / (v * delay) - current
+  max_curvature = MAX_LAT_ACCEL / v**2
+  max_step = MAX_LAT_JERK / v**2 * DT_CTRL
+  return float(np.clip(np.clip(desired, prev - max_step, prev + max_step), -max_curvature, max_curvature))
+
+
+@dataclass
+class LatControlTorque:
+  """Torque from lateral acceleration, as openpilot's torque controller: feedforward from the
+  desired lateral acceleration plus a PI on its error against the one the steering angle gives."""
+  lat_accel_factor: float
+  steer_ratio: float
+  wheelbase: float
+  kp: float = 1.0
+  ki: float = 0.1
+  integral: float = 0.0
+
+  def reset(self) -> None:
+    self.integral = 0.0
+
+  def update(self, active: bool, v_ego: float, steering_angle_deg: float, curvature: float) -> float:
+    if not active:
+      self.reset()
+      return 0.0
+    actual_curvature = np.radians(steering_angle_deg) / (self.steer_ratio * self.wheelbase)
+    desired_lat = curvature * v_ego**2
+    error = (curvature - actual_curvature) * v_ego**2
+    self.integral = float(np.clip(self.integral + error * DT_CTRL, -2.0, 2.0))
+    torque = (desired_lat + self.kp * error + self.ki * self.integral) / self.lat_accel_factor
+    return float(np.clip(torque, -1.0, 1.0))
+
+
+def desired_accel(plan: Plan, v_ego: float, delay: float) -> float:
+  """The plan's acceleration at the actuator delay, corrected toward its speed there; then
+  keeping a time gap to the lead when there is one."""
+  a = float(np.interp(delay, T_IDXS, plan.acc_x) + 0.3 * (np.interp(delay, T_IDXS, plan.vel_x) - v_ego))
+  if plan.lead_prob > LEAD_PROB:
+    gap_error = plan.lead_x - (STOP_DISTANCE + FOLLOW_TIME * v_ego)
+    a = min(a, 0.2 * gap_error + 0.6 * (plan.lead_v - v_ego))
+  return float(np.clip(a, ACCEL_MIN, ACCEL_MAX))
+
+
+def forward_collision_warning(plan: Plan, v_ego: float) -> bool:
+  closing = v_ego - plan.lead_v
+  ttc_short = plan.lead_prob > LEAD_PROB and closing > 0.5 and plan.lead_x / closing < FCW_TTC
+  return bool(ttc_short or plan.hard_brake)
+
+
+DESIRE_NONE, DESIRE_LANE_CHANGE_LEFT, DESIRE_LANE_CHANGE_RIGHT = 0, 3, 4
+
+
+@dataclass
+class LaneChange:
+  """Blinker above 50 km/h while engaged: off -> preLaneChange -> laneChangeStarting (the model
+  is given the lane-change desire) -> laneChangeFinishing -> off once the blinker is released."""
+  state: str = "off"
+  direction: int = DESIRE_NONE
+  timer: float = 0.0
+
+  def update(self, engaged: bool, v_ego: float, left_blinker: bool, right_blinker: bool, lane_change_prob: float) -> int:
+    blinker = left_blinker != right_blinker
+    if not engaged or v_ego < LANE_CHANGE_MIN_SPEED:
+      self.state, self.direction = "off", DESIRE_NONE
+    elif self.state == "off" and blinker:
+      self.state, self.timer = "preLaneChange", 0.0
+      self.direction = DESIRE_LANE_CHANGE_LEFT if left_blinker else DESIRE_LANE_CHANGE_RIGHT
+    elif self.state == "preLaneChange":
+      self.state = "laneChangeStarting" if blinker else "off"
+    elif self.state == "laneChangeStarting":
+      self.timer += DT_CTRL
+      if self.timer > LANE_CHANGE_TIME or (self.timer > 1.0 and lane_change_prob < 0.02):
+        self.state, self.timer = "laneChangeFinishing", 0.0
+    elif self.state == "laneChangeFinishing":
+      self.timer += DT_CTRL
+      if self.timer > 1.0 and not blinker:
+        self.state, self.direction = "off", DESIRE_NONE
+    return self.direction if self.state == "laneChangeStarting" else DESIRE_NONE
+
+
+@dataclass
+class Alert:
+  name: str
+  text1: str
+  text2: str
+  status: str            # normal | userPrompt | critical
+  disengage: bool        # immediate disengage
+
+
+ALERTS = {
+  "planStale": Alert("planStale", "TAKE CONTROL IMMEDIATELY", "Driving plan is stale", "critical", True),
+  "planInvalid": Alert("planInvalid", "TAKE CONTROL IMMEDIATELY", "Driving plan is invalid", "critical", True),
+  "canError": Alert("canError", "TAKE CONTROL IMMEDIATELY", "CAN Error: Check Connections", "critical", True),
+  "modeldLagging": Alert("modeldLagging", "TAKE CONTROL", "Driving Model Lagging", "userPrompt", False),
+  "fcw": Alert("fcw", "BRAKE!", "Risk of Collision", "critical", False),
+}
+
+
+@dataclass
+class Engagement:
+  """disabled / enabled, following the car's cruise (PCM) state unless forced engaged."""
+  forced: bool = False
+  state: str = "disabled"
+  prev_cruise: bool = False
+  blocked: bool = field(default=False)
+
+  def update(self, cruise_enabled: bool, brake_pressed: bool, alerts: list[Alert]) -> str:
+    disengage = any(a.disengage for a in alerts)
+    want = self.forced or (cruise_enabled and not brake_pressed)
+    if self.state == "enabled":
+      if disengage or not want:
+        self.state = "disabled"
+        self.blocked = disengage  # after a fault, wait for a fresh engagement
+    elif want and not disengage:
+      rising = cruise_enabled and not self.prev_cruise
+      if self.forced or rising or not self.blocked:
+        self.state, self.blocked = "enabled", False
+    self.prev_cruise = cruise_enabled
+    return self.state
