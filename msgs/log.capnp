@@ -278,6 +278,7 @@ struct ControlsState {
   modelMonoTime @13 :UInt64;
   planSource @14 :PlanProvenance.PlanSource;
   cumLagMs @15 :Float32;
+  loopTimeMs @17 :Float32;      # how long this 100 Hz step took, CAN parse to sendcan
   desire @16 :UInt8;            # openpilot's Desire: 0 none, 3 laneChangeLeft, 4 laneChangeRight
 
   enum OpenpilotState {

@@ -87,6 +87,7 @@ class Controlsd:
     return out
 
   def step(self, rk: Ratekeeper) -> None:
+    t_start = time.perf_counter()
     cs = self.read_can()
     self.sm.update(0)
     md = self.sm["modelV2"]
@@ -114,9 +115,9 @@ class Controlsd:
     c.torque = self.lat.update(c.lat_active, v_ego, cs.steeringAngleDeg, self.curvature)
     now_ns = time.monotonic_ns()
     actuators, sends = self.car.apply(c, now_ns)
-    self.publish(cs, c, actuators, sends, md, alerts, state, desire, rk)
+    self.publish(cs, c, actuators, sends, md, alerts, state, desire, rk, t_start)
 
-  def publish(self, cs, c: Controls, actuators, sends, md, alerts, state, desire, rk) -> None:
+  def publish(self, cs, c: Controls, actuators, sends, md, alerts, state, desire, rk, t_start: float) -> None:
     valid = cs.canValid
     msg = new_message("carState", valid=valid)
     fill_car_state(msg.carState, cs)
@@ -143,6 +144,7 @@ class Controlsd:
     st.forwardCollisionWarning, st.laneChangeState, st.desire = c.fcw, self.lane_change.state, desire
     st.modelFrameId, st.modelMonoTime, st.cumLagMs = md.frameId, model_mono, rk.lag * 1e3
     st.planSource = md.provenance.source
+    st.loopTimeMs = (time.perf_counter() - t_start) * 1e3
     if alerts:
       top = max(alerts, key=lambda al: (al.status == "critical", al.disengage))
       st.alertText1, st.alertText2, st.alertType, st.alertStatus = top.text1, top.text2, top.name, top.status

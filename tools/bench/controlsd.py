@@ -1,0 +1,88 @@
+"""controlsd benchmark: its loop time and its period jitter at 100 Hz, fed the example drive's
+real RAV4 CAN at 100 Hz and a plan at 20 Hz.
+
+  python -m tools.bench.controlsd [--seconds 20] [--segment PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from tools.bench.common import fmt, machine, percentiles
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def main() -> None:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--seconds", type=float, default=20.0)
+  ap.add_argument("--segment", type=Path, default=REPO / "tools/data/default_drive")
+  args = ap.parse_args()
+  os.environ["DUALPILOT_NAMESPACE"] = f"bench{uuid.uuid4().hex[:8]}"
+  from car.interface import CarInterface
+  from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
+  from runtime.lib.constants import T_IDXS
+  from runtime.lib.merge import plan_from_points
+  from runtime.lib.parse_supercombo import fill_plan
+  from tools.lib.comma2k19 import Segment
+
+  seg, car = Segment(args.segment), CarInterface("TOYOTA_RAV4")
+  can = seg.raw_can()
+  edges = np.searchsorted(can.t, can.t[0] + 0.01 * np.arange(1, int((can.t[-1] - can.t[0]) / 0.01)))
+  batches = [[(int(can.address[k]), car.pad(int(can.address[k]), bytes(can.data[k])), int(can.src[k]))
+              for k in idx if can.src[k] < 128] for idx in np.split(np.arange(len(can.t)), edges)]
+  plan = plan_from_points(np.stack([20 * T_IDXS, 0 * T_IDXS, 0 * T_IDXS], 1))
+  controls = sub_sock("controlsState")
+  pm = PubMaster(["can", "modelV2"])
+  proc = subprocess.Popen([sys.executable, "-m", "runtime.controlsd", "--car", "TOYOTA_RAV4", "--engage"], cwd=REPO)
+  stop = threading.Event()
+
+  def feed() -> None:
+    t0, k = time.monotonic(), 0
+    while not stop.is_set():
+      frames = batches[k % len(batches)]
+      m = new_message("can", len(frames))
+      for f, (a, d, b) in zip(m.can, frames, strict=True):
+        f.address, f.dat, f.src = a, d, b
+      pm.send("can", m)
+      if k % 5 == 0:
+        md = new_message("modelV2")
+        md.modelV2.frameId = k // 5
+        fill_plan(md.modelV2, plan)
+        md.modelV2.init("leadsV3", 3)
+        pm.send("modelV2", md)
+      k += 1
+      time.sleep(max(0.0, t0 + k * 0.01 - time.monotonic()))
+
+  pm.wait_for_subscriber("can", 30)
+  feeder = threading.Thread(target=feed, daemon=True)
+  feeder.start()
+  msgs = []
+  t_end = time.monotonic() + args.seconds
+  while time.monotonic() < t_end:  # drain as we go: a SUB queue holds 1000 messages
+    time.sleep(0.5)
+    msgs += drain_sock(controls, "controlsState")[0]
+  stop.set()
+  feeder.join()
+  msgs = msgs[200:]  # past start-up
+  proc.terminate()
+  proc.wait(10)
+  loop = [m.controlsState.loopTimeMs for m in msgs]
+  period = np.diff([m.logMonoTime for m in msgs]) / 1e6
+  print(f"machine: {machine()}")
+  print(f"controlsd loop time: {fmt(percentiles(loop))}")
+  print(f"controlsd period (target 10 ms): {fmt(percentiles(period))}; jitter |period - 10 ms|: "
+        f"{fmt(percentiles(np.abs(period - 10.0)))}")
+  print(f"engaged in {np.mean([m.controlsState.enabled for m in msgs]) * 100:.1f}% of steps")
+
+
+if __name__ == "__main__":
+  main()
