@@ -195,7 +195,8 @@ struct CanData {
   address @0 :UInt32;
   busTime @1 :UInt16;
   dat @2 :Data;
-  src @3 :UInt8;
+  src @3 :UInt8;          # bus; 128 + bus for a frame pandad sent (its echo)
+  recvMonoTime @4 :UInt64; # ours: ns, when pandad took the frame off the bus (or put it on)
 }
 
 struct CarState {

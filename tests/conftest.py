@@ -52,3 +52,26 @@ def synth_drive_10s(tmp_path_factory) -> Path:
   out = tmp_path_factory.mktemp("drive") / "synth10"
   synth_drive(DEFAULT_DRIVE, out, seconds=10.0, progress=False)
   return out
+
+
+@pytest.fixture
+def netns():
+  """A private network namespace with multicast routed on its loopback: python-can's
+  udp_multicast bus crosses processes there (this kernel has no SocketCAN). Deleted after."""
+  import shutil as _shutil
+  if os.geteuid() != 0 or _shutil.which("ip") is None:
+    pytest.skip("network namespaces need root and iproute2 (`ip`)")
+  name = f"dp{uuid.uuid4().hex[:8]}"
+  r = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+  if r.returncode != 0:
+    pytest.skip(f"cannot create a network namespace: {r.stderr.strip()}")
+  try:
+    subprocess.run(["ip", "netns", "exec", name, "ip", "link", "set", "lo", "up"], check=True)
+    subprocess.run(["ip", "netns", "exec", name, "ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
+    yield name
+  finally:
+    subprocess.run(["ip", "netns", "del", name], capture_output=True)
+
+
+def in_netns(ns: str, *argv: str) -> list[str]:
+  return ["ip", "netns", "exec", ns, *argv]

@@ -8,6 +8,7 @@ import sys
 # name -> (module with add_arguments(parser) and run(args) -> int, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
   "demo": ("tools.demo", "build stand-in models and the default drive, run dual vs single model, report"),
+  "can-replay": ("tools.can_replay", "logged CAN onto a bus with its original timing"),
   "logcat": ("tools.logcat", "print live messages of one service or all"),
   "models": ("tools.models", "build stand-in models, export OP-Deepdive, check a model file"),
   "synth-drive": ("tools.synth_drive", "render a comma2k19-layout segment whose video follows a drive's poses"),

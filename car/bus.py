@@ -1,0 +1,96 @@
+"""CAN bus access through python-can: `socketcan:vcan0[,vcan1,...]` (one channel per panda bus),
+`udp_multicast:GROUP` (across processes, e.g. inside a network namespace) or `virtual:NAME` (in
+one process). On the two shared kinds the panda bus number travels in the frame's channel field."""
+from __future__ import annotations
+
+import socket
+from dataclasses import dataclass
+
+import can
+
+DEFAULT_CAN = "socketcan:vcan0"
+VCAN_HOWTO = "modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0"
+
+
+class BusError(Exception):
+  """The bus cannot be opened; the message is one line saying what to do."""
+
+
+def socketcan_supported() -> bool:
+  try:
+    socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    return True
+  except (AttributeError, OSError):
+    return False
+
+
+def vcan0_exists() -> bool:
+  return socketcan_supported() and _iface_exists("vcan0")
+
+
+def _iface_exists(name: str) -> bool:
+  try:
+    socket.if_nametoindex(name)
+    return True
+  except OSError:
+    return False
+
+
+@dataclass
+class CanBus:
+  """One or more python-can buses seen as the panda's numbered buses."""
+  spec: str
+  buses: list[can.BusABC]
+  shared: bool  # bus numbers ride in the channel field of one shared bus
+
+  def send(self, address: int, dat: bytes, bus: int) -> None:
+    msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
+    (self.buses[0] if self.shared else self.buses[bus]).send(msg)
+
+  def recv(self, timeout: float) -> tuple[int, bytes, int, float] | None:
+    """(address, data, bus, timestamp) of the next frame, or None."""
+    if self.shared or len(self.buses) == 1:
+      msg = self.buses[0].recv(timeout)
+      if msg is None or msg.is_error_frame:
+        return None
+      bus = msg.channel if isinstance(msg.channel, int) else 0
+      return msg.arbitration_id, bytes(msg.data), bus, msg.timestamp
+    msg = None
+    for i, b in enumerate(self.buses):  # several socketcan channels: poll them in turn
+      msg = b.recv(timeout / len(self.buses))
+      if msg is not None and not msg.is_error_frame:
+        return msg.arbitration_id, bytes(msg.data), i, msg.timestamp
+    return None
+
+  def num_buses(self) -> int:
+    return 3 if self.shared else len(self.buses)
+
+  def close(self) -> None:
+    for b in self.buses:
+      b.shutdown()
+
+
+def open_bus(spec: str, receive_own_messages: bool = False) -> CanBus:
+  kind, _, channel = spec.partition(":")
+  if kind == "socketcan":
+    channels = [c for c in (channel or "vcan0").split(",") if c]
+    if not socketcan_supported():
+      raise BusError(f"{spec}: this kernel has no SocketCAN (AF_CAN unsupported); where it has, create vcan0 with "
+                     f"`{VCAN_HOWTO}`; here use --can udp_multicast:239.74.163.2 (across processes, inside a network "
+                     f"namespace) or --can virtual:NAME (one process)")
+    missing = [c for c in channels if not _iface_exists(c)]
+    if missing:
+      raise BusError(f"{spec}: no CAN interface {', '.join(missing)}; create it with `{VCAN_HOWTO}`")
+    return CanBus(spec, [can.Bus(interface="socketcan", channel=c, receive_own_messages=receive_own_messages)
+                         for c in channels], shared=False)
+  if kind == "udp_multicast":
+    try:
+      bus = can.Bus(interface="udp_multicast", channel=channel or "239.74.163.2", receive_own_messages=receive_own_messages)
+    except (OSError, can.CanError) as e:
+      raise BusError(f"{spec}: cannot join the multicast group ({e}); inside a network namespace add "
+                     f"`ip route add 224.0.0.0/4 dev lo`") from None
+    return CanBus(spec, [bus], shared=True)
+  if kind == "virtual":
+    return CanBus(spec, [can.Bus(interface="virtual", channel=channel or "dualpilot",
+                                 receive_own_messages=receive_own_messages)], shared=True)
+  raise BusError(f"{spec}: unknown bus; use socketcan:vcan0, udp_multicast:GROUP or virtual:NAME")

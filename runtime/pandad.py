@@ -1,0 +1,139 @@
+"""pandad: the panda emulation. Bus RX -> `can` (100 Hz batches, bus numbers as src; frames it
+sent come back as 128 + bus, as the panda echoes them); `sendcan` -> the safety model -> bus TX;
+`pandaStates` at 10 Hz. Only frames the safety model allows ever reach the bus; a heartbeat
+(controlsd's carControl) is required, and sendcan older than 1 s is dropped.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from collections import deque
+
+import zmq
+
+from car.bus import DEFAULT_CAN, BusError, open_bus
+from car.interface import DEFAULT_CAR, CarError, CarInterface
+from car.safety import SENDCAN_MAX_AGE, safety_for
+from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
+from runtime.lib.daemon import exit_on_sigterm, fatal
+
+DAEMON = "pandad"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+  p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
+  p.add_argument("--can", default=DEFAULT_CAN, help="socketcan:vcan0 | udp_multicast:GROUP | virtual:NAME")
+  p.add_argument("--car", default=DEFAULT_CAR, help="opendbc platform whose safety configuration to enforce")
+  return p.parse_args(argv)
+
+
+class Pandad:
+  def __init__(self, args: argparse.Namespace):
+    try:
+      car = CarInterface(args.car)
+      cfg = car.CP.safetyConfigs[0]
+      self.safety = safety_for(str(cfg.safetyModel), int(cfg.safetyParam))
+    except (CarError, ValueError) as e:
+      fatal(DAEMON, str(e))
+    try:
+      self.bus = open_bus(args.can)
+    except BusError as e:
+      fatal(DAEMON, str(e))
+    self.spec = args.can
+    self.rx: deque = deque()
+    self.rx_count = self.tx_count = self.send_errors = self.rx_errors = self.stale = 0
+    self.sendcan = sub_sock("sendcan")
+    self.heartbeat = sub_sock("carControl")
+    self.pm = PubMaster(["can", "pandaStates"])
+    self.poller = zmq.Poller()
+    self.poller.register(self.sendcan, zmq.POLLIN)
+    self.poller.register(self.heartbeat, zmq.POLLIN)
+    self.stop = threading.Event()
+    self.reader = threading.Thread(target=self.read_bus, daemon=True)
+
+  def read_bus(self) -> None:
+    while not self.stop.is_set():
+      try:
+        frame = self.bus.recv(0.05)
+      except Exception as e:  # a bus error must not kill RX: count it and go on
+        self.rx_errors += 1
+        print(f"{DAEMON}: bus receive error: {e}", file=sys.stderr)
+        time.sleep(0.01)
+        continue
+      if frame is not None:
+        address, dat, bus, _ = frame
+        self.rx.append((address, dat, bus, time.monotonic_ns()))
+
+  def handle_sendcan(self) -> None:
+    now = time.monotonic()
+    for _ in drain_sock(self.heartbeat, "carControl")[0]:
+      self.safety.heartbeat(now)
+    for ev in drain_sock(self.sendcan, "sendcan")[0]:
+      if time.monotonic_ns() - ev.logMonoTime > SENDCAN_MAX_AGE * 1e9:
+        self.stale += 1
+        continue
+      for f in ev.sendcan:
+        dat = bytes(f.dat)
+        if not self.safety.tx(f.address, dat, f.src, time.monotonic()):
+          continue
+        try:
+          self.bus.send(f.address, dat, f.src)
+          self.tx_count += 1
+          self.rx.append((f.address, dat, 128 + f.src, time.monotonic_ns()))  # the panda's TX echo
+        except Exception as e:  # python-can raises CanError subclasses and OSError
+          self.send_errors += 1
+          print(f"{DAEMON}: send failed: {e}", file=sys.stderr)
+
+  def publish_can(self) -> None:
+    frames = [self.rx.popleft() for _ in range(len(self.rx))]
+    for address, dat, bus, _ in frames:
+      if bus < 128:
+        self.safety.rx(address, dat, bus)
+    self.rx_count += sum(1 for f in frames if f[2] < 128)
+    msg = new_message("can", len(frames))
+    for out, (address, dat, bus, t) in zip(msg.can, frames, strict=True):
+      out.address, out.dat, out.src, out.recvMonoTime = address, dat, bus, t
+    self.pm.send("can", msg)
+
+  def publish_state(self) -> None:
+    msg = new_message("pandaStates", 1)
+    ps = msg.pandaStates[0]
+    s = self.safety
+    ps.controlsAllowed, ps.safetyModel = s.controls_allowed, s.name
+    ps.safetyTxBlocked, ps.safetyRxInvalid = sum(s.blocked.values()), s.rx_invalid
+    ps.rxCount, ps.txCount, ps.canSendErrs, ps.canRxErrs = self.rx_count, self.tx_count, self.send_errors, self.rx_errors
+    ps.heartbeatLost, ps.sendcanStale, ps.busChannel = not s.heartbeat_ok(time.monotonic()), self.stale, self.spec
+    ps.blockedAddresses = sorted(s.blocked)
+    self.pm.send("pandaStates", msg)
+
+  def run(self) -> None:
+    self.reader.start()
+    tick, interval = 0, 0.01
+    next_tick = time.monotonic() + interval
+    try:
+      while True:
+        # sendcan goes out as soon as it comes; RX is batched at 100 Hz
+        self.poller.poll(max(0, int((next_tick - time.monotonic()) * 1000)))
+        self.handle_sendcan()
+        if time.monotonic() >= next_tick:
+          self.publish_can()
+          tick += 1
+          if tick % 10 == 0:
+            self.publish_state()
+          next_tick = max(next_tick + interval, time.monotonic() - interval)
+    finally:
+      self.stop.set()
+      self.reader.join(1.0)
+      self.bus.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+  exit_on_sigterm()
+  Pandad(parse_args(argv)).run()
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,100 @@
+"""`dualpilot can-replay SOURCE --can CHANNEL [--speed X] [--loop]`: logged CAN onto a bus with
+its original timing. Frames the recording panda sent (bus >= 128) are skipped unless
+--include-echoes; --bus-map renumbers buses (e.g. 0:0,1:1,2:2)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from car.bus import DEFAULT_CAN, BusError, open_bus
+from tools.lib.can_logs import read_can_log
+from tools.lib.comma2k19 import DriveError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("source", type=Path, help="comma2k19 segment, rlog/qlog, dualpilot log, candump -L .log, .asc, .blf")
+  p.add_argument("--can", default=DEFAULT_CAN, help="socketcan:vcan0 | udp_multicast:GROUP | virtual:NAME")
+  p.add_argument("--speed", type=float, default=1.0)
+  p.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
+  p.add_argument("--start", type=float, default=0.0, help="s into the log to start at")
+  p.add_argument("--seconds", type=float, default=None, help="s of log to replay")
+  p.add_argument("--bus-map", default="", help="source:target bus pairs, e.g. 0:0,1:1 (unlisted buses are dropped)")
+  p.add_argument("--include-echoes", action="store_true", help="also replay frames the recording panda sent")
+  p.add_argument("--car", default="TOYOTA_RAV4", help="car whose DBC restores frame lengths comma2k19 lost")
+  p.add_argument("--quiet", action="store_true")
+
+
+def parse_bus_map(spec: str) -> dict[int, int] | None:
+  if not spec:
+    return None
+  try:
+    return {int(a): int(b) for a, b in (pair.split(":") for pair in spec.split(","))}
+  except ValueError:
+    raise ValueError(f"--bus-map {spec!r}: expected pairs like 0:0,1:1") from None
+
+
+def load_frames(source: Path, args: argparse.Namespace) -> list[tuple[float, int, bytes, int]]:
+  from car.interface import CarInterface
+  car = CarInterface(args.car)
+  bus_map = parse_bus_map(args.bus_map)
+  frames = []
+  t0 = None
+  for r in read_can_log(source, pad=lambda a, d, b: car.pad(a, d, b)):
+    t0 = r.t if t0 is None else t0
+    if r.t - t0 < args.start or (args.seconds is not None and r.t - t0 >= args.start + args.seconds):
+      continue
+    bus = r.bus
+    if bus >= 128:
+      if not args.include_echoes or bus >= 192:
+        continue
+      bus -= 128
+    if bus_map is not None:
+      if bus not in bus_map:
+        continue
+      bus = bus_map[bus]
+    frames.append((r.t, r.address, r.data, bus))
+  return frames
+
+
+def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progress: bool) -> int:
+  """Send every frame at its logged time / speed, against absolute deadlines (no drift)."""
+  t_log0, t_wall0 = frames[0][0], time.monotonic()
+  last_report = t_wall0
+  for i, (t, address, data, b) in enumerate(frames):
+    delay = t_wall0 + (t - t_log0) / speed - time.monotonic()
+    if delay > 0.0005:
+      time.sleep(delay)
+    bus.send(address, data, b)
+    if progress and time.monotonic() - last_report > 5.0:
+      last_report = time.monotonic()
+      print(f"can-replay: {i + 1}/{len(frames)} frames, {t - t_log0:.1f} s of log", file=sys.stderr)
+  return len(frames)
+
+
+def run(args: argparse.Namespace) -> int:
+  try:
+    frames = load_frames(args.source, args)
+  except (DriveError, ValueError) as e:
+    print(f"can-replay: {e}", file=sys.stderr)
+    return 1
+  if not frames:
+    print(f"can-replay: {args.source}: no frames to replay (check --start/--seconds/--bus-map)", file=sys.stderr)
+    return 1
+  try:
+    bus = open_bus(args.can)
+  except BusError as e:
+    print(f"can-replay: {e}", file=sys.stderr)
+    return 1
+  try:
+    while True:
+      n = replay(bus, frames, args.speed, not args.quiet)
+      if not args.quiet:
+        print(f"can-replay: sent {n} frames ({frames[-1][0] - frames[0][0]:.1f} s of log) on {args.can}", file=sys.stderr)
+      if not args.loop:
+        return 0
+  except KeyboardInterrupt:
+    return 0
+  finally:
+    bus.close()

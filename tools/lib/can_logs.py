@@ -1,0 +1,110 @@
+"""Logged CAN from any of the formats users have, as one stream of (t, address, data, bus).
+
+- a comma2k19 segment folder (processed_log/CAN/raw_can)
+- an openpilot rlog / qlog (`.bz2`, `.zst` or raw), read with opendbc's LogReader
+- a dualpilot log folder (loggerd's segments), its `can` service
+- `candump -L` logs (.log) and python-can's asc / blf, read with python-can's LogReader
+Buses >= 128 are the panda's echoes of frames it sent (192+ rejected ones): kept as they are,
+so the caller decides.
+"""
+from __future__ import annotations
+
+import bz2
+import re
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tools.lib.comma2k19 import DriveError, Segment
+
+
+@dataclass(frozen=True)
+class CanRecord:
+  t: float       # s, the log's own clock
+  address: int
+  data: bytes
+  bus: int
+
+
+def detect_format(path: Path) -> str:
+  if path.is_dir():
+    if (path / "processed_log/CAN/raw_can/t").exists():
+      return "comma2k19"
+    if any(path.glob("rlog*")) or any(path.glob("*.dplog*")):
+      return "dualpilot"
+    raise DriveError(f"{path}: a folder with neither comma2k19 raw_can nor a dualpilot log")
+  name = path.name.lower()
+  if name.endswith((".asc", ".blf")):
+    return "python-can"
+  if name.endswith(".log"):
+    return "candump"
+  if "rlog" in name or "qlog" in name or name.endswith((".bz2", ".zst")):
+    return "openpilot"
+  raise DriveError(f"{path}: unknown CAN log format (comma2k19 folder, rlog/qlog(.bz2|.zst), .log, .asc, .blf)")
+
+
+def read_can_log(path: str | Path, pad=None) -> Iterator[CanRecord]:
+  """Every frame of the log in time order. `pad(address, data, bus)` restores frame lengths where
+  the log lost them (comma2k19 strips trailing zero bytes)."""
+  path = Path(path)
+  if not path.exists():
+    raise DriveError(f"{path}: no such CAN log")
+  fmt = detect_format(path)
+  if fmt == "comma2k19":
+    yield from _comma2k19(path, pad)
+  elif fmt == "openpilot":
+    yield from _openpilot(path)
+  elif fmt == "dualpilot":
+    from tools.lib.logreader import read_log
+    for ev in read_log(path, services={"can"}):
+      for f in ev.can:
+        yield CanRecord(ev.logMonoTime / 1e9, f.address, bytes(f.dat), f.src)
+  else:
+    yield from _python_can(path)
+
+
+def _comma2k19(path: Path, pad) -> Iterator[CanRecord]:
+  can = Segment(path).raw_can()
+  order = np.argsort(can.t, kind="stable")
+  for k in order:
+    a, b = int(can.address[k]), int(can.src[k])
+    d = bytes(can.data[k])
+    yield CanRecord(float(can.t[k]), a, pad(a, d, b % 128) if pad else d, b)
+
+
+def _openpilot(path: Path) -> Iterator[CanRecord]:
+  from opendbc.car.logreader import LogReader
+  if path.name.endswith(".bz2"):  # opendbc reads zstd and raw logs; bz2 (older routes) is unpacked first
+    with tempfile.NamedTemporaryFile(suffix=".rlog") as tmp:
+      tmp.write(bz2.decompress(path.read_bytes()))
+      tmp.flush()
+      events = [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can]) for e in LogReader(tmp.name)
+                if e.which() == "can"]
+  else:
+    events = [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can]) for e in LogReader(str(path))
+              if e.which() == "can"]
+  for mono, frames in sorted(events, key=lambda e: e[0]):
+    for a, d, b in frames:
+      yield CanRecord(mono / 1e9, a, d, b)
+
+
+def _python_can(path: Path) -> Iterator[CanRecord]:
+  import can
+  channels: dict[object, int] = {}
+  for msg in can.LogReader(str(path)):
+    if msg.is_error_frame or msg.is_remote_frame:
+      continue
+    yield CanRecord(msg.timestamp, msg.arbitration_id, bytes(msg.data), _bus_number(msg.channel, channels))
+
+
+def _bus_number(channel: object, seen: dict[object, int]) -> int:
+  """can0 / vcan1 / 2 -> the trailing number; names without one are numbered as they appear."""
+  if isinstance(channel, int):
+    return channel
+  m = re.search(r"(\d+)$", str(channel or ""))
+  if m:
+    return int(m.group(1))
+  return seen.setdefault(channel, len(seen))
