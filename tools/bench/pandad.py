@@ -15,7 +15,6 @@ import time
 import uuid
 from pathlib import Path
 
-
 from tools.bench.common import fmt, machine, percentiles
 
 REPO = Path(__file__).resolve().parents[2]
