@@ -330,5 +330,6 @@ struct ManagerState {
     running @2 :Bool;
     exitCode @3 :Int32;
     restarts @4 :UInt32;
+    cpuSeconds @5 :Float32;  # user + system CPU time used so far (all its runs)
   }
 }

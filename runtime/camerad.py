@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 
 from msgs.messaging import PubMaster, SubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import exit_on_sigterm, fatal
+from runtime.lib.log_can import LogCan
 from tools.lib.comma2k19 import DriveError, Segment
 
 STREAM = "road"
@@ -30,6 +32,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
   p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for a first subscriber")
+  p.add_argument("--sync-start", type=int, default=0, help="monotonic ns at which the first frame plays (shared with "
+                 "the CAN replay)")
+  p.add_argument("--can-from-log", metavar="CAR", default=None,
+                 help="also publish the drive's logged CAN as `can` (no CAN bus: lockstep, or none on this machine)")
   return p.parse_args(argv)
 
 
@@ -45,6 +51,25 @@ class Replay:
     self.sent = self.skipped = self.timeouts = 0
     self.errors: list[str] = []
     self.last_frame_id = 0
+    self.log_can = LogCan(seg, args.can_from_log) if args.can_from_log and seg.has_can() else None
+    self.can_thread: threading.Thread | None = None
+    self.stop = threading.Event()
+
+  def publish_can(self, pm: PubMaster, t_drive: float, t0_mono: int, t0_drive: float) -> None:
+    """Logged CAN up to drive time t, stamped on the drive's clock (its parsers judge timing by it)."""
+    for t_end, frames in self.log_can.batches_until(t_drive):
+      msg = new_message("can", len(frames))
+      msg.logMonoTime = t0_mono + int((t_end - t0_drive) / self.args.speed * 1e9)
+      for f, (a, d, b) in zip(msg.can, frames, strict=True):
+        f.address, f.dat, f.src, f.recvMonoTime = a, d, b, msg.logMonoTime
+      pm.send("can", msg)
+
+  def can_realtime(self, t0_mono: int, t0_drive: float) -> None:
+    pm = PubMaster(["can"])  # its own socket: ZeroMQ sockets stay in one thread
+    while not self.stop.is_set():
+      t_drive = t0_drive + (time.monotonic_ns() - t0_mono) / 1e9 * self.args.speed
+      self.publish_can(pm, t_drive, t0_mono, t0_drive)
+      time.sleep(0.005)
 
   def publish_state(self, done: bool) -> None:
     msg = new_message("cameraReplayState")
@@ -68,9 +93,15 @@ class Replay:
     self.pm.wait_for_subscriber("roadCameraState", self.args.wait_subscriber)
     t0_mono, t0_drive = 0, times[self.first]
     last_state = time.monotonic()
+    can_pm = PubMaster(["can"]) if self.log_can is not None and self.args.lockstep else None
+    if self.log_can is not None:
+      self.log_can.seek(t0_drive)
     for frame in self.seg.frames(start=self.first):
-      if not t0_mono:  # the clock starts once the decoder has produced its first frame
-        t0_mono = time.monotonic_ns()
+      if not t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
+        t0_mono = self.args.sync_start or time.monotonic_ns()
+        if self.log_can is not None and not self.args.lockstep:
+          self.can_thread = threading.Thread(target=self.can_realtime, args=(t0_mono, t0_drive), daemon=True)
+          self.can_thread.start()
       fid = frame.index
       if fid >= self.last:
         break
@@ -89,6 +120,8 @@ class Replay:
           time.sleep(delay)
       else:
         sof = time.monotonic_ns()
+        if can_pm is not None:  # lockstep: the CAN logged up to this frame goes first
+          self.publish_can(can_pm, float(times[fid]), t0_mono, t0_drive)
       idx, seq, eof = self.server.send(frame.y, frame.uv, fid, sof)
       msg = new_message("roadCameraState")
       f = msg.roadCameraState
@@ -105,6 +138,7 @@ class Replay:
     if self.sent < self.last - self.first:
       print(f"camerad: {self.seg.video_path}: replayed {self.sent} of {self.last - self.first} frames "
             f"({self.skipped} undecodable; the video may be truncated)", file=sys.stderr)
+    self.stop.set()
     for _ in range(3):  # subscribers conflating or just connecting should not miss the end
       self.publish_state(True)
       time.sleep(0.05)

@@ -21,7 +21,7 @@ from runtime.lib.controls import (
   desired_curvature,
   forward_collision_warning,
 )
-from runtime.lib.daemon import exit_on_sigterm, fatal
+from runtime.lib.daemon import exit_on_sigterm, fatal, mark_ready
 from runtime.lib.ratekeeper import Ratekeeper
 
 DAEMON = "controlsd"
@@ -66,14 +66,15 @@ class Controlsd:
       frames = [(f.address, bytes(f.dat), f.src) for f in ev.can if f.src < 128]
       cs = self.car.update(ev.logMonoTime, frames)
       self.last_can_time, self.last_can_mono = time.monotonic(), ev.logMonoTime
-    if cs is None:  # no CAN this tick: let the parsers see time pass
-      cs = self.car.update(time.monotonic_ns(), [])
+    if cs is None:
+      # no CAN this tick: let the parsers see time pass (in lockstep the CAN's own clock is the only one)
+      cs = self.car.state if self.args.lockstep else self.car.update(time.monotonic_ns(), [])
     return cs
 
   def alerts(self, cs, plan_ok: bool, md_valid: bool, frame_drop: float, fcw: bool) -> list:
     out = []
     now = time.monotonic()
-    can_ok = cs.canValid and now - self.last_can_time < CAN_TIMEOUT_S
+    can_ok = cs.canValid and (self.args.lockstep or now - self.last_can_time < CAN_TIMEOUT_S)
     if not can_ok and now - self.start > 1.0:
       out.append(ALERTS["canError"])
     if not plan_ok:
@@ -160,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
   exit_on_sigterm()
   controls = Controlsd(parse_args(argv))
   rk = Ratekeeper(100)
+  mark_ready(DAEMON)
   while True:
     controls.step(rk)
     rk.keep_time()

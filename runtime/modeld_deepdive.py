@@ -11,7 +11,7 @@ import sys
 import numpy as np
 
 from msgs.messaging import PubMaster, new_message
-from runtime.lib.daemon import exit_on_sigterm
+from runtime.lib.daemon import exit_on_sigterm, mark_ready
 from runtime.lib.model_contract import DEEPDIVE
 from runtime.lib.modeld_loop import FrameLoop, Timer, add_model_arguments, load_model
 from runtime.lib.parse_deepdive import fill_plan, parse
@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
   pm = PubMaster(["deepdivePlan"])
   inputs = DeepdiveInput()
   hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
+  mark_ready(DAEMON)
 
   while True:
     frame = loop.next_frame()

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 
 from msgs.messaging import PubMaster, SubMaster, new_message
-from runtime.lib.daemon import exit_on_sigterm
+from runtime.lib.daemon import exit_on_sigterm, mark_ready
 from runtime.lib.model_contract import SUPERCOMBO
 from runtime.lib.modeld_loop import FrameLoop, Timer, add_model_arguments, load_model
 from runtime.lib.parse_supercombo import HardBrakePredictor, fill_model, fill_odometry, parse
@@ -55,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
   state = np.zeros((1, 512), np.float32)
   traffic = traffic_convention(args.left_hand_traffic)
   hard_brake = HardBrakePredictor()
+  mark_ready(DAEMON)
 
   while True:
     frame = loop.next_frame()

@@ -17,7 +17,7 @@ from car.bus import DEFAULT_CAN, BusError, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from car.safety import SENDCAN_MAX_AGE, safety_for
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-from runtime.lib.daemon import exit_on_sigterm, fatal
+from runtime.lib.daemon import exit_on_sigterm, fatal, mark_ready
 
 DAEMON = "pandad"
 
@@ -110,6 +110,7 @@ class Pandad:
 
   def run(self) -> None:
     self.reader.start()
+    mark_ready(DAEMON)
     tick, interval = 0, 0.01
     next_tick = time.monotonic() + interval
     try:

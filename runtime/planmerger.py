@@ -13,7 +13,7 @@ from collections import deque
 import zmq
 
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-from runtime.lib.daemon import exit_on_sigterm
+from runtime.lib.daemon import exit_on_sigterm, mark_ready
 from runtime.lib.merge import MODES, MergePolicy, build_merged
 
 
@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
   exit_on_sigterm()
   args = parse_args(argv)
   merger = PlanMerger(args.mode, args.wait_budget, args.max_age)
+  mark_ready("planmerger")
   while True:
     merger.step()
 

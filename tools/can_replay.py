@@ -23,6 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--bus-map", default="", help="source:target bus pairs, e.g. 0:0,1:1 (unlisted buses are dropped)")
   p.add_argument("--include-echoes", action="store_true", help="also replay frames the recording panda sent")
   p.add_argument("--car", default="TOYOTA_RAV4", help="car whose DBC restores frame lengths comma2k19 lost")
+  p.add_argument("--t0", type=float, default=None, help="log time that plays at --sync-start (with a drive: its first frame)")
+  p.add_argument("--sync-start", type=int, default=0, help="monotonic ns at which log time --t0 plays")
   p.add_argument("--quiet", action="store_true")
 
 
@@ -40,7 +42,7 @@ def load_frames(source: Path, args: argparse.Namespace) -> list[tuple[float, int
   car = CarInterface(args.car)
   bus_map = parse_bus_map(args.bus_map)
   frames = []
-  t0 = None
+  t0 = args.t0
   for r in read_can_log(source, pad=lambda a, d, b: car.pad(a, d, b)):
     t0 = r.t if t0 is None else t0
     if r.t - t0 < args.start or (args.seconds is not None and r.t - t0 >= args.start + args.seconds):
@@ -58,9 +60,11 @@ def load_frames(source: Path, args: argparse.Namespace) -> list[tuple[float, int
   return frames
 
 
-def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progress: bool) -> int:
+def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progress: bool,
+           t_log0: float | None = None, sync_start_ns: int = 0) -> int:
   """Send every frame at its logged time / speed, against absolute deadlines (no drift)."""
-  t_log0, t_wall0 = frames[0][0], time.monotonic()
+  t_log0 = frames[0][0] if t_log0 is None else t_log0
+  t_wall0 = sync_start_ns / 1e9 if sync_start_ns else time.monotonic()
   last_report = t_wall0
   for i, (t, address, data, b) in enumerate(frames):
     delay = t_wall0 + (t - t_log0) / speed - time.monotonic()
@@ -89,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     return 1
   try:
     while True:
-      n = replay(bus, frames, args.speed, not args.quiet)
+      n = replay(bus, frames, args.speed, not args.quiet, args.t0, args.sync_start)
+      args.sync_start = 0  # a --loop starts again from now
       if not args.quiet:
         print(f"can-replay: sent {n} frames ({frames[-1][0] - frames[0][0]:.1f} s of log) on {args.can}", file=sys.stderr)
       if not args.loop:

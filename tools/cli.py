@@ -9,6 +9,9 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
   "demo": ("tools.demo", "build stand-in models and the default drive, run dual vs single model, report"),
   "can-replay": ("tools.can_replay", "logged CAN onto a bus with its original timing"),
+  "run": ("tools.run", "the whole stack against a logged drive, then its report"),
+  "report": ("tools.report", "frame loss and latency of a run, from its log"),
+  "compare": ("tools.compare", "two runs side by side"),
   "logcat": ("tools.logcat", "print live messages of one service or all"),
   "models": ("tools.models", "build stand-in models, export OP-Deepdive, check a model file"),
   "synth-drive": ("tools.synth_drive", "render a comma2k19-layout segment whose video follows a drive's poses"),

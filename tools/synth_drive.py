@@ -65,7 +65,7 @@ def trim_segment(src: Path, out: Path, seconds: float | None) -> Segment:
     keep = t < t_end
     for f in d.iterdir():
       _save(out / "processed_log/CAN" / name / f.name, np.load(f)[keep])
-  for extra in ("LICENSE", "SOURCE.md"):
+  for extra in ("LICENSE", "SOURCE.md", "CAR"):
     if (src / extra).exists():
       shutil.copy(src / extra, out / extra)
   return Segment(out)

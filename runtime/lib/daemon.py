@@ -14,3 +14,15 @@ def exit_on_sigterm() -> None:
 def fatal(daemon: str, message: str, code: int = 1) -> NoReturn:
   print(f"{daemon}: {message}", file=sys.stderr, flush=True)
   sys.exit(code)
+
+
+def ready_path(daemon: str):
+  from msgs.messaging import ipc_dir
+  return ipc_dir() / "ready" / daemon
+
+
+def mark_ready(daemon: str) -> None:
+  """Tell the manager this daemon finished starting (models loaded, sockets connected)."""
+  path = ready_path(daemon)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.touch()

@@ -86,6 +86,12 @@ class Segment:
   def has_video(self) -> bool:
     return self.video_path.exists()
 
+  @property
+  def car(self) -> str | None:
+    """The opendbc platform of the car that was driven, when the segment says (a CAR file)."""
+    p = self.path / "CAR"
+    return (p.read_text().strip() or None) if p.exists() else None
+
   def has_can(self) -> bool:
     return (self.path / "processed_log/CAN/raw_can/t").exists()
 

@@ -1,0 +1,89 @@
+"""The process table: every process of a run, once (as openpilot's process_config.py).
+
+`drive` processes play the logged drive and start last, together, at an agreed moment, once the
+others said they are ready; their exit 0 means the drive is over. `netns` processes touch the
+CAN bus and run inside the run's network namespace when it has one.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class RunConfig:
+  drive: Path
+  out: Path
+  mode: str = "dual"                 # dual | supercombo | deepdive
+  lockstep: bool = False
+  speed: float = 1.0
+  can_mode: str = "none"             # bus (pandad + can replay) | log (camerad publishes `can`) | none
+  can: str = ""                      # python-can spec when can_mode == bus
+  car: str = "TOYOTA_RAV4"
+  supercombo: Path = Path()
+  deepdive: Path = Path()
+  seconds: float | None = None
+  engage: bool = False
+  threads: int = 1
+  sync_start_ns: int = 0
+  drive_t0: float = 0.0
+  wait_budget: float | None = None
+
+  @property
+  def log_dir(self) -> Path:
+    return self.out / "log"
+
+
+@dataclass(frozen=True)
+class ProcessConfig:
+  name: str
+  module: str
+  args: Callable[[RunConfig], list[str]]
+  enabled: Callable[[RunConfig], bool] = lambda c: True
+  drive: bool = False
+  netns: bool = False
+
+
+def _seconds(c: RunConfig) -> list[str]:
+  return ["--seconds", str(c.seconds)] if c.seconds else []
+
+
+def _camerad(c: RunConfig) -> list[str]:
+  a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-start", str(c.sync_start_ns), *_seconds(c)]
+  if c.lockstep:
+    a.append("--lockstep")
+  if c.can_mode == "log":
+    a += ["--can-from-log", c.car]
+  return a
+
+
+def _can_replay(c: RunConfig) -> list[str]:
+  return ["can-replay", str(c.drive), "--can", c.can, "--speed", str(c.speed), "--car", c.car, "--quiet",
+          "--t0", repr(c.drive_t0), "--sync-start", str(c.sync_start_ns), *_seconds(c)]
+
+
+def _merger(c: RunConfig) -> list[str]:
+  a = ["--mode", c.mode]
+  if c.wait_budget is not None:
+    a += ["--wait-budget", str(c.wait_budget)]
+  return a
+
+
+def _controlsd(c: RunConfig) -> list[str]:
+  return ["--car", c.car, *(["--engage"] if c.engage else []), *(["--lockstep"] if c.lockstep else [])]
+
+
+PROCS: list[ProcessConfig] = [
+  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)]),
+  ProcessConfig("pandad", "runtime.pandad", lambda c: ["--can", c.can, "--car", c.car],
+                enabled=lambda c: c.can_mode == "bus", netns=True),
+  ProcessConfig("controlsd", "runtime.controlsd", _controlsd),
+  ProcessConfig("planmerger", "runtime.planmerger", _merger),
+  ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo",
+                lambda c: ["--model", str(c.supercombo), "--threads", str(c.threads)]),
+  ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive",
+                lambda c: ["--model", str(c.deepdive), "--threads", str(c.threads)], enabled=lambda c: c.mode != "supercombo"),
+  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True),
+  ProcessConfig("can_replay", "tools.cli", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True),
+]

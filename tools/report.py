@@ -1,0 +1,286 @@
+"""`dualpilot report DIR [--json]` and `dualpilot compare DIR_A DIR_B`: frame loss and latency of a
+run, rebuilt from its log alone.
+
+Hops, per camera frame: its EOF -> modelV2Supercombo, -> deepdivePlan, -> merged modelV2 ->
+the carControl that acted on it -> the sendcan of that same controlsd step -> that step's first
+frame on the CAN bus (pandad's TX echo). Times are logMonoTime (CLOCK_MONOTONIC, ns) of each
+message, and the echo's recvMonoTime.
+"""
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import sys
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from msgs.services import SERVICES
+from tools.lib.logreader import read_log
+
+HOPS = ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "canBus")
+HOP_LABELS = {"modelV2Supercombo": "EOF -> modelV2Supercombo", "deepdivePlan": "EOF -> deepdivePlan",
+              "modelV2": "EOF -> merged modelV2", "carControl": "EOF -> carControl", "sendcan": "EOF -> sendcan",
+              "canBus": "EOF -> on the CAN bus"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("dir", type=Path, help="a run's output folder")
+  p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def add_compare_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("a", type=Path)
+  p.add_argument("b", type=Path)
+  p.add_argument("--json", action="store_true")
+
+
+def pct(values) -> dict[str, float] | None:
+  a = np.asarray(list(values), dtype=np.float64)
+  if a.size == 0:
+    return None
+  return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
+          "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def analyse(run_dir: Path) -> dict[str, Any]:
+  events = defaultdict(list)
+  for ev in read_log(run_dir / "log"):
+    events[ev.which()].append(ev)
+  cam = events["roadCameraState"]
+  if not cam:
+    raise ValueError(f"{run_dir}: the log has no roadCameraState: the drive never played")
+  t_first, t_last = cam[0].logMonoTime, cam[-1].logMonoTime
+  duration = max((t_last - t_first) / 1e9, 1e-9)
+  eof = {e.roadCameraState.frameId: e.roadCameraState.timestampEof for e in cam}
+
+  # services: counts and rates over the drive's span
+  services = {}
+  for name, svc in SERVICES.items():
+    evs = [e for e in events[name] if t_first <= e.logMonoTime <= t_last]
+    rate = (len(evs) - 1) / duration if len(evs) > 1 else 0.0
+    services[name] = {"count": len(events[name]), "rate_hz": rate, "expected_hz": svc.frequency,
+                      "rate_ratio": rate / svc.frequency if svc.frequency else None}
+
+  models = {}
+  stand_in = False
+  for name, field in (("supercombo", "modelV2Supercombo"), ("deepdive", "deepdivePlan")):
+    outs = [getattr(e, field) for e in events[field]]
+    if not outs:
+      continue
+    done = {o.frameId for o in outs}
+    stand_in |= any(o.standIn for o in outs)
+    models[name] = {"frames_in": len(eof), "processed": len(done & set(eof)), "dropped": len(set(eof) - done),
+                    "dropped_pct": 100.0 * len(set(eof) - done) / len(eof),
+                    "execution_ms": pct(o.modelExecutionTime * 1e3 for o in outs),
+                    "preprocess_ms": pct(o.preprocessTime * 1e3 for o in outs)}
+
+  merged = [e.modelV2 for e in events["modelV2"]]
+  sources = Counter(str(m.provenance.source) for m in merged)
+  merge = {"count": len(merged), "sources": dict(sources),
+           "same_frame_fraction": sources.get("deepdiveSameFrame", 0) / len(merged) if merged else None,
+           "plan_age_ms": pct(m.provenance.planAgeNs / 1e6 for m in merged)}
+
+  latency = hop_latencies(events, eof)
+  processes = {}
+  if events["managerState"]:
+    for p in events["managerState"][-1].managerState.processes:
+      processes[p.name] = {"cpu_percent": 100.0 * p.cpuSeconds / duration, "restarts": p.restarts, "exit_code": p.exitCode}
+  replay = events["cameraReplayState"][-1].cameraReplayState if events["cameraReplayState"] else None
+  return {
+    "run": str(run_dir), "duration_s": duration, "frames": len(eof), "stand_in_weights": stand_in,
+    "mode": str(merged[-1].provenance.mode) if merged else None,
+    "lockstep": bool(replay.lockstep) if replay else None,
+    "frames_skipped_undecodable": int(replay.framesSkipped) if replay else None,
+    "services": services, "models": models, "merge": merge,
+    "latency_ms": {h: pct(v) for h, v in latency.items()},
+    "processes": processes,
+    "_timeline": {"eof": eof, "supercombo": sorted({e.modelV2Supercombo.frameId for e in events["modelV2Supercombo"]}),
+                  "deepdive": sorted({e.deepdivePlan.frameId for e in events["deepdivePlan"]}),
+                  "merged": [(m.frameId, str(m.provenance.source)) for m in merged], "latency": latency},
+  }
+
+
+def hop_latencies(events: dict[str, list], eof: dict[int, int]) -> dict[str, list[float]]:
+  lat: dict[str, list[float]] = {h: [] for h in HOPS}
+  for field in ("modelV2Supercombo", "deepdivePlan", "modelV2"):
+    for e in events[field]:
+      f = getattr(e, field)
+      if f.frameId in eof:
+        lat[field].append((e.logMonoTime - eof[f.frameId]) / 1e6)
+  # controlsd acts on a modelV2 at its next 100 Hz step: the first carControl naming that modelV2
+  merged_frame = {e.logMonoTime: e.modelV2.frameId for e in events["modelV2"]}
+  first_cc: dict[int, Any] = {}
+  for e in events["carControl"]:
+    m = e.carControl.modelMonoTime
+    if m in merged_frame and m not in first_cc:
+      first_cc[m] = e
+  sendcan_t = [e.logMonoTime for e in events["sendcan"]]
+  echo_t = sorted(f.recvMonoTime for e in events["can"] for f in e.can if f.src >= 128)
+  for m, cc in first_cc.items():
+    fid = merged_frame[m]
+    if fid not in eof:
+      continue
+    lat["carControl"].append((cc.logMonoTime - eof[fid]) / 1e6)
+    i = bisect.bisect_left(sendcan_t, cc.logMonoTime)  # published right after carControl, same step
+    if i < len(sendcan_t) and sendcan_t[i] - cc.logMonoTime < 5e6:
+      lat["sendcan"].append((sendcan_t[i] - eof[fid]) / 1e6)
+      j = bisect.bisect_left(echo_t, sendcan_t[i])
+      if j < len(echo_t) and echo_t[j] - sendcan_t[i] < 20e6:
+        lat["canBus"].append((echo_t[j] - eof[fid]) / 1e6)
+  return lat
+
+
+def public(report: dict) -> dict:
+  return {k: v for k, v in report.items() if not k.startswith("_")}
+
+
+def _fmt_pct(p: dict | None, unit: str = "ms") -> str:
+  if not p:
+    return "—"
+  return f"p50 {p['p50']:.1f} / p90 {p['p90']:.1f} / p99 {p['p99']:.1f} / max {p['max']:.1f} {unit}"
+
+
+def summary_text(r: dict) -> str:
+  lines = [f"run {r['run']}: {r['frames']} frames in {r['duration_s']:.1f} s, mode {r['mode']}, "
+           f"{'lockstep' if r['lockstep'] else 'realtime'}"]
+  if r["stand_in_weights"]:
+    lines.append("NOTE: stand-in weights (no trained model here): compute and timing are real, plans are not")
+  lines.append("")
+  lines.append(f"{'model':<12}{'in':>7}{'processed':>11}{'dropped':>9}{'drop %':>8}   execution time")
+  for name, m in r["models"].items():
+    lines.append(f"{name:<12}{m['frames_in']:>7}{m['processed']:>11}{m['dropped']:>9}{m['dropped_pct']:>8.2f}   "
+                 f"{_fmt_pct(m['execution_ms'])}")
+  mg = r["merge"]
+  if mg["count"]:
+    src = ", ".join(f"{k} {v}" for k, v in sorted(mg["sources"].items()))
+    lines.append(f"\nmerged plans: {mg['count']} ({src}); same frame as Supercombo: {100 * mg['same_frame_fraction']:.1f}%")
+  lines.append("\nlatency per hop")
+  for h in HOPS:
+    lines.append(f"  {HOP_LABELS[h]:<28}{_fmt_pct(r['latency_ms'].get(h))}")
+  lines.append("\nservices (count, rate / table)")
+  for name, s in r["services"].items():
+    if s["count"]:
+      ratio = f"{100 * s['rate_ratio']:.0f}%" if s["rate_ratio"] is not None else ""
+      lines.append(f"  {name:<20}{s['count']:>7}{s['rate_hz']:>9.1f} Hz / {s['expected_hz']:g} Hz  {ratio}")
+  if r["processes"]:
+    lines.append("\nprocesses (CPU % of one core, restarts)")
+    for name, p in r["processes"].items():
+      lines.append(f"  {name:<20}{p['cpu_percent']:>6.1f}%  {p['restarts']}")
+  return "\n".join(lines)
+
+
+def plot(r: dict, out: Path) -> list[Path]:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  tl = r["_timeline"]
+  paths = []
+  fig, ax = plt.subplots(figsize=(9, 4.5))
+  for h in HOPS:
+    v = np.sort(tl["latency"][h])
+    if len(v):
+      ax.plot(v, np.linspace(0, 1, len(v)), label=f"{HOP_LABELS[h]} (p50 {np.median(v):.1f} ms)")
+  ax.set_xlabel("ms after the camera frame's EOF")
+  ax.set_ylabel("fraction of frames")
+  ax.set_title("latency per hop (CDF)" + ("  [stand-in weights]" if r["stand_in_weights"] else ""))
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=8, loc="lower right")
+  fig.tight_layout()
+  paths.append(out / "latency.png")
+  fig.savefig(paths[-1], dpi=100)
+  plt.close(fig)
+
+  fig, ax = plt.subplots(figsize=(11, 3.2))
+  frames = sorted(tl["eof"])
+  ax.scatter(frames, [3] * len(frames), s=4, c="gray", label="camera frame")
+  ax.scatter(tl["supercombo"], [2] * len(tl["supercombo"]), s=4, c="tab:blue", label="Supercombo ran")
+  ax.scatter(tl["deepdive"], [1] * len(tl["deepdive"]), s=4, c="tab:orange", label="OP-Deepdive ran")
+  colors = {"deepdiveSameFrame": "tab:green", "deepdiveNewest": "gold", "supercomboFallback": "tab:red",
+            "supercombo": "tab:blue", "noPlan": "black"}
+  for src, color in colors.items():
+    xs = [f for f, s in tl["merged"] if s == src]
+    if xs:
+      ax.scatter(xs, [0] * len(xs), s=4, c=color, label=f"merged: {src}")
+  ax.set_yticks([0, 1, 2, 3], ["merged plan", "OP-Deepdive", "Supercombo", "camera"])
+  ax.set_xlabel("frameId")
+  ax.set_title("per-frame timeline")
+  ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.25))
+  fig.tight_layout()
+  paths.append(out / "timeline.png")
+  fig.savefig(paths[-1], dpi=100)
+  plt.close(fig)
+  return paths
+
+
+def write_report(run_dir: Path) -> dict | None:
+  try:
+    r = analyse(run_dir)
+  except (ValueError, FileNotFoundError) as e:
+    print(f"report: {e}", file=sys.stderr)
+    return None
+  (run_dir / "report.json").write_text(json.dumps(public(r), indent=1))
+  (run_dir / "report.txt").write_text(summary_text(r) + "\n")
+  r["plots"] = [str(p) for p in plot(r, run_dir)]
+  return r
+
+
+def print_summary(r: dict | None) -> None:
+  if r is not None:
+    print(summary_text(r))
+
+
+def run(args: argparse.Namespace) -> int:
+  r = write_report(args.dir)
+  if r is None:
+    return 1
+  print(json.dumps(public(r), indent=1) if args.json else summary_text(r))
+  return 0
+
+
+def load(run_dir: Path) -> dict:
+  p = run_dir / "report.json"
+  return json.loads(p.read_text()) if p.exists() else public(analyse(run_dir))
+
+
+def compare_rows(a: dict, b: dict) -> list[tuple[str, str, str]]:
+  def model(r, name, key):
+    m = r["models"].get(name)
+    if m is None:
+      return "—"
+    return f"{m['dropped_pct']:.2f}%" if key == "drop" else _fmt_pct(m["execution_ms"]).split(" / max")[0]
+  rows = [("mode", str(a["mode"]), str(b["mode"])), ("frames", str(a["frames"]), str(b["frames"]))]
+  for name in ("supercombo", "deepdive"):
+    rows.append((f"{name} frames dropped", model(a, name, "drop"), model(b, name, "drop")))
+    rows.append((f"{name} execution", model(a, name, "exec"), model(b, name, "exec")))
+  same = [f"{100 * r['merge']['same_frame_fraction']:.1f}%" if r["merge"]["same_frame_fraction"] is not None else "—"
+          for r in (a, b)]
+  rows.append(("merged from the same frame", *same))
+  for h in HOPS:
+    rows.append((HOP_LABELS[h], *(_fmt_pct(r["latency_ms"].get(h)).split(" / max")[0] for r in (a, b))))
+  for name in sorted(set(a["processes"]) | set(b["processes"])):
+    rows.append((f"CPU {name}", *(f"{r['processes'][name]['cpu_percent']:.0f}%" if name in r["processes"] else "—"
+                                  for r in (a, b))))
+  return rows
+
+
+def compare_text(a: dict, b: dict) -> str:
+  rows = compare_rows(a, b)
+  w = max(len(r[0]) for r in rows) + 2
+  wa = max(len(r[1]) for r in rows) + 3
+  head = f"{'':<{w}}{'A: ' + Path(a['run']).name:<{wa}}B: {Path(b['run']).name}"
+  note = "\n(stand-in weights)" if a["stand_in_weights"] or b["stand_in_weights"] else ""
+  return head + "\n" + "\n".join(f"{k:<{w}}{x:<{wa}}{y}" for k, x, y in rows) + note
+
+
+def run_compare(args: argparse.Namespace) -> int:
+  try:
+    a, b = load(args.a), load(args.b)
+  except (ValueError, FileNotFoundError) as e:
+    print(f"compare: {e}", file=sys.stderr)
+    return 1
+  print(json.dumps({"a": a, "b": b}, indent=1) if args.json else compare_text(a, b))
+  return 0

@@ -1,0 +1,99 @@
+"""`dualpilot run --drive SEG --out DIR`: the whole stack against a logged drive, then its report."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from car.bus import vcan0_exists
+from car.interface import DEFAULT_CAR, CarError, CarInterface
+from runtime.lib.merge import MODES
+from runtime.process_config import RunConfig
+from tools.lib.comma2k19 import DriveError, Segment
+
+UDP_GROUP = "udp_multicast:239.74.163.2"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("--drive", type=Path, default=None, help="comma2k19-layout segment with video (default: the bundled drive)")
+  p.add_argument("--out", type=Path, required=True, help="folder for the log, the report and its plots")
+  p.add_argument("--mode", choices=MODES, default="dual")
+  timing = p.add_mutually_exclusive_group()
+  timing.add_argument("--lockstep", action="store_true", help="no frame lost: each frame waits for the last one's plan")
+  timing.add_argument("--speed", type=float, default=1.0, help="realtime replay speed")
+  p.add_argument("--can", default="auto", help="auto | log | socketcan:vcan0 | udp_multicast:GROUP")
+  p.add_argument("--car", default="auto", help=f"opendbc platform; auto: the drive's CAR file, else {DEFAULT_CAR}")
+  p.add_argument("--supercombo", type=Path, default=None, help="supercombo.onnx (default: full stand-in)")
+  p.add_argument("--deepdive", type=Path, default=None, help="deepdive.onnx (default: full stand-in)")
+  p.add_argument("--seconds", type=float, default=None)
+  p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state")
+  p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per model")
+  p.add_argument("--wait-budget", type=float, default=None, help="planmerger's wait for the same frame's plan (s)")
+  p.add_argument("--quiet", action="store_true")
+
+
+def resolve(args: argparse.Namespace) -> RunConfig:
+  from tools.lib.cache import default_drive, stand_in_models
+  drive = args.drive or default_drive()
+  seg = Segment(drive)
+  if not seg.has_video():
+    raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {drive}`")
+  models = stand_in_models("full") if args.supercombo is None or args.deepdive is None else {}
+  car = (seg.car or DEFAULT_CAR) if args.car == "auto" else args.car
+  CarInterface(car)  # an unknown car fails here, in one line
+  cfg = RunConfig(drive=drive, out=args.out, mode=args.mode, lockstep=args.lockstep, speed=args.speed, car=car,
+                  supercombo=args.supercombo or models["supercombo"], deepdive=args.deepdive or models["deepdive"],
+                  seconds=args.seconds, engage=args.engage, threads=args.threads, drive_t0=float(seg.frame_times[0]))
+  cfg.wait_budget = args.wait_budget if args.wait_budget is not None else (10.0 if args.lockstep else None)
+  return cfg
+
+
+def choose_can(cfg: RunConfig, spec: str, seg_has_can: bool) -> tuple[str | None, str]:
+  """Decide how the drive's CAN reaches the stack; returns (network namespace to create, why)."""
+  from tools.lib import netns
+  if not seg_has_can:
+    cfg.can_mode = "none"
+    return None, "the drive has no CAN: controls run without a car"
+  if cfg.lockstep or spec == "log":
+    cfg.can_mode = "log"
+    return None, "CAN from the log, delivered by camerad" + (" before each frame (lockstep)" if cfg.lockstep else "")
+  cfg.can_mode = "bus"
+  if spec != "auto":
+    cfg.can = spec
+    return ("create" if spec.startswith("udp_multicast") and netns.can_create() else None), f"CAN bus {spec}"
+  if vcan0_exists():
+    cfg.can = "socketcan:vcan0"
+    return None, "CAN bus socketcan:vcan0"
+  if netns.can_create():
+    cfg.can = UDP_GROUP
+    return "create", f"no SocketCAN here: CAN bus {UDP_GROUP} inside a private network namespace"
+  cfg.can_mode = "log"
+  return None, "no SocketCAN and no network namespace (not root): CAN from the log, delivered by camerad"
+
+
+def run(args: argparse.Namespace) -> int:
+  from runtime.manager import Manager
+  from tools.lib import netns
+  from tools.report import print_summary, write_report
+  try:
+    cfg = resolve(args)
+    want_ns, why = choose_can(cfg, args.can, Segment(cfg.drive).has_can())
+  except (DriveError, CarError) as e:
+    print(f"run: {e}", file=sys.stderr)
+    return 1
+  ns = netns.create() if want_ns else None
+  if want_ns and ns is None:
+    cfg.can_mode, why = "log", "could not create a network namespace: CAN from the log, delivered by camerad"
+  if not args.quiet:
+    timing = "lockstep" if cfg.lockstep else f"realtime x{cfg.speed:g}"
+    print(f"run: {cfg.mode} mode, {timing}, car {cfg.car}; {why}", file=sys.stderr)
+  try:
+    rc = Manager(cfg, netns=ns, quiet=args.quiet).run()
+  finally:
+    if ns:
+      netns.delete(ns)
+  report = write_report(cfg.out)
+  if not args.quiet:
+    print_summary(report)
+    print(f"run: log, report.json, report.txt and plots in {cfg.out}", file=sys.stderr)
+  return rc
