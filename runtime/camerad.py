@@ -92,7 +92,7 @@ class Replay:
     times = self.seg.frame_times
     self.pm.wait_for_subscriber("roadCameraState", self.args.wait_subscriber)
     t0_mono, t0_drive = 0, times[self.first]
-    last_state = time.monotonic()
+    next_state = time.monotonic() + 1.0
     can_pm = PubMaster(["can"]) if self.log_can is not None and self.args.lockstep else None
     if self.log_can is not None:
       self.log_can.seek(t0_drive)
@@ -130,9 +130,9 @@ class Replay:
       self.pm.send("roadCameraState", msg)
       self.sent += 1
       self.last_frame_id = fid
-      if time.monotonic() - last_state > 1.0:
+      if time.monotonic() >= next_state:  # 1 Hz, on a fixed schedule
         self.publish_state(False)
-        last_state = time.monotonic()
+        next_state += 1.0
       if self.args.lockstep:
         self.wait_for_model(fid)
     if self.sent < self.last - self.first:

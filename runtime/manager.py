@@ -190,14 +190,14 @@ class Manager:
         on_ready(self)
       cfg.sync_start_ns = time.monotonic_ns() + int(START_MARGIN_S * 1e9)
       self.start([pc for pc in enabled if pc.drive])
-      last_state = 0.0
+      next_state = time.monotonic()
       while not self.interrupted:
         if self.watch():
           break
-        if time.monotonic() - last_state > 0.5:
+        if time.monotonic() >= next_state:  # 2 Hz, on a fixed schedule
           self.publish_state()
-          last_state = time.monotonic()
-        time.sleep(0.05)
+          next_state += 0.5
+        time.sleep(0.02)
       if self.interrupted:
         self.say("interrupted: stopping")
       time.sleep(0.5)  # the last frame's outputs travel through the stack

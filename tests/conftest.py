@@ -75,3 +75,10 @@ def netns():
 
 def in_netns(ns: str, *argv: str) -> list[str]:
   return ["ip", "netns", "exec", ns, *argv]
+
+
+@pytest.fixture(scope="session")
+def tiny_models(tmp_path_factory) -> dict:
+  """Stand-ins with the exact contracts that cost almost nothing: stack tests measure the stack."""
+  from tools.lib.standin import build_all
+  return build_all(tmp_path_factory.mktemp("models"), "tiny")

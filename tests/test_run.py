@@ -1,0 +1,141 @@
+"""The whole stack: manager, every daemon as its own process, loggerd, the report."""
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+
+import pytest
+
+from msgs.messaging import PubMaster, new_message
+from msgs.services import SERVICES
+from runtime.manager import Manager
+from runtime.process_config import RunConfig
+from tests.conftest import REPO
+from tools.lib.comma2k19 import Segment
+from tools.lib.logreader import read_log
+from tools.report import analyse, write_report
+from tools.run import choose_can
+
+
+def make_config(drive, out, models, **kw):
+  seg = Segment(drive)
+  cfg = RunConfig(drive=drive, out=out, supercombo=models["supercombo"], deepdive=models["deepdive"], car="TOYOTA_RAV4",
+                  drive_t0=float(seg.frame_times[0]), **kw)
+  return cfg
+
+
+def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_10s, tiny_models):
+  cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models, lockstep=True, wait_budget=10.0)
+  choose_can(cfg, "auto", True)
+  assert cfg.can_mode == "log"
+  assert Manager(cfg, quiet=True).run() == 0
+  events = list(read_log(cfg.log_dir))
+  by = Counter(e.which() for e in events)
+  merged = [e.modelV2 for e in events if e.which() == "modelV2"]
+  frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
+  assert frames == list(range(201))
+  assert sorted(m.frameId for m in merged) == list(range(201))
+  for m in merged:  # every merged plan is OP-Deepdive's plan of its own frame
+    assert m.provenance.source == "deepdiveSameFrame" and m.provenance.deepdiveFrameId == m.frameId
+  report = write_report(cfg.out)
+  assert (cfg.out / "report.json").exists() and (cfg.out / "latency.png").exists() and (cfg.out / "timeline.png").exists()
+  # the report's counts are the log's
+  for name in SERVICES:
+    assert report["services"][name]["count"] == by.get(name, 0), name
+  for model, service in (("supercombo", "modelV2Supercombo"), ("deepdive", "deepdivePlan")):
+    assert report["models"][model]["frames_in"] == 201
+    assert report["models"][model]["processed"] == by[service] == 201
+    assert report["models"][model]["dropped"] == 0
+  assert report["merge"]["sources"] == {"deepdiveSameFrame": 201} and report["merge"]["same_frame_fraction"] == 1.0
+  assert report["latency_ms"]["carControl"]["n"] > 150  # controlsd acted on the plans
+
+
+def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, tiny_models):
+  cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models)
+  ns_wanted, _ = choose_can(cfg, "auto", True)
+  from tools.lib import netns
+  ns = netns.create() if ns_wanted else None
+  try:
+    assert Manager(cfg, netns=ns, quiet=True).run() == 0
+  finally:
+    if ns:
+      netns.delete(ns)
+  r = analyse(cfg.out)
+  checked = []
+  for name, s in r["services"].items():
+    if name == "pandaStates" and cfg.can_mode != "bus":
+      continue
+    if name in ("cameraReplayState", "managerState", "liveCalibration"):
+      continue  # 1-2 Hz over 10 s: a single message is already 5-10%; checked below with a wider margin
+    assert abs(s["rate_ratio"] - 1.0) <= 0.05, (name, s)
+    checked.append(name)
+  assert {"roadCameraState", "modelV2", "carState", "sendcan", "can"} <= set(checked)
+  for name in ("cameraReplayState", "managerState"):
+    assert abs(r["services"][name]["rate_ratio"] - 1.0) <= 0.25, (name, r["services"][name])
+  if cfg.can_mode == "bus":
+    assert r["latency_ms"]["canBus"]["n"] > 100  # commands reached the CAN bus
+
+
+def test_killed_model_falls_back_restarts_and_the_run_finishes(tmp_path, synth_drive_10s, tiny_models):
+  cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models, can_mode="log")
+  manager = Manager(cfg, quiet=True)
+
+  def kill_later():
+    time.sleep(3.0)
+    manager.process("modeld_deepdive").proc.send_signal(signal.SIGKILL)
+
+  rc = manager.run(on_ready=lambda m: threading.Thread(target=kill_later, daemon=True).start())
+  assert rc == 0
+  events = list(read_log(cfg.log_dir))
+  sources = Counter(str(e.modelV2.provenance.source) for e in events if e.which() == "modelV2")
+  assert sources["supercomboFallback"] + sources["deepdiveNewest"] >= 5  # the gap was bridged
+  assert sources["deepdiveSameFrame"] > 50  # before the kill and after the restart
+  states = [e.managerState for e in events if e.which() == "managerState"]
+  dd = [p for p in states[-1].processes if p.name == "modeld_deepdive"][0]
+  assert dd.restarts == 1 and dd.exitCode == -9 and dd.running  # killed, logged, restarted once, running again
+  assert any(not p.running for s in states for p in s.processes if p.name == "modeld_deepdive")  # the gap was logged
+  frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
+  assert frames[-1] == 200  # the drive played to its end
+  assert analyse(cfg.out)["models"]["deepdive"]["dropped"] > 5
+
+
+def test_sigkilled_loggerd_leaves_a_log_readable_to_its_last_second(tmp_path):
+  out = tmp_path / "log"
+  p = subprocess.Popen([sys.executable, "-m", "runtime.loggerd", "--out", str(out)], cwd=REPO)
+  pm = PubMaster(["carState"])
+  assert pm.wait_for_subscriber("carState", 30)
+  time.sleep(0.5)
+  sent = []
+  t0 = time.monotonic()
+  while time.monotonic() - t0 < 3.5:
+    m = new_message("carState")
+    m.carState.vEgo = float(len(sent))
+    pm.send("carState", m)
+    sent.append(time.monotonic())
+    time.sleep(0.01)
+  t_kill = time.monotonic()
+  p.send_signal(signal.SIGKILL)
+  p.wait()
+  got = [e.carState.vEgo for e in read_log(out)]
+  assert got == [float(i) for i in range(len(got))]  # in order, none missing, nothing garbled
+  flushed_by = sum(1 for t in sent if t < t_kill - 1.1)
+  assert len(got) >= flushed_by  # everything older than the last second survived
+
+
+def test_run_command_refuses_a_drive_without_video_in_one_line(tmp_path, synth_drive_10s):
+  import shutil
+  seg = tmp_path / "seg"
+  shutil.copytree(synth_drive_10s, seg)
+  (seg / "video.hevc").unlink()
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--drive", str(seg), "--out", str(tmp_path / "o")],
+                     cwd=REPO, capture_output=True, text=True, timeout=120)
+  assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "video.hevc: missing" in r.stderr
+
+
+@pytest.mark.parametrize("spec", ["log"])
+def test_can_choice_is_explicit(tmp_path, synth_drive_10s, tiny_models, spec):
+  cfg = make_config(synth_drive_10s, tmp_path, tiny_models)
+  assert choose_can(cfg, spec, True) == (None, "CAN from the log, delivered by camerad") and cfg.can_mode == "log"
+  assert choose_can(cfg, "auto", False)[0] is None and cfg.can_mode == "none"
