@@ -4,6 +4,7 @@ keep running), and stops everything cleanly at the end of the drive or on Ctrl-C
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -73,7 +74,14 @@ class Manager:
     if m.cfg.netns and self.netns:
       cmd = ["ip", "netns", "exec", self.netns, *cmd]
     log = open(self.stderr_dir / f"{m.cfg.name}.log", "ab")  # noqa: SIM115 (the child owns it)
-    m.proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=log, stderr=log, start_new_session=True)
+    nice = m.cfg.nice
+
+    def set_priority() -> None:
+      with contextlib.suppress(PermissionError):  # not root: every process at the default priority
+        os.nice(nice)
+
+    m.proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=log, stderr=log, start_new_session=True,
+                              preexec_fn=set_priority if nice else None)
     log.close()
 
   def start(self, cfgs: list[ProcessConfig]) -> None:

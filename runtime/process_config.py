@@ -43,6 +43,7 @@ class ProcessConfig:
   enabled: Callable[[RunConfig], bool] = lambda c: True
   drive: bool = False
   netns: bool = False
+  nice: int = 0  # the latency-critical light daemons preempt the two CPU-bound models (negative needs root)
 
 
 def _seconds(c: RunConfig) -> list[str]:
@@ -75,15 +76,16 @@ def _controlsd(c: RunConfig) -> list[str]:
 
 
 PROCS: list[ProcessConfig] = [
-  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)]),
+  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5),
   ProcessConfig("pandad", "runtime.pandad", lambda c: ["--can", c.can, "--car", c.car],
-                enabled=lambda c: c.can_mode == "bus", netns=True),
-  ProcessConfig("controlsd", "runtime.controlsd", _controlsd),
-  ProcessConfig("planmerger", "runtime.planmerger", _merger),
+                enabled=lambda c: c.can_mode == "bus", netns=True, nice=-10),
+  ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10),
+  ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10),
   ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo",
                 lambda c: ["--model", str(c.supercombo), "--threads", str(c.threads)]),
   ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive",
                 lambda c: ["--model", str(c.deepdive), "--threads", str(c.threads)], enabled=lambda c: c.mode != "supercombo"),
-  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True),
-  ProcessConfig("can_replay", "tools.cli", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True),
+  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, nice=-10),
+  ProcessConfig("can_replay", "tools.cli", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True,
+                nice=-10),
 ]
