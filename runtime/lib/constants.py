@@ -3,5 +3,6 @@ import numpy as np
 
 TRAJECTORY_SIZE = 33
 T_IDXS = np.array([10.0 * (i / 32) ** 2 for i in range(TRAJECTORY_SIZE)], dtype=np.float32)  # s
+T_IDXS_F64 = np.array([10.0 * (i / 32) ** 2 for i in range(TRAJECTORY_SIZE)])  # exact, for derivatives
 X_IDXS = np.array([192.0 * (i / 32) ** 2 for i in range(TRAJECTORY_SIZE)], dtype=np.float32)  # m
 MODEL_FREQ = 20  # Hz

@@ -18,7 +18,19 @@ from onnx import TensorProto, helper, numpy_helper
 
 from runtime.lib.constants import T_IDXS
 from runtime.lib.model_contract import CONTRACT_KEY, DEEPDIVE, STAND_IN_KEY, SUPERCOMBO, Contract
-from runtime.lib.supercombo_layout import PLAN_MHP_GROUP_SIZE, PLAN_MHP_N, POSE_IDX, STATE_IDX, TRAJECTORY_SIZE
+from runtime.lib.supercombo_layout import (
+  DESIRE_STATE_IDX,
+  LEAD_PROB_IDX,
+  LL_IDX,
+  LL_PROB_IDX,
+  META_IDX,
+  PLAN_MHP_GROUP_SIZE,
+  PLAN_MHP_N,
+  POSE_IDX,
+  RE_IDX,
+  STATE_IDX,
+  TRAJECTORY_SIZE,
+)
 
 OPSET = 17
 STAND_IN_SPEED = 20.0  # m/s of the biased plan
@@ -89,8 +101,17 @@ class GraphBuilder:
 
 
 def supercombo_bias() -> np.ndarray:
-  """Output bias: each plan hypothesis drives straight at STAND_IN_SPEED; the rest is zero."""
+  """Output bias: each plan hypothesis drives straight at STAND_IN_SPEED in the middle of a 3.7 m
+  lane, lane lines and road edges where a highway has them, confident lanes, no lead, no brake."""
   bias = np.zeros(SUPERCOMBO.outputs["outputs"][1], np.float32)
+  lanes = bias[LL_IDX:LL_IDX + 4 * TRAJECTORY_SIZE * 2].reshape(4, TRAJECTORY_SIZE, 2)
+  lanes[:, :, 0] = np.array([-5.55, -1.85, 1.85, 5.55])[:, None]
+  bias[LL_IDX + 4 * TRAJECTORY_SIZE * 2:LL_PROB_IDX] = np.log(0.1)  # std 0.1 m
+  bias[LL_PROB_IDX:RE_IDX] = 3.0  # sigmoid: 0.95
+  edges = bias[RE_IDX:RE_IDX + 2 * TRAJECTORY_SIZE * 2].reshape(2, TRAJECTORY_SIZE, 2)
+  edges[:, :, 0] = np.array([-5.85, 5.85])[:, None]
+  bias[LEAD_PROB_IDX:DESIRE_STATE_IDX] = -5.0  # no lead
+  bias[META_IDX + 1:META_IDX + 1 + 35] = -5.0  # no disengage or hard-brake prediction
   for h in range(PLAN_MHP_N):
     plan = bias[h * PLAN_MHP_GROUP_SIZE:(h + 1) * PLAN_MHP_GROUP_SIZE]
     means = plan[:TRAJECTORY_SIZE * 15].reshape(TRAJECTORY_SIZE, 15)
@@ -115,7 +136,8 @@ def build_supercombo(size: str = "full", seed: int = 8) -> onnx.ModelProto:
   x = g.op("Concat", [feat, "desire", "traffic_convention", "initial_state"], axis=1)
   hidden = g.op("Relu", [g.dense(x, nfeat + 8 + 2 + 512, 1024 if size == "full" else 128)])
   nhidden = 1024 if size == "full" else 128
-  out = g.dense(hidden, nhidden, SUPERCOMBO.outputs["outputs"][1], scale=0.05, bias=supercombo_bias())
+  # scaled so the weights' noise around the biases is a few cm: plausible outputs, real compute
+  out = g.dense(hidden, nhidden, SUPERCOMBO.outputs["outputs"][1], scale=5e-4, bias=supercombo_bias())
   # the recurrent state must stay bounded when fed back frame after frame
   head = g.op("Slice", [out, g.const(np.array([0], np.int64)), g.const(np.array([STATE_IDX], np.int64)),
                         g.const(np.array([1], np.int64))])

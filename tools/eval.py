@@ -1,0 +1,111 @@
+"""`dualpilot eval DIR --drive SEG [--json]`: the paper's imitation and comfort metrics for each plan
+source of a run (Supercombo's own plan, OP-Deepdive's, the merged one) against the human
+trajectory of the drive (global_pose). Formulas: tools/lib/metrics.py."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from tools.lib.comma2k19 import DriveError, Segment
+from tools.lib.logreader import read_log
+from tools.lib.metrics import AP_THRESHOLDS, RANGES, comfort, imitation, plan_distance, range_name
+
+SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merged": "modelV2"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("dir", type=Path, help="a run's output folder")
+  p.add_argument("--drive", type=Path, required=True, help="the segment the run replayed")
+  p.add_argument("--json", action="store_true")
+
+
+def plan_points(ev) -> np.ndarray | None:
+  which = ev.which()
+  if which == "deepdivePlan":
+    dp = ev.deepdivePlan
+    if len(dp.trajectories) <= dp.bestIndex:
+      return None
+    best = dp.trajectories[dp.bestIndex]
+    pts = np.stack([best.x, best.y, best.z], axis=1)
+  else:
+    md = getattr(ev, which)
+    if len(md.position.x) != 33:
+      return None
+    pts = np.stack([md.position.x, md.position.y, md.position.z], axis=1)
+  return pts if pts.shape == (33, 3) and np.isfinite(pts).all() else None
+
+
+def collect(run_dir: Path) -> dict[str, dict[int, np.ndarray]]:
+  plans: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
+  wanted = {v: k for k, v in SOURCES.items()}
+  for ev in read_log(run_dir / "log", services=set(wanted)):
+    pts = plan_points(ev)
+    if pts is not None:
+      plans[wanted[ev.which()]][getattr(ev, ev.which()).frameId] = pts
+  return plans
+
+
+def evaluate(run_dir: Path, drive: Path) -> dict:
+  seg = Segment(drive)
+  plans = collect(run_dir)
+  truth = {}
+  for fids in plans.values():
+    for fid in fids:
+      if fid not in truth and fid < seg.num_pose_frames:
+        gt, valid = seg.ground_truth(fid)
+        if valid:
+          truth[fid] = gt
+  out = {"run": str(run_dir), "drive": str(drive), "frames_with_truth": len(truth), "sources": {}}
+  for name in SOURCES:
+    fids = sorted(f for f in plans.get(name, {}) if f in truth)
+    p = np.array([plans[name][f] for f in fids]).reshape(-1, 33, 3)
+    t = np.array([truth[f] for f in fids]).reshape(-1, 33, 3)
+    out["sources"][name] = {"frames": len(fids), "imitation": imitation(p, t) if len(fids) else None,
+                            "comfort": comfort(p)}
+  out["human_comfort"] = comfort(np.array(list(truth.values())).reshape(-1, 33, 3))
+  common = sorted(set(plans.get("supercombo", {})) & set(plans.get("deepdive", {})))
+  out["supercombo_vs_deepdive"] = {"frames": len(common), **plan_distance(
+    np.array([plans["supercombo"][f] for f in common]).reshape(-1, 33, 3),
+    np.array([plans["deepdive"][f] for f in common]).reshape(-1, 33, 3))}
+  return out
+
+
+def _f(v: float | None, fmt: str = "{:.2f}") -> str:
+  return "—" if v is None else fmt.format(v)
+
+
+def tables(r: dict) -> str:
+  ranges = [range_name(lo, hi) for lo, hi in RANGES]
+  lines = [f"eval {r['run']} against {r['drive']} ({r['frames_with_truth']} frames with 10 s of human trajectory)", ""]
+  for metric, label in [("de", "D.E. (m)"), ("de_x", "D.E.x (m)"), ("de_y", "D.E.y (m)"),
+                        *[(f"ap@{d:g}", f"AP@{d:g}m") for d in AP_THRESHOLDS]]:
+    lines.append(f"{label:<12}" + "".join(f"{rg + ' m':>10}" for rg in ranges))
+    for name, s in r["sources"].items():
+      im = s["imitation"] or {}
+      lines.append(f"  {name:<10}" + "".join(f"{_f(im.get(rg, {}).get(metric)):>10}" for rg in ranges))
+    lines.append("")
+  lines.append(f"{'comfort':<12}{'jerk mean':>11}{'jerk max':>10}{'lat.acc mean':>14}{'lat.acc max':>13}   (m/s^3, m/s^2)")
+  rows = [(n, s["comfort"]) for n, s in r["sources"].items()] + [("human", r["human_comfort"])]
+  for name, c in rows:
+    lines.append(f"  {name:<10}{_f(c['jerk_mean']):>11}{_f(c['jerk_max']):>10}{_f(c['lat_accel_mean']):>14}"
+                 f"{_f(c['lat_accel_max']):>13}")
+  d = r["supercombo_vs_deepdive"]
+  lines.append(f"\nSupercombo vs OP-Deepdive plan distance over {d['frames']} frames: mean {_f(d.get('mean'))} m"
+               + "".join(f", {k.removeprefix('at_')} {_f(v)}" for k, v in d.items() if k.startswith("at_")))
+  return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+  try:
+    r = evaluate(args.dir, args.drive)
+  except (DriveError, FileNotFoundError) as e:
+    print(f"eval: {e}", file=sys.stderr)
+    return 1
+  (args.dir / "eval.json").write_text(json.dumps(r, indent=1))
+  print(json.dumps(r, indent=1) if args.json else tables(r))
+  return 0
