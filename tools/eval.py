@@ -40,19 +40,23 @@ def plan_points(ev) -> np.ndarray | None:
   return pts if pts.shape == (33, 3) and np.isfinite(pts).all() else None
 
 
-def collect(run_dir: Path) -> dict[str, dict[int, np.ndarray]]:
+def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], bool]:
+  """Plans by source and frameId, and whether any came from stand-in weights."""
   plans: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
   wanted = {v: k for k, v in SOURCES.items()}
+  stand_in = False
   for ev in read_log(run_dir / "log", services=set(wanted)):
     pts = plan_points(ev)
+    msg = getattr(ev, ev.which())
+    stand_in |= msg.standIn
     if pts is not None:
-      plans[wanted[ev.which()]][getattr(ev, ev.which()).frameId] = pts
-  return plans
+      plans[wanted[ev.which()]][msg.frameId] = pts
+  return plans, stand_in
 
 
 def evaluate(run_dir: Path, drive: Path) -> dict:
   seg = Segment(drive)
-  plans = collect(run_dir)
+  plans, stand_in = collect(run_dir)
   truth = {}
   for fids in plans.values():
     for fid in fids:
@@ -60,7 +64,8 @@ def evaluate(run_dir: Path, drive: Path) -> dict:
         gt, valid = seg.ground_truth(fid)
         if valid:
           truth[fid] = gt
-  out = {"run": str(run_dir), "drive": str(drive), "frames_with_truth": len(truth), "sources": {}}
+  out = {"run": str(run_dir), "drive": str(drive), "frames_with_truth": len(truth), "stand_in_weights": stand_in,
+         "sources": {}}
   for name in SOURCES:
     fids = sorted(f for f in plans.get(name, {}) if f in truth)
     p = np.array([plans[name][f] for f in fids]).reshape(-1, 33, 3)
@@ -81,7 +86,10 @@ def _f(v: float | None, fmt: str = "{:.2f}") -> str:
 
 def tables(r: dict) -> str:
   ranges = [range_name(lo, hi) for lo, hi in RANGES]
-  lines = [f"eval {r['run']} against {r['drive']} ({r['frames_with_truth']} frames with 10 s of human trajectory)", ""]
+  lines = [f"eval {r['run']} against {r['drive']} ({r['frames_with_truth']} frames with 10 s of human trajectory)"]
+  if r["stand_in_weights"]:
+    lines.append("NOTE: stand-in weights: these plans come from untrained models; the metrics show the pipeline works")
+  lines.append("")
   for metric, label in [("de", "D.E. (m)"), ("de_x", "D.E.x (m)"), ("de_y", "D.E.y (m)"),
                         *[(f"ap@{d:g}", f"AP@{d:g}m") for d in AP_THRESHOLDS]]:
     lines.append(f"{label:<12}" + "".join(f"{rg + ' m':>10}" for rg in ranges))
