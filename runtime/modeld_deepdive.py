@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import numpy as np
 
 from msgs.messaging import PubMaster, new_message
 from runtime.lib.daemon import exit_on_sigterm, mark_ready
 from runtime.lib.model_contract import DEEPDIVE
-from runtime.lib.modeld_loop import FrameLoop, Timer, add_model_arguments, load_model
+from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, load_model
 from runtime.lib.parse_deepdive import fill_plan, parse
 from runtime.lib.preprocess import DeepdiveInput
 
@@ -23,7 +24,7 @@ DAEMON = "modeld_deepdive"
 def main(argv: list[str] | None = None) -> int:
   exit_on_sigterm()
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
-  add_model_arguments(p, "models/deepdive.onnx")
+  add_model_arguments(p, "deepdive")
   args = p.parse_args(argv)
 
   model = load_model(DAEMON, args.model, DEEPDIVE, args.threads)
@@ -33,26 +34,18 @@ def main(argv: list[str] | None = None) -> int:
   hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
   mark_ready(DAEMON)
 
-  while True:
-    frame = loop.next_frame()
-    if frame is None:
-      continue
-    timer = Timer()
-    imgs = inputs.update(frame.buf.y, frame.buf.uv, loop.cam_from_model)
-    if loop.lost_while_reading(frame):
-      continue
-    t_pre = timer.lap()
+  for frame, imgs, t_pre in loop.inputs(inputs.update):
+    t0 = time.perf_counter()
     out = model.run({"input_imgs": imgs, "hidden_state": hidden})
-    t_exec = timer.lap()
+    t_exec = time.perf_counter() - t0
     hidden = out["hidden_state_out"].astype(np.float32)
 
     msg = new_message("deepdivePlan", valid=loop.valid(frame))
     dp = msg.deepdivePlan
-    dp.frameId, dp.frameAge, dp.frameDropPerc = frame.frame_id, loop.frame_age(frame), loop.frame_drop_ratio * 100
-    dp.timestampEof, dp.modelExecutionTime, dp.preprocessTime = frame.timestamp_eof, t_exec, t_pre
-    dp.standIn = model.stand_in
+    loop.fill_header(dp, frame, t_exec, t_pre, model.stand_in)
     fill_plan(dp, parse(out["plan"]))
     pm.send("deepdivePlan", msg)
+  return 0
 
 
 if __name__ == "__main__":

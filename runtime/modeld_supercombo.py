@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import numpy as np
 
 from msgs.messaging import PubMaster, SubMaster, new_message
 from runtime.lib.daemon import exit_on_sigterm, mark_ready
 from runtime.lib.model_contract import SUPERCOMBO
-from runtime.lib.modeld_loop import FrameLoop, Timer, add_model_arguments, load_model
+from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, load_model
 from runtime.lib.parse_supercombo import HardBrakePredictor, fill_model, fill_odometry, parse
 from runtime.lib.preprocess import SupercomboInput
 from runtime.lib.supercombo_layout import DESIRE_LEN
@@ -42,7 +43,7 @@ def traffic_convention(left_hand: bool) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
   exit_on_sigterm()
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
-  add_model_arguments(p, "models/supercombo.onnx")
+  add_model_arguments(p, "supercombo")
   p.add_argument("--left-hand-traffic", action="store_true", help="the car drives on the left (RHD countries)")
   args = p.parse_args(argv)
 
@@ -57,28 +58,19 @@ def main(argv: list[str] | None = None) -> int:
   hard_brake = HardBrakePredictor()
   mark_ready(DAEMON)
 
-  while True:
-    frame = loop.next_frame()
-    if frame is None:
-      continue
-    timer = Timer()
+  for frame, imgs, t_pre in loop.inputs(inputs.update):
     controls.update(0)
-    imgs = inputs.update(frame.buf.y, frame.buf.uv, loop.cam_from_model)
-    if loop.lost_while_reading(frame):
-      continue
-    t_pre = timer.lap()
+    t0 = time.perf_counter()
     out = model.run({"input_imgs": imgs, "desire": desire.update(controls["controlsState"].desire),
                      "traffic_convention": traffic, "initial_state": state})["outputs"]
-    t_exec = timer.lap()
+    t_exec = time.perf_counter() - t0
     parsed = parse(out)
     state = parsed.state[None].astype(np.float32)  # the recurrent state feeds the next frame
 
     valid = loop.valid(frame)
     msg = new_message("modelV2Supercombo", valid=valid)
     md = msg.modelV2Supercombo
-    md.frameId, md.frameAge, md.frameDropPerc = frame.frame_id, loop.frame_age(frame), loop.frame_drop_ratio * 100
-    md.timestampEof, md.modelExecutionTime, md.preprocessTime = frame.timestamp_eof, t_exec, t_pre
-    md.standIn = model.stand_in
+    loop.fill_header(md, frame, t_exec, t_pre, model.stand_in)
     brake = parsed.disengage
     fill_model(md, parsed, hard_brake.update(float(brake["brake3MetersPerSecondSquaredProbs"][0]),
                                              float(brake["brake5MetersPerSecondSquaredProbs"][0])))
@@ -88,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     odo.cameraOdometry.frameId, odo.cameraOdometry.timestampEof = frame.frame_id, frame.timestamp_eof
     fill_odometry(odo.cameraOdometry, parsed)
     pm.send("cameraOdometry", odo)
+  return 0
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +17,7 @@ from runtime.lib.constants import MODEL_FREQ
 from runtime.lib.daemon import fatal
 from runtime.lib.model_contract import Contract, ContractError
 from runtime.lib.model_runner import ModelRunner
+from runtime.lib.paths import stand_in_model_path
 
 MAX_FRAME_DROP = 0.05  # outputs are valid while the filtered drop ratio stays below this
 
@@ -29,8 +31,9 @@ class FirstOrderFilter:
     return self.x
 
 
-def add_model_arguments(p: argparse.ArgumentParser, default_model: str) -> None:
-  p.add_argument("--model", default=default_model, help="ONNX file matching the model's contract")
+def add_model_arguments(p: argparse.ArgumentParser, name: str) -> None:
+  p.add_argument("--model", default=str(stand_in_model_path(name)),
+                 help="ONNX file matching the model's contract (default: the cached full stand-in)")
   p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
 
 
@@ -95,6 +98,24 @@ class FrameLoop:
       self.drop_filter.x = filtered = 0.0
     self.frame_drop_ratio = filtered / (1 + filtered)
 
+  def inputs(self, build: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> Iterator[tuple[Frame, np.ndarray, float]]:
+    """Forever: each new frame with its model input, built by `build(y, uv, cam_from_model)`, and
+    the preprocessing time. A frame overwritten while it was read is skipped (and counted)."""
+    while True:
+      frame = self.next_frame()
+      if frame is None:
+        continue
+      t0 = time.perf_counter()
+      imgs = build(frame.buf.y, frame.buf.uv, self.cam_from_model)
+      if not self.lost_while_reading(frame):
+        yield frame, imgs, time.perf_counter() - t0
+
+  def fill_header(self, out, frame: Frame, execution_s: float, preprocess_s: float, stand_in: bool) -> None:
+    """The header fields modelV2 and deepdivePlan share, filled as openpilot's modeld does."""
+    out.frameId, out.frameAge, out.frameDropPerc = frame.frame_id, self.frame_age(frame), self.frame_drop_ratio * 100
+    out.timestampEof, out.modelExecutionTime, out.preprocessTime = frame.timestamp_eof, execution_s, preprocess_s
+    out.standIn = stand_in
+
   def lost_while_reading(self, frame: Frame) -> bool:
     """True when camerad overwrote the buffer while we preprocessed it: the input is garbage."""
     if frame.buf.intact():
@@ -112,16 +133,6 @@ class FrameLoop:
 
   def valid(self, frame: Frame) -> bool:
     return frame.camera_valid and self.frame_drop_ratio < MAX_FRAME_DROP
-
-
-class Timer:
-  def __init__(self):
-    self.t = time.perf_counter()
-
-  def lap(self) -> float:
-    now = time.perf_counter()
-    dt, self.t = now - self.t, now
-    return dt
 
 
 def as_f32(x: np.ndarray) -> np.ndarray:

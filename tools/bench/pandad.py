@@ -18,17 +18,7 @@ from pathlib import Path
 from tools.bench.common import fmt, machine, percentiles
 
 REPO = Path(__file__).resolve().parents[2]
-LISTENER = """
-import can, json, sys, time
-bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
-t_end = time.monotonic() + float(sys.argv[1])
-with open(sys.argv[2], "w") as out:
-  while time.monotonic() < t_end:
-    m = bus.recv(0.05)
-    if m is not None:
-      out.write(json.dumps([m.arbitration_id, m.data.hex(), time.monotonic_ns()]) + "\\n")
-bus.shutdown()
-"""
+
 
 
 def main() -> None:
@@ -45,7 +35,8 @@ def main() -> None:
     subprocess.run(["ip", "netns", "exec", ns, "ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
     tmp = Path(tempfile.mkdtemp())
     total = 2 * args.seconds + 6
-    procs.append(subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-c", LISTENER, str(total), str(tmp / "bus.jsonl")]))
+    procs.append(subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "tools.lib.can_listen", str(total),
+                                   str(tmp / "bus.jsonl")], cwd=REPO))
     procs.append(subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "runtime.pandad", "--can",
                                    "udp_multicast:239.74.163.2", "--car", "TOYOTA_RAV4"], cwd=REPO))
     pm = PubMaster(["sendcan", "carControl"])
@@ -79,8 +70,8 @@ def main() -> None:
     procs[0].wait(total + 10)
     rows = [json.loads(line) for line in (tmp / "bus.jsonl").read_text().splitlines()]
     sent = dict(tuple(map(int, line.split())) for line in (tmp / "sent.txt").read_text().splitlines())
-    lat = [(t - sent[int(d, 16)]) / 1e6 for a, d, t in rows if a == 0x1D2 and int(d, 16) in sent]
-    burst = [t for a, _, t in rows if a == 0x412 and t_start <= t <= t_stop + 1e9]
+    lat = [(t - sent[int(d, 16)]) / 1e6 for a, d, _, t in rows if a == 0x1D2 and int(d, 16) in sent]
+    burst = [t for a, _, _, t in rows if a == 0x412 and t_start <= t <= t_stop + 1e9]
     rate = len(burst) / ((max(burst) - min(burst)) / 1e9) if len(burst) > 1 else 0.0
     print(f"machine: {machine()}")
     print(f"sendcan -> on the bus (udp_multicast): {fmt(percentiles(lat))}")

@@ -1,5 +1,5 @@
-"""Things built from code and kept between runs, outside the repository: stand-in models and the
-rendered default drive. $DUALPILOT_CACHE, else ~/.cache/dualpilot."""
+"""Things built from code and kept between runs, outside the repository (runtime/lib/paths.py):
+stand-in models and the rendered default drive."""
 from __future__ import annotations
 
 import os
@@ -8,18 +8,14 @@ import sys
 import tempfile
 from pathlib import Path
 
-
-def cache_dir() -> Path:
-  d = Path(os.environ.get("DUALPILOT_CACHE", Path.home() / ".cache" / "dualpilot"))
-  d.mkdir(parents=True, exist_ok=True)
-  return d
+from runtime.lib.paths import cache_dir, stand_in_model_path
 
 
 def stand_in_models(size: str = "full") -> dict[str, Path]:
   """supercombo.onnx and deepdive.onnx stand-ins, built once (atomically, so parallel runs are safe)."""
   from tools.lib.standin import build_all
-  d = cache_dir() / "models" / size
-  paths = {"supercombo": d / "supercombo.onnx", "deepdive": d / "deepdive.onnx"}
+  paths = {name: stand_in_model_path(name, size) for name in ("supercombo", "deepdive")}
+  d = paths["supercombo"].parent
   if not all(p.exists() for p in paths.values()):
     print(f"dualpilot: building {size} stand-in models into {d}", file=sys.stderr)
     tmp = Path(tempfile.mkdtemp(dir=cache_dir()))
