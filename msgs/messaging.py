@@ -110,6 +110,7 @@ def pub_sock(service: str) -> zmq.Socket:
   if not use_tcp():
     ipc_dir().mkdir(parents=True, exist_ok=True)
   sock = context().socket(zmq.XPUB)  # XPUB: a publisher can tell when someone has subscribed
+  sock.setsockopt(zmq.XPUB_VERBOSE, 1)  # every subscriber's subscription, not just the first
   sock.setsockopt(zmq.LINGER, 0)
   sock.setsockopt(zmq.SNDHWM, 100)
   sock.bind(endpoint(service))
@@ -124,6 +125,7 @@ def sub_sock(service: str, conflate: bool = False, timeout_ms: int | None = None
   else:
     sock.setsockopt(zmq.RCVHWM, 1000)
   sock.setsockopt(zmq.SUBSCRIBE, b"")
+  sock.setsockopt(zmq.RECONNECT_IVL, 10)  # ms: a subscriber started before its publisher joins quickly
   if timeout_ms is not None:
     sock.setsockopt(zmq.RCVTIMEO, timeout_ms)
   sock.connect(endpoint(service))
@@ -165,24 +167,27 @@ def drain_sock(sock: zmq.Socket, service: str | None = None, wait_for_one: bool 
 class PubMaster:
   def __init__(self, services: Iterable[str]):
     self.sock = {s: pub_sock(s) for s in services}
-    self._subscribed: dict[str, bool] = dict.fromkeys(self.sock, False)
+    self._subscribers: dict[str, int] = dict.fromkeys(self.sock, 0)
 
   def send(self, service: str, dat: Any) -> None:
     if not isinstance(dat, bytes):
       dat = dat.to_bytes()
     self.sock[service].send(dat)
 
-  def has_subscriber(self, service: str) -> bool:
-    if not self._subscribed[service]:
-      for frame in drain_sock_raw(self.sock[service]):
-        if frame[:1] == b"\x01":
-          self._subscribed[service] = True
-    return self._subscribed[service]
+  def subscribers(self, service: str) -> int:
+    """How many subscriptions arrived so far (a subscriber that left still counts)."""
+    for frame in drain_sock_raw(self.sock[service]):
+      if frame[:1] == b"\x01":
+        self._subscribers[service] += 1
+    return self._subscribers[service]
 
-  def wait_for_subscriber(self, service: str, timeout: float = 5.0) -> bool:
-    """ZeroMQ drops what is published before a subscriber's connection is up; wait for one."""
+  def has_subscriber(self, service: str) -> bool:
+    return self.subscribers(service) > 0
+
+  def wait_for_subscriber(self, service: str, timeout: float = 5.0, count: int = 1) -> bool:
+    """ZeroMQ drops what is published before a subscriber's connection is up: wait for `count`."""
     deadline = time.monotonic() + timeout
-    while not self.has_subscriber(service):
+    while self.subscribers(service) < count:
       if time.monotonic() > deadline:
         return False
       self.sock[service].poll(20)

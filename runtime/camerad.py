@@ -31,7 +31,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for modelV2 in lockstep")
   p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
-  p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for a first subscriber")
+  p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the subscribers of the frames")
+  p.add_argument("--subscribers", type=int, default=1, help="how many subscribers of roadCameraState to wait for")
   p.add_argument("--sync-start", type=int, default=0, help="monotonic ns at which the first frame plays (shared with "
                  "the CAN replay)")
   p.add_argument("--can-from-log", metavar="CAR", default=None,
@@ -90,7 +91,9 @@ class Replay:
 
   def run(self) -> None:
     times = self.seg.frame_times
-    self.pm.wait_for_subscriber("roadCameraState", self.args.wait_subscriber)
+    if not self.pm.wait_for_subscriber("roadCameraState", self.args.wait_subscriber, self.args.subscribers):
+      print(f"camerad: fewer than {self.args.subscribers} subscribers after {self.args.wait_subscriber} s; starting anyway",
+            file=sys.stderr)
     t0_mono, t0_drive = 0, times[self.first]
     next_state = time.monotonic() + 1.0
     can_pm = PubMaster(["can"]) if self.log_can is not None and self.args.lockstep else None

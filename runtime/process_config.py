@@ -44,6 +44,7 @@ class ProcessConfig:
   drive: bool = False
   netns: bool = False
   nice: int = 0  # the latency-critical light daemons preempt the two CPU-bound models (negative needs root)
+  reads_frames: bool = False  # subscribes to roadCameraState: camerad waits for it before the first frame
 
 
 def _seconds(c: RunConfig) -> list[str]:
@@ -51,7 +52,10 @@ def _seconds(c: RunConfig) -> list[str]:
 
 
 def _camerad(c: RunConfig) -> list[str]:
-  a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-start", str(c.sync_start_ns), *_seconds(c)]
+  # every reader of the frames must be connected before the first one: loggerd and the models
+  readers = sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
+  a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-start", str(c.sync_start_ns), "--subscribers",
+       str(readers), *_seconds(c)]
   if c.lockstep:
     a.append("--lockstep")
   if c.can_mode == "log":
@@ -76,15 +80,16 @@ def _controlsd(c: RunConfig) -> list[str]:
 
 
 PROCS: list[ProcessConfig] = [
-  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5),
+  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5, reads_frames=True),
   ProcessConfig("pandad", "runtime.pandad", lambda c: ["--can", c.can, "--car", c.car],
                 enabled=lambda c: c.can_mode == "bus", netns=True, nice=-10),
   ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10),
   ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10),
   ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo",
-                lambda c: ["--model", str(c.supercombo), "--threads", str(c.threads)]),
+                lambda c: ["--model", str(c.supercombo), "--threads", str(c.threads)], reads_frames=True),
   ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive",
-                lambda c: ["--model", str(c.deepdive), "--threads", str(c.threads)], enabled=lambda c: c.mode != "supercombo"),
+                lambda c: ["--model", str(c.deepdive), "--threads", str(c.threads)], enabled=lambda c: c.mode != "supercombo",
+                reads_frames=True),
   ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, nice=-10),
   ProcessConfig("can_replay", "tools.cli", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True,
                 nice=-10),
