@@ -28,6 +28,13 @@ class ModelRunner:
     self.stand_in = meta.get(STAND_IN_KEY, "false") == "true"
     self.output_names = [o.name for o in self.session.get_outputs()]
 
+  def warm_up(self, runs: int = 3) -> None:
+    """onnxruntime's first runs are several times slower (allocation, kernel selection): do them
+    before the first real frame, so start-up does not drop frames."""
+    zeros = {n: np.zeros(s, np.float32) for n, s in self.contract.inputs.items()}
+    for _ in range(runs):
+      self.run(zeros)
+
   def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     outs = self.session.run(self.output_names, inputs)
     return dict(zip(self.output_names, outs, strict=True))

@@ -40,9 +40,11 @@ def add_model_arguments(p: argparse.ArgumentParser, name: str) -> None:
 def load_model(daemon: str, path: str, contract: Contract, threads: int) -> ModelRunner:
   """The model, checked against its contract before the daemon touches the bus."""
   try:
-    return ModelRunner(path, contract, threads)
+    model = ModelRunner(path, contract, threads)
   except ContractError as e:
     fatal(daemon, str(e))
+  model.warm_up()
+  return model
 
 
 @dataclass
