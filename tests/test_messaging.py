@@ -3,7 +3,7 @@ import time
 
 import pytest
 
-from msgs.messaging import LIST_SERVICES, SubMaster, decode_event, endpoint, fnv1a64, new_message, sub_sock, tcp_port
+from msgs.messaging import LIST_SERVICES, PubMaster, SubMaster, decode_event, endpoint, fnv1a64, new_message, sub_sock, tcp_port
 from msgs.services import SERVICES
 from tests.schema_fill import fill
 
@@ -216,3 +216,20 @@ def test_fill_helper_really_fills():
   m = new_message("carState")
   fill(m.carState)
   assert m.carState.vEgo != 0 and m.carState.cruiseState.speed != 0
+
+
+def test_logcat_prints_live_decoded_messages(spawn):
+  import subprocess
+  logcat = spawn("import sys; from tools.cli import main; sys.exit(main(['logcat', 'carState', '-n', '3', '--seconds', '20']))",
+                 stdout=subprocess.PIPE, text=True)
+  pm = PubMaster(["carState"])
+  assert pm.wait_for_subscriber("carState", 20)
+  time.sleep(0.2)
+  for i in range(5):
+    m = new_message("carState")
+    m.carState.vEgo = 5.0 + i
+    pm.send("carState", m)
+    time.sleep(0.05)
+  out, _ = logcat.communicate(timeout=30)
+  assert logcat.returncode == 0
+  assert "vEgo = 5" in out and "vEgo = 7" in out and "vEgo = 8" not in out  # decoded, and stopped after 3
