@@ -62,9 +62,6 @@ class CanBus:
         return msg.arbitration_id, bytes(msg.data), i, msg.timestamp
     return None
 
-  def num_buses(self) -> int:
-    return 3 if self.shared else len(self.buses)
-
   def close(self) -> None:
     for b in self.buses:
       b.shutdown()

@@ -29,6 +29,8 @@ TCP_ENV = "DUALPILOT_ZMQ_TCP"
 ALIVE_PERIODS = 10  # a service is alive while its last message is younger than 10 periods
 FREQ_TOLERANCE = 0.2  # freq_ok: measured rate within ±20% of the table's
 NO_TRAVERSAL_LIMIT = 2**64 - 1
+# services whose payload is a list (CAN frames, panda states): their builders need a size
+LIST_SERVICES = frozenset({"can", "sendcan", "pandaStates"})
 
 
 class MalformedMessage(ValueError):
@@ -251,16 +253,6 @@ class SubMaster:
         self._record(s, msg, now)
     self.update_checks(now)
 
-  def update_msgs(self, cur_time: float, msgs: Iterable[Any]) -> None:
-    """Feed already-received messages (replay, tests) through the same bookkeeping."""
-    self.frame += 1
-    self.updated = dict.fromkeys(self.services, False)
-    for msg in msgs:
-      s = msg.which()
-      if s in self.data:
-        self._record(s, msg, cur_time)
-    self.update_checks(cur_time)
-
   def _record(self, s: str, msg: Any, now: float) -> None:
     self.updated[s] = True
     self.seen[s] = True
@@ -305,6 +297,3 @@ class SubMaster:
     for s in self.sock.values():
       s.close()
 
-
-# services whose payload is a list (CAN frames, panda states): their builders need a size
-LIST_SERVICES = frozenset({"can", "sendcan", "pandaStates"})

@@ -1,8 +1,6 @@
 """The bus: real ZeroMQ sockets between real processes, real Cap'n Proto messages."""
 import time
 
-import pytest
-
 from msgs.messaging import LIST_SERVICES, PubMaster, SubMaster, decode_event, endpoint, fnv1a64, new_message, sub_sock, tcp_port
 from msgs.services import SERVICES
 from tests.schema_fill import fill
@@ -200,8 +198,7 @@ time.sleep(2)
   assert [m.carState.vEgo for m in msgs] == [49.0]
 
 
-@pytest.mark.parametrize("tcp", [True])
-def test_tcp_mode_uses_bridge_ports(spawn, monkeypatch, tcp):
+def test_tcp_mode_uses_bridge_ports(spawn, monkeypatch):
   monkeypatch.setenv("DUALPILOT_ZMQ_TCP", "1")
   assert endpoint("modelV2") == f"tcp://127.0.0.1:{tcp_port('modelV2')}"
   sm = SubMaster(["modelV2"])

@@ -49,7 +49,8 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
     assert report["models"][model]["processed"] == by[service] == 201
     assert report["models"][model]["dropped"] == 0
   assert report["merge"]["sources"] == {"deepdiveSameFrame": 201} and report["merge"]["same_frame_fraction"] == 1.0
-  assert report["latency_ms"]["carControl"]["n"] > 150  # controlsd acted on the plans
+  # controlsd acted on the plans; in lockstep frames can come faster than its 100 Hz, it takes the newest
+  assert report["latency_ms"]["carControl"]["n"] > 100
 
 
 def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, tiny_models):

@@ -23,7 +23,6 @@ FCW_TTC = 2.5            # s
 LANE_CHANGE_MIN_SPEED = 50 / 3.6
 LANE_CHANGE_TIME = 5.0   # s a lane change is given before it is called finished
 DT_CTRL = 0.01
-DT_MDL = 0.05
 
 
 @dataclass

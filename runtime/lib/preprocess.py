@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from runtime.lib.camera import MODEL_H, MODEL_W, camera_frame_from_model_frame
+from runtime.lib.camera import MODEL_H, MODEL_W
 
 DEEPDIVE_MEAN = np.array([0.3890, 0.3937, 0.3851], np.float32)
 DEEPDIVE_STD = np.array([0.2172, 0.2141, 0.2209], np.float32)
@@ -77,6 +77,3 @@ class DeepdiveInput:
     self.started = True
     return self.frames
 
-
-def default_cam_from_model() -> np.ndarray:
-  return camera_frame_from_model_frame()

@@ -53,10 +53,6 @@ def decode_nv12(path: Path, start: int = 0) -> Iterator[VideoFrame]:
     container.close()
 
 
-def count_frames(path: Path) -> int:
-  return sum(1 for f in decode_nv12(path) if f.y is not None)
-
-
 class HevcWriter:
   """Raw HEVC (libx265) writer of yuv420p frames."""
 
