@@ -4,7 +4,10 @@ one process). On the two shared kinds the panda bus number travels in the frame'
 from __future__ import annotations
 
 import socket
-from dataclasses import dataclass
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
 
 import can
 
@@ -36,16 +39,43 @@ def _iface_exists(name: str) -> bool:
     return False
 
 
+OWN_ECHO_S = 0.5  # how long a frame we sent may take to come back to us on a shared bus
+
+
 @dataclass
 class CanBus:
   """One or more python-can buses seen as the panda's numbered buses."""
   spec: str
   buses: list[can.BusABC]
   shared: bool  # bus numbers ride in the channel field of one shared bus
+  # python-can's udp_multicast hands a sender its own frames back (it cannot turn that off); a CAN
+  # controller never receives what it sent, so those are recognised and dropped
+  own: dict = field(default_factory=dict)  # (address, data, bus) -> send times still expecting their echo
+  lock: threading.Lock = field(default_factory=threading.Lock)  # pandad sends and receives in two threads
+  sends: int = 0
 
   def send(self, address: int, dat: bytes, bus: int) -> None:
     msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
+    if self.shared:  # expect the echo before sending: it can come back before send() returns
+      now = time.monotonic()
+      with self.lock:
+        self.own.setdefault((address, bytes(dat), bus), deque()).append(now)
+        self.sends += 1
+        if self.sends % 1000 == 0:  # forget echoes that never came
+          for key in [k for k, times in self.own.items() if now - times[-1] > OWN_ECHO_S]:
+            del self.own[key]
     (self.buses[0] if self.shared else self.buses[bus]).send(msg)
+
+  def _is_own(self, key: tuple[int, bytes, int]) -> bool:
+    now = time.monotonic()
+    with self.lock:
+      times = self.own.get(key)
+      while times and now - times[0] > OWN_ECHO_S:
+        times.popleft()
+      if times:
+        times.popleft()
+        return True
+      return False
 
   def recv(self, timeout: float) -> tuple[int, bytes, int, float] | None:
     """(address, data, bus, timestamp) of the next frame, or None."""
@@ -54,6 +84,8 @@ class CanBus:
       if msg is None or msg.is_error_frame:
         return None
       bus = msg.channel if isinstance(msg.channel, int) else 0
+      if self.shared and self._is_own((msg.arbitration_id, bytes(msg.data), bus)):
+        return None
       return msg.arbitration_id, bytes(msg.data), bus, msg.timestamp
     msg = None
     for i, b in enumerate(self.buses):  # several socketcan channels: poll them in turn

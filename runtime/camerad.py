@@ -16,7 +16,7 @@ import time
 from msgs.messaging import PubMaster, SubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
-from runtime.lib.daemon import exit_on_sigterm, fatal
+from runtime.lib.daemon import exit_on_sigterm, fatal, wait_for_start
 from runtime.lib.log_can import LogCan
 from tools.lib.comma2k19 import DriveError, Segment
 
@@ -33,8 +33,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
   p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the subscribers of the frames")
   p.add_argument("--subscribers", type=int, default=1, help="how many subscribers of roadCameraState to wait for")
-  p.add_argument("--sync-start", type=int, default=0, help="monotonic ns at which the first frame plays (shared with "
-                 "the CAN replay)")
+  p.add_argument("--sync-file", default=None, help="start handshake with the manager: say ready, then play the first "
+                 "frame at the monotonic ns written into this file (shared with the CAN replay)")
   p.add_argument("--can-from-log", metavar="CAR", default=None,
                  help="also publish the drive's logged CAN as `can` (no CAN bus: lockstep, or none on this machine)")
   return p.parse_args(argv)
@@ -101,7 +101,7 @@ class Replay:
       self.log_can.seek(t0_drive)
     for frame in self.seg.frames(start=self.first):
       if not t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
-        t0_mono = self.args.sync_start or time.monotonic_ns()
+        t0_mono = wait_for_start(self.args.sync_file, "camerad")
         if self.log_can is not None and not self.args.lockstep:
           self.can_thread = threading.Thread(target=self.can_realtime, args=(t0_mono, t0_drive), daemon=True)
           self.can_thread.start()

@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 MAX_RESTARTS = 5
 BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 READY_TIMEOUT_S = 90.0
-START_MARGIN_S = 1.0  # drive processes get this long to start before the drive's first frame plays
+START_MARGIN_S = 0.2  # from the start time being written to the first frame: the drive processes read it
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -196,8 +196,17 @@ class Manager:
         self.say(f"not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(not_ready)}; the run goes on without them")
       if on_ready is not None:
         on_ready(self)
-      cfg.sync_start_ns = time.monotonic_ns() + int(START_MARGIN_S * 1e9)
-      self.start([pc for pc in enabled if pc.drive])
+      # the drive processes set up (video open, bus joined, subscribers connected), say ready, and
+      # wait for one start time: frames and CAN then keep the drive's relative timing
+      cfg.sync_file = ipc_dir(self.namespace) / "drive_start"
+      drive = [pc for pc in enabled if pc.drive]
+      self.start(drive)
+      late = self.wait_ready([pc.name for pc in drive])
+      if late:
+        self.say(f"not ready: {', '.join(late)}; the drive starts without them")
+      tmp = cfg.sync_file.with_suffix(".tmp")
+      tmp.write_text(str(time.monotonic_ns() + int(START_MARGIN_S * 1e9)))
+      tmp.rename(cfg.sync_file)  # whole, at once
       next_state = time.monotonic()
       while not self.interrupted:
         if self.watch():

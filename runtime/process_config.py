@@ -26,7 +26,7 @@ class RunConfig:
   seconds: float | None = None
   engage: bool = False
   threads: int = 1
-  sync_start_ns: int = 0
+  sync_file: Path | None = None       # the drive processes' start handshake (see runtime/lib/daemon.py)
   drive_t0: float = 0.0
   wait_budget: float | None = None
 
@@ -54,7 +54,7 @@ def _seconds(c: RunConfig) -> list[str]:
 def _camerad(c: RunConfig) -> list[str]:
   # every reader of the frames must be connected before the first one: loggerd and the models
   readers = sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
-  a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-start", str(c.sync_start_ns), "--subscribers",
+  a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file), "--subscribers",
        str(readers), *_seconds(c)]
   if c.lockstep:
     a.append("--lockstep")
@@ -65,7 +65,7 @@ def _camerad(c: RunConfig) -> list[str]:
 
 def _can_replay(c: RunConfig) -> list[str]:
   return ["can-replay", str(c.drive), "--can", c.can, "--speed", str(c.speed), "--car", c.car, "--quiet",
-          "--t0", repr(c.drive_t0), "--sync-start", str(c.sync_start_ns), *_seconds(c)]
+          "--t0", repr(c.drive_t0), "--sync-file", str(c.sync_file), *_seconds(c)]
 
 
 def _merger(c: RunConfig) -> list[str]:

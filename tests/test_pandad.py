@@ -209,3 +209,28 @@ def test_pandad_on_vcan0_passes_real_can(example_segment):
   finally:
     p.terminate()
     p.wait(10)
+
+
+def test_shared_bus_drops_a_senders_own_frames_only(netns, tmp_path):
+  """python-can's udp_multicast delivers a sender's frames back to it; CanBus must not (a CAN
+  controller never receives what it sent), while another sender's identical frame still arrives."""
+  code = """
+import time
+from car.bus import open_bus
+a, b = open_bus("udp_multicast:239.74.163.2"), open_bus("udp_multicast:239.74.163.2")
+time.sleep(0.2)
+a.send(0x412, b"\\x01" * 8, 0)
+a.send(0x412, b"\\x01" * 8, 0)
+b.send(0x412, b"\\x01" * 8, 0)
+got = []
+t_end = time.monotonic() + 1.0
+while time.monotonic() < t_end:
+  f = a.recv(0.05)
+  if f is not None:
+    got.append(f[:3])
+print(got)
+a.close(); b.close()
+"""
+  r = subprocess.run(in_netns(netns, sys.executable, "-c", code), cwd=REPO, capture_output=True, text=True, timeout=60)
+  assert r.returncode == 0, r.stderr
+  assert r.stdout.strip() == repr([(0x412, b"\x01" * 8, 0)])  # b's frame, not a's own two

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from car.bus import DEFAULT_CAN, BusError, open_bus
+from runtime.lib.daemon import wait_for_start
 from tools.lib.can_logs import read_can_log
 from tools.lib.comma2k19 import DriveError
 
@@ -23,8 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--bus-map", default="", help="source:target bus pairs, e.g. 0:0,1:1 (unlisted buses are dropped)")
   p.add_argument("--include-echoes", action="store_true", help="also replay frames the recording panda sent")
   p.add_argument("--car", default="TOYOTA_RAV4", help="car whose DBC restores frame lengths comma2k19 lost")
-  p.add_argument("--t0", type=float, default=None, help="log time that plays at --sync-start (with a drive: its first frame)")
-  p.add_argument("--sync-start", type=int, default=0, help="monotonic ns at which log time --t0 plays")
+  p.add_argument("--t0", type=float, default=None, help="log time that plays first (with a drive: its first frame's)")
+  p.add_argument("--sync-file", default=None, help="start handshake with the manager (see camerad): log time --t0 plays "
+                 "at the monotonic ns written into this file")
   p.add_argument("--quiet", action="store_true")
 
 
@@ -64,7 +66,7 @@ def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progr
            t_log0: float | None = None, sync_start_ns: int = 0) -> int:
   """Send every frame at its logged time / speed, against absolute deadlines (no drift)."""
   t_log0 = frames[0][0] if t_log0 is None else t_log0
-  t_wall0 = sync_start_ns / 1e9 if sync_start_ns else time.monotonic()
+  t_wall0 = sync_start_ns / 1e9 if sync_start_ns else time.monotonic()  # monotonic_ns()/1e9 == monotonic()
   last_report = t_wall0
   for i, (t, address, data, b) in enumerate(frames):
     delay = t_wall0 + (t - t_log0) / speed - time.monotonic()
@@ -93,8 +95,9 @@ def run(args: argparse.Namespace) -> int:
     return 1
   try:
     while True:
-      n = replay(bus, frames, args.speed, not args.quiet, args.t0, args.sync_start)
-      args.sync_start = 0  # a --loop starts again from now
+      start = wait_for_start(args.sync_file, "can_replay")
+      n = replay(bus, frames, args.speed, not args.quiet, args.t0, start)
+      args.sync_file = None  # a --loop starts again from now
       if not args.quiet:
         print(f"can-replay: sent {n} frames ({frames[-1][0] - frames[0][0]:.1f} s of log) on {args.can}", file=sys.stderr)
       if not args.loop:

@@ -26,3 +26,24 @@ def mark_ready(daemon: str) -> None:
   path = ready_path(daemon)
   path.parent.mkdir(parents=True, exist_ok=True)
   path.touch()
+
+
+def wait_for_start(sync_file: str | None, daemon: str, timeout: float = 120.0) -> int:
+  """The drive processes' start handshake: say ready, then wait for the manager to write the
+  monotonic ns at which the drive starts into `sync_file` (once every drive process is ready).
+  Without a sync file: now."""
+  import time
+  from pathlib import Path
+  if not sync_file:
+    return time.monotonic_ns()
+  mark_ready(daemon)
+  path, deadline = Path(sync_file), time.monotonic() + timeout
+  while time.monotonic() < deadline:
+    try:
+      text = path.read_text().strip()
+      if text:
+        return int(text)
+    except (FileNotFoundError, ValueError):
+      pass
+    time.sleep(0.002)
+  fatal(daemon, f"no start time in {sync_file} after {timeout:.0f} s")
