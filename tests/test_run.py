@@ -6,6 +6,7 @@ import threading
 import time
 from collections import Counter
 
+import numpy as np
 import pytest
 
 from msgs.messaging import PubMaster, new_message
@@ -77,6 +78,15 @@ def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, 
     assert abs(r["services"][name]["rate_ratio"] - 1.0) <= 0.25, (name, r["services"][name])
   if cfg.can_mode == "bus":
     assert r["latency_ms"]["canBus"]["n"] > 100  # commands reached the CAN bus
+    # the drive's CAN played on the bus at the drive's clock, in step with its frames
+    events = list(read_log(cfg.log_dir, services={"roadCameraState", "can"}))
+    first = next(e.roadCameraState for e in events if e.which() == "roadCameraState")
+    got = np.array([f.recvMonoTime for e in events if e.which() == "can" for f in e.can if f.src < 128])
+    raw = Segment(synth_drive_10s).raw_can()
+    logged = np.sort(raw.t[(raw.src < 128) & (raw.t >= first.driveTime)])
+    assert len(got) == len(logged)  # every frame, none of pandad's own sent frames among them
+    offset = (got - first.timestampSof) / 1e9 - (logged - first.driveTime)
+    assert abs(np.median(offset)) < 0.010 and np.percentile(np.abs(offset), 95) < 0.020
 
 
 def test_killed_model_falls_back_restarts_and_the_run_finishes(tmp_path, synth_drive_10s, tiny_models):
