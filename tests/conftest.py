@@ -18,6 +18,13 @@ def bus_namespace(monkeypatch, tmp_path):
   monkeypatch.setenv("DUALPILOT_NAMESPACE", ns)
   monkeypatch.delenv("DUALPILOT_ZMQ_TCP", raising=False)
   yield ns
+  import shutil as _shutil
+
+  from msgs.messaging import ipc_dir
+  from msgs.visionipc import SHM_DIR
+  _shutil.rmtree(ipc_dir(ns), ignore_errors=True)  # the test's sockets; its processes are gone by now
+  for seg in SHM_DIR.glob(f"dualpilot-{ns}-*"):
+    seg.unlink(missing_ok=True)
 
 
 @pytest.fixture
@@ -32,10 +39,15 @@ def spawn():
     return p
 
   yield _spawn
-  for p in procs:
+  for p in procs:  # SIGTERM first: children that handle it clean up (shared memory, sockets)
     if p.poll() is None:
+      p.terminate()
+  for p in procs:
+    try:
+      p.wait(5)
+    except subprocess.TimeoutExpired:
       p.kill()
-    p.wait()
+      p.wait()
 
 
 @pytest.fixture

@@ -134,11 +134,16 @@ while time.monotonic() - t0 < 3:
   m = new_message("carState"); m.carState.vEgo = v; pm.send("carState", m); time.sleep(0.01)
 """
   import os
+  import shutil
+  import uuid
+
+  from msgs.messaging import ipc_dir
+  stacks = [f"stack{uuid.uuid4().hex[:6]}{k}" for k in (1, 2)]  # the last digit is what each one sends
   seen = {}
-  for ns in ("stackA1", "stackB2"):
+  for ns in stacks:
     spawn(code, env={"DUALPILOT_NAMESPACE": ns})
   subs = {}
-  for ns in ("stackA1", "stackB2"):
+  for ns in stacks:
     os.environ["DUALPILOT_NAMESPACE"] = ns
     subs[ns] = SubMaster([s])
     assert endpoint(s).endswith(f"dualpilot-{ns}/{s}")
@@ -148,7 +153,9 @@ while time.monotonic() - t0 < 3:
       sm.update(10)
       if sm.updated[s]:
         seen.setdefault(ns, set()).add(sm[s].vEgo)
-  assert seen == {"stackA1": {1.0}, "stackB2": {2.0}}
+  for ns in stacks:
+    shutil.rmtree(ipc_dir(ns), ignore_errors=True)
+  assert seen == {stacks[0]: {1.0}, stacks[1]: {2.0}}
 
 
 def test_garbage_on_a_service_is_dropped_and_counted(spawn):

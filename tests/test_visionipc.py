@@ -11,6 +11,8 @@ W, H = 1164, 874
 
 SERVER = """
 import time, numpy as np
+from runtime.lib.daemon import exit_on_sigterm
+exit_on_sigterm()
 from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 W, H = 1164, 874

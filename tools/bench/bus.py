@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+import shutil
 import time
 import uuid
 
@@ -42,7 +43,7 @@ def bench_messages(size: int, count: int, tcp: bool) -> dict[str, float]:
   ns = f"bench{uuid.uuid4().hex[:8]}"
   os.environ["DUALPILOT_NAMESPACE"] = ns
   os.environ["DUALPILOT_ZMQ_TCP"] = "1" if tcp else ""
-  from msgs.messaging import decode_event, sub_sock
+  from msgs.messaging import decode_event, ipc_dir, sub_sock
   sock = sub_sock("can", timeout_ms=10000)
   p = mp.get_context("spawn").Process(target=_publisher, args=(size, count, tcp, ns))
   p.start()
@@ -54,6 +55,7 @@ def bench_messages(size: int, count: int, tcp: bool) -> dict[str, float]:
     lat.append((time.monotonic_ns() - msg.logMonoTime) / 1e6)
   p.join()
   sock.close()
+  shutil.rmtree(ipc_dir(ns), ignore_errors=True)
   return percentiles(lat[10:])  # the first few include connection warm-up
 
 
@@ -86,7 +88,7 @@ def bench_frames(count: int) -> dict[str, float]:
   ns = f"bench{uuid.uuid4().hex[:8]}"
   os.environ["DUALPILOT_NAMESPACE"] = ns
   os.environ["DUALPILOT_ZMQ_TCP"] = ""
-  from msgs.messaging import decode_event, sub_sock
+  from msgs.messaging import decode_event, ipc_dir, sub_sock
   from msgs.visionipc import VisionIpcClient
   sock = sub_sock("roadCameraState", timeout_ms=10000)
   p = mp.get_context("spawn").Process(target=_frame_server, args=(count, ns))
@@ -101,6 +103,7 @@ def bench_frames(count: int) -> dict[str, float]:
     lat.append((time.monotonic_ns() - msg.logMonoTime) / 1e6)
     intact += buf is not None and buf.intact()
   p.join()
+  shutil.rmtree(ipc_dir(ns), ignore_errors=True)
   assert intact == count
   return percentiles(lat[10:])
 
