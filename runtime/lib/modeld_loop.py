@@ -135,7 +135,3 @@ class FrameLoop:
 
   def valid(self, frame: Frame) -> bool:
     return frame.camera_valid and self.frame_drop_ratio < MAX_FRAME_DROP
-
-
-def as_f32(x: np.ndarray) -> np.ndarray:
-  return np.ascontiguousarray(x, dtype=np.float32)

@@ -77,15 +77,17 @@ def _comma2k19(path: Path, pad) -> Iterator[CanRecord]:
 
 def _openpilot(path: Path) -> Iterator[CanRecord]:
   from opendbc.car.logreader import LogReader
+
+  def can_events(fn: str) -> list[tuple[int, list[tuple[int, bytes, int]]]]:
+    return [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can]) for e in LogReader(fn) if e.which() == "can"]
+
   if path.name.endswith(".bz2"):  # opendbc reads zstd and raw logs; bz2 (older routes) is unpacked first
     with tempfile.NamedTemporaryFile(suffix=".rlog") as tmp:
       tmp.write(bz2.decompress(path.read_bytes()))
       tmp.flush()
-      events = [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can]) for e in LogReader(tmp.name)
-                if e.which() == "can"]
+      events = can_events(tmp.name)
   else:
-    events = [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can]) for e in LogReader(str(path))
-              if e.which() == "can"]
+    events = can_events(str(path))
   for mono, frames in sorted(events, key=lambda e: e[0]):
     for a, d, b in frames:
       yield CanRecord(mono / 1e9, a, d, b)

@@ -14,8 +14,6 @@ import numpy as np
 
 from runtime.lib.constants import T_IDXS
 
-GT_HORIZON_S = float(T_IDXS[-1])  # 10 s
-
 
 class DriveError(Exception):
   """A segment (or part of it) is missing or unreadable; the message is one line for the user."""
