@@ -331,5 +331,6 @@ struct ManagerState {
     exitCode @3 :Int32;
     restarts @4 :UInt32;
     cpuSeconds @5 :Float32;  # user + system CPU time used so far (all its runs)
+    hangs @6 :UInt32;        # times the manager found it hung (silent or stopped) and killed it
   }
 }

@@ -9,7 +9,10 @@ one frame holding one serialized Event. Endpoints:
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import stat
+import struct
 import time
 from collections import deque
 from collections.abc import Iterable
@@ -28,13 +31,20 @@ TCP_ENV = "DUALPILOT_ZMQ_TCP"
 
 ALIVE_PERIODS = 10  # a service is alive while its last message is younger than 10 periods
 FREQ_TOLERANCE = 0.2  # freq_ok: measured rate within ±20% of the table's
-NO_TRAVERSAL_LIMIT = 2**64 - 1
+# Reading a message may touch at most this many words per word it holds: enough to read every
+# field many times over, while a small message claiming millions of elements fails at once
+TRAVERSAL_WORDS_PER_WORD = 32
+TRAVERSAL_SLACK_WORDS = 4096
 # services whose payload is a list (CAN frames, panda states): their builders need a size
 LIST_SERVICES = frozenset({"can", "sendcan", "pandaStates"})
 
 
 class MalformedMessage(ValueError):
   pass
+
+
+class UnsafeRuntimeDir(PermissionError):
+  """A runtime folder that is not ours alone (another user's, a symlink, group/world access)."""
 
 
 # --- endpoints ----------------------------------------------------------------------------------
@@ -45,6 +55,38 @@ def namespace() -> str:
 
 def ipc_dir(ns: str | None = None) -> Path:
   return Path(os.environ.get(IPC_ROOT_ENV, "/tmp")) / f"dualpilot-{ns or namespace()}"
+
+
+def private_dir(path: Path) -> Path:
+  """Create `path` 0700, or accept it only if it is a real folder of ours that nobody else can
+  enter: the folder holds the bus sockets and the start handshake, so another local user who
+  made it first could inject messages."""
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with contextlib.suppress(FileExistsError):
+    os.mkdir(path, 0o700)
+  st = os.lstat(path)
+  if not stat.S_ISDIR(st.st_mode):
+    raise UnsafeRuntimeDir(f"{path}: exists and is not a folder (a symlink?); remove it or pick another $DUALPILOT_NAMESPACE")
+  if st.st_uid != os.geteuid():
+    raise UnsafeRuntimeDir(f"{path}: belongs to uid {st.st_uid}, not to us; remove it or pick another $DUALPILOT_NAMESPACE")
+  if st.st_mode & 0o077:
+    os.chmod(path, 0o700)
+  return path
+
+
+def runtime_dir(ns: str | None = None) -> Path:
+  """The namespace's folder of sockets and marks, private to this user."""
+  return private_dir(ipc_dir(ns))
+
+
+def create_private_file(path: Path, data: bytes = b"", exclusive: bool = False) -> None:
+  """Write a small file without following a symlink planted at its name."""
+  flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW | (os.O_EXCL if exclusive else 0)
+  fd = os.open(path, flags, 0o600)
+  try:
+    os.write(fd, data)
+  finally:
+    os.close(fd)
 
 
 def fnv1a64(s: str) -> int:
@@ -87,30 +129,95 @@ def new_message(service: str | None = None, size: int | None = None, valid: bool
   return msg
 
 
-def log_from_bytes(dat: bytes) -> Any:
-  with log.Event.from_bytes(dat, traversal_limit_in_words=NO_TRAVERSAL_LIMIT) as msg:
-    return msg
+def traversal_limit(n_bytes: int) -> int:
+  return TRAVERSAL_SLACK_WORDS + TRAVERSAL_WORDS_PER_WORD * (n_bytes // 8)
 
 
 def decode_event(dat: bytes, service: str | None = None) -> Any:
-  """Decode one bus frame, raising MalformedMessage for anything that is not a whole Event
-  (of `service`, when given)."""
+  """Decode one bus frame or log record, raising MalformedMessage for anything that is not a
+  whole, in-bounds Event (of `service`, when given). The one validator of Events: everything
+  the bus, loggerd and the log readers take goes through it."""
   try:
-    msg = log_from_bytes(dat)
+    with log.Event.from_bytes(dat, traversal_limit_in_words=traversal_limit(len(dat))) as msg:
+      pass
     which = msg.which()
-    getattr(msg, which)  # touch the payload so a truncated message fails here, not in a daemon
-  except (capnp.KjException, ValueError, AttributeError) as e:
-    raise MalformedMessage(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    touch_pointers(msg)
+  except (capnp.KjException, ValueError, AttributeError, TypeError) as e:
+    raise MalformedMessage(str(e).splitlines()[0][:200] if str(e) else type(e).__name__) from None
   if service is not None and which != service:
     raise MalformedMessage(f"expected {service}, got {which}")
   return msg
+
+
+_POINTER_KINDS = frozenset({"text", "data", "list", "struct", "anyPointer"})
+# per struct schema: (name, is a union member, kind) of its pointer fields, kind being "leaf"
+# (text, data, a list of values), "struct" or "structs" (read what they point to in turn)
+_pointer_fields_cache: dict[int, list[tuple[str, bool, str]]] = {}
+
+
+def _pointer_fields(schema: Any) -> list[tuple[str, bool, str]]:
+  node = schema.node
+  cached = _pointer_fields_cache.get(node.id)
+  if cached is None:
+    cached = []
+    for f in node.struct.fields:
+      member = f.discriminantValue != 0xFFFF
+      if f.which() == "group":
+        cached.append((f.name, member, "struct"))
+      elif (kind := f.slot.type.which()) in _POINTER_KINDS:
+        element = f.slot.type.list.elementType.which() if kind == "list" else ""
+        if element == "list":
+          raise NotImplementedError(f"{schema.node.displayName}.{f.name}: lists of lists are not validated")
+        cached.append((f.name, member, "struct" if kind == "struct" else "structs" if element == "struct" else "leaf"))
+    _pointer_fields_cache[node.id] = cached
+  return cached
+
+
+def touch_pointers(reader: Any) -> None:
+  """Read every pointer of a message once: capnp checks each one's bounds, and charges each list
+  against the traversal limit, when it is read; afterwards no field read can raise. (pycapnp's
+  total_size and as_builder walk in C++ but abort the process on a bad pointer.)"""
+  fields = _pointer_fields(reader.schema)
+  active = reader.which() if any(member for _, member, _ in fields) else None
+  for name, member, kind in fields:
+    if member and name != active:
+      continue
+    value = getattr(reader, name)
+    if kind == "struct":
+      touch_pointers(value)
+    elif kind == "structs" and len(value):
+      inner = _pointer_fields(value[0].schema)
+      if all(k == "leaf" and not m for _, m, k in inner):  # e.g. CanData: read its blobs directly
+        names = [n for n, _, _ in inner]
+        for element in value:
+          for n in names:
+            getattr(element, n)
+      else:
+        for element in value:
+          touch_pointers(element)
+
+
+def message_length(buf: bytes | memoryview, pos: int) -> int | None:
+  """Bytes of the Cap'n Proto message (stream framing) starting at `pos`, or None when the
+  framing is cut off or impossible."""
+  if len(buf) - pos < 8:
+    return None
+  n_segments = struct.unpack_from("<I", buf, pos)[0] + 1
+  if n_segments > 512:  # no message of ours has more than a few segments
+    return None
+  header = (4 + 4 * n_segments + 7) // 8 * 8
+  if len(buf) - pos < header:
+    return None
+  words = sum(struct.unpack_from(f"<{n_segments}I", buf, pos + 4))
+  total = header + 8 * words
+  return total if total <= len(buf) - pos else None
 
 
 # --- sockets ------------------------------------------------------------------------------------
 
 def pub_sock(service: str) -> zmq.Socket:
   if not use_tcp():
-    ipc_dir().mkdir(parents=True, exist_ok=True)
+    runtime_dir()
   sock = context().socket(zmq.XPUB)  # XPUB: a publisher can tell when someone has subscribed
   sock.setsockopt(zmq.XPUB_VERBOSE, 1)  # every subscriber's subscription, not just the first
   sock.setsockopt(zmq.LINGER, 0)
@@ -120,6 +227,8 @@ def pub_sock(service: str) -> zmq.Socket:
 
 
 def sub_sock(service: str, conflate: bool = False, timeout_ms: int | None = None) -> zmq.Socket:
+  if not use_tcp():
+    runtime_dir()  # never connect into a folder another user planted
   sock = context().socket(zmq.SUB)
   sock.setsockopt(zmq.LINGER, 0)
   if conflate:

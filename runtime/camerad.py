@@ -16,10 +16,12 @@ import time
 from msgs.messaging import PubMaster, SubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
-from runtime.lib.daemon import exit_on_sigterm, fatal, wait_for_start
+from runtime.lib.constants import MODEL_FREQ
+from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
 from runtime.lib.log_can import LogCan
 from tools.lib.comma2k19 import DriveError, Segment
 
+DAEMON = "camerad"
 STREAM = "road"
 
 
@@ -31,6 +33,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for modelV2 in lockstep")
   p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
+  p.add_argument("--first-frame", type=int, default=0, help="resume here (a restart after a crash or hang): frames "
+                 "before it were published by the previous camerad; realtime skips what the restart made late")
   p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the subscribers of the frames")
   p.add_argument("--subscribers", type=int, default=1, help="how many subscribers of roadCameraState to wait for")
   p.add_argument("--sync-file", default=None, help="start handshake with the manager: say ready, then play the first "
@@ -44,8 +48,10 @@ class Replay:
   def __init__(self, seg: Segment, args: argparse.Namespace):
     self.seg, self.args = seg, args
     times = seg.frame_times
-    self.first = int((times < times[0] + args.start - 1e-3).sum())  # 1 ms: frame times jitter
-    self.last = len(times) if args.seconds is None else int((times < times[self.first] + args.seconds - 1e-3).sum())
+    self.origin = int((times < times[0] + args.start - 1e-3).sum())  # 1 ms: frame times jitter
+    self.last = len(times) if args.seconds is None else int((times < times[self.origin] + args.seconds - 1e-3).sum())
+    self.first = max(self.origin, args.first_frame)  # the drive's schedule still starts at `origin`
+    self.late = 0  # realtime frames a restart made too late to show
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
     self.pm = PubMaster(["roadCameraState", "cameraReplayState"])
     self.sm = SubMaster(["modelV2"]) if args.lockstep else None
@@ -94,11 +100,11 @@ class Replay:
     if not self.pm.wait_for_subscriber("roadCameraState", self.args.wait_subscriber, self.args.subscribers):
       print(f"camerad: fewer than {self.args.subscribers} subscribers after {self.args.wait_subscriber} s; starting anyway",
             file=sys.stderr)
-    t0_mono, t0_drive = 0, times[self.first]
+    t0_mono, t0_drive = 0, times[self.origin]
     next_state = time.monotonic() + 1.0
     can_pm = PubMaster(["can"]) if self.log_can is not None and self.args.lockstep else None
     if self.log_can is not None:
-      self.log_can.seek(t0_drive)
+      self.log_can.seek(times[self.first])
     for frame in self.seg.frames(start=self.first):
       if not t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
         t0_mono = wait_for_start(self.args.sync_file, "camerad")
@@ -119,6 +125,9 @@ class Replay:
       sof = t0_mono + int((times[fid] - t0_drive) / self.args.speed * 1e9)
       if not self.args.lockstep:
         delay = (sof - time.monotonic_ns()) / 1e9
+        if self.args.first_frame and delay < -1.0 / MODEL_FREQ:  # resumed: the camera did not wait for us
+          self.late += 1
+          continue
         if delay > 0:
           time.sleep(delay)
       else:
@@ -138,8 +147,10 @@ class Replay:
         next_state += 1.0
       if self.args.lockstep:
         self.wait_for_model(fid)
-    if self.sent < self.last - self.first:
-      print(f"camerad: {self.seg.video_path}: replayed {self.sent} of {self.last - self.first} frames "
+    if self.late:
+      print(f"{DAEMON}: resumed at frame {self.first}: {self.late} frames were lost while camerad was down", file=sys.stderr)
+    if self.sent + self.late < self.last - self.first:
+      print(f"{DAEMON}: {self.seg.video_path}: replayed {self.sent} of {self.last - self.first} frames "
             f"({self.skipped} undecodable; the video may be truncated)", file=sys.stderr)
     self.stop.set()
     for _ in range(3):  # subscribers conflating or just connecting should not miss the end
@@ -148,14 +159,14 @@ class Replay:
 
 
 def main(argv: list[str] | None = None) -> int:
-  exit_on_sigterm()
+  daemon_setup(DAEMON)
   args = parse_args(argv)
   try:
     seg = Segment(args.drive)
     if not seg.has_video():
       raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {args.drive}`")
   except DriveError as e:
-    fatal("camerad", str(e))
+    fatal(DAEMON, str(e))
   Replay(seg, args).run()
   return 0
 

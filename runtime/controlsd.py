@@ -21,7 +21,7 @@ from runtime.lib.controls import (
   desired_curvature,
   forward_collision_warning,
 )
-from runtime.lib.daemon import exit_on_sigterm, fatal, mark_ready
+from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.ratekeeper import Ratekeeper
 
 DAEMON = "controlsd"
@@ -158,7 +158,7 @@ class Controlsd:
 
 
 def main(argv: list[str] | None = None) -> int:
-  exit_on_sigterm()
+  daemon_setup(DAEMON)
   controls = Controlsd(parse_args(argv))
   rk = Ratekeeper(100)
   mark_ready(DAEMON)

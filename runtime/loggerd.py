@@ -1,13 +1,17 @@
 """loggerd: records every logged service of the services table into segment files.
 
 A segment is `rlog.NNN.zst` in the log folder: the Events as received (serialized bytes,
-concatenated), compressed as a series of independent zstd frames, one per flush (at least every
-second). A process killed mid-segment leaves a file readable up to its last flush.
+concatenated), compressed as a series of independent zstd frames with checksums, one per flush
+(at least every second). A process killed mid-segment leaves a file readable up to its last
+flush. loggerd never destroys data: a restarted loggerd continues at the next free index
+(files are created exclusively), and a failed write (disk full) is undone, counted and retried
+at the next flush with the events kept in memory.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -17,13 +21,19 @@ import zstandard as zstd
 
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, sub_sock
 from msgs.services import SERVICES
-from runtime.lib.daemon import exit_on_sigterm, mark_ready
+from runtime.lib.daemon import daemon_setup, mark_ready
 
 DAEMON = "loggerd"
+MAX_BUFFER_BYTES = 512 << 20  # events kept in memory while the disk refuses them; beyond, the oldest go
 
 
 def segment_name(index: int) -> str:
   return f"rlog.{index:03d}.zst"
+
+
+def next_free_index(out: Path) -> int:
+  used = [int(m.group(1)) for p in out.iterdir() if (m := re.fullmatch(r"rlog\.(\d+)\.zst", p.name))]
+  return max(used, default=-1) + 1
 
 
 class Logger:
@@ -31,32 +41,73 @@ class Logger:
     self.out = out
     self.out.mkdir(parents=True, exist_ok=True)
     self.segment_seconds, self.flush_seconds = segment_seconds, flush_seconds
-    self.compressor = zstd.ZstdCompressor(level=3)
-    self.index = -1
-    self.file = None
+    self.compressor = zstd.ZstdCompressor(level=3, write_checksum=True)
+    self.index = next_free_index(out) - 1
+    self.fd: int | None = None
     self.buffer: list[bytes] = []
+    self.buffered = 0
     self.counts: dict[str, int] = dict.fromkeys(SERVICES, 0)
-    self.malformed = 0
+    self.malformed = self.write_errors = self.failing = self.dropped = 0
     self.segment_start = self.last_flush = 0.0
     self.new_segment()
 
   def new_segment(self) -> None:
+    """Flush into the current segment, then continue in a new one (the current one stays open
+    when the new one cannot be created)."""
+    index = self.index
+    while True:  # exclusive: never truncate what another (earlier) loggerd wrote, never follow a symlink
+      index += 1
+      try:
+        fd = os.open(self.out / segment_name(index), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        break
+      except FileExistsError:
+        continue
+      except OSError as e:
+        if self.fd is None:
+          raise
+        self.write_errors += 1
+        print(f"{DAEMON}: cannot create {segment_name(index)} ({e.strerror}); staying in {segment_name(self.index)}",
+              file=sys.stderr, flush=True)
+        self.segment_start = time.monotonic()
+        return
     self.close()
-    self.index += 1
-    self.file = open(self.out / segment_name(self.index), "wb")  # noqa: SIM115 (kept open across calls)
+    self.fd, self.index = fd, index
     self.segment_start = self.last_flush = time.monotonic()
 
   def write(self, service: str, dat: bytes) -> None:
     self.buffer.append(dat)
+    self.buffered += len(dat)
     self.counts[service] += 1
+    while self.buffered > MAX_BUFFER_BYTES and len(self.buffer) > 1:
+      self.buffered -= len(self.buffer.pop(0))
+      self.dropped += 1
 
   def flush(self) -> None:
-    if self.buffer and self.file is not None:
-      self.file.write(self.compressor.compress(b"".join(self.buffer)))  # one whole zstd frame
-      self.file.flush()
-      os.fsync(self.file.fileno())
-      self.buffer.clear()
     self.last_flush = time.monotonic()
+    if not self.buffer or self.fd is None:
+      return
+    frame = self.compressor.compress(b"".join(self.buffer))  # one whole zstd frame
+    start = os.lseek(self.fd, 0, os.SEEK_CUR)
+    try:
+      written = 0
+      while written < len(frame):
+        written += os.write(self.fd, frame[written:])
+      os.fsync(self.fd)
+    except OSError as e:
+      os.ftruncate(self.fd, start)  # a partial frame would only be skipped by readers: undo it
+      os.lseek(self.fd, start, os.SEEK_SET)
+      self.write_errors += 1
+      self.failing += 1
+      if self.failing == 1 or self.failing % 60 == 0:
+        print(f"{DAEMON}: cannot write {self.out / segment_name(self.index)} ({e.strerror}); keeping "
+              f"{len(self.buffer)} events in memory and retrying every {self.flush_seconds:g} s", file=sys.stderr, flush=True)
+      return
+    if self.failing:
+      lost = f"{self.dropped} oldest events dropped (memory bound)" if self.dropped else "nothing lost"
+      print(f"{DAEMON}: writing again after {self.failing} failed flushes; {lost}", file=sys.stderr, flush=True)
+      self.failing = 0
+    self.buffer.clear()
+    self.buffered = 0
 
   def tick(self) -> None:
     now = time.monotonic()
@@ -66,14 +117,16 @@ class Logger:
       self.new_segment()
 
   def close(self) -> None:
-    if self.file is not None:
+    if self.fd is not None:
       self.flush()
-      self.file.close()
-      self.file = None
+      if self.buffer:
+        print(f"{DAEMON}: exiting with {len(self.buffer)} events the disk refused", file=sys.stderr, flush=True)
+      os.close(self.fd)
+      self.fd = None
 
 
 def main(argv: list[str] | None = None) -> int:
-  exit_on_sigterm()
+  daemon_setup(DAEMON)
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   p.add_argument("--out", required=True, type=Path, help="log folder")
   p.add_argument("--segment-seconds", type=float, default=60.0)

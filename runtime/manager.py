@@ -1,6 +1,14 @@
 """manager: starts every process of the table as its own process in a private bus namespace,
-watches them (a crashed daemon is restarted with backoff, logged in managerState, the others
-keep running), and stops everything cleanly at the end of the drive or on Ctrl-C.
+watches them, and stops everything cleanly at the end of the drive, on SIGINT, SIGTERM or
+SIGHUP, or when the drive passes its deadline.
+
+- A crashed daemon is restarted with backoff (logged in managerState); the others keep running.
+- A daemon that exits with EXIT_CONFIG (its inputs are wrong: model contract, car, files) is
+  not restarted: the run stops at once and fails with that daemon's one-line reason.
+- A hung daemon (silent against the services table's rate while its inputs come, or stopped) is
+  killed and restarted; camerad resumes after the last frame it published.
+- No daemon outlives the manager: each gets a parent-death signal, and a reaper process removes
+  the run's processes, sockets, shared memory and network namespace if the manager is SIGKILLed.
 """
 from __future__ import annotations
 
@@ -14,9 +22,20 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from msgs.messaging import NAMESPACE_ENV, PubMaster, ipc_dir, new_message
+from msgs.messaging import (
+  NAMESPACE_ENV,
+  PubMaster,
+  create_private_file,
+  decode_event,
+  drain_sock_raw,
+  ipc_dir,
+  new_message,
+  runtime_dir,
+  sub_sock,
+)
+from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR
-from runtime.lib.daemon import ready_path
+from runtime.lib.daemon import EXIT_CONFIG, die_with_parent, ready_path
 from runtime.process_config import PROCS, ProcessConfig, RunConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,7 +43,16 @@ MAX_RESTARTS = 5
 BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 READY_TIMEOUT_S = 90.0
 START_MARGIN_S = 0.2  # from the start time being written to the first frame: the drive processes read it
+STARTUP_GRACE_S = 10.0  # a (re)started daemon loads its model and connects before it is judged hung
+HANG_PERIODS = 20
+HANG_MIN_S = 3.0
+EXIT_DEADLINE = 3
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class RunFailed(Exception):
+  """The run cannot go on (a configuration error of one daemon); the message is one line."""
 
 
 @dataclass
@@ -38,6 +66,15 @@ class Managed:
   exit_codes: list[int] = field(default_factory=list)
   cpu_done: float = 0.0    # CPU seconds of its earlier (restarted) runs
   cpu_now: float = 0.0     # CPU seconds of the current run, last sampled
+  started_at: float = 0.0  # monotonic s its current run started (drive processes: the drive's start)
+  stopped_since: float = 0.0  # monotonic s it was first seen stopped (SIGSTOP), 0 while running
+  hangs: int = 0
+
+  def proc_state(self) -> str:
+    try:
+      return Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError, AttributeError):
+      return "?"
 
   def sample_cpu(self) -> None:
     if self.proc is None:
@@ -52,6 +89,34 @@ class Managed:
   def cpu_seconds(self) -> float:
     return self.cpu_done + self.cpu_now
 
+  @property
+  def running(self) -> bool:
+    return self.proc is not None and self.proc.poll() is None
+
+
+class Heard:
+  """When each watched service was last heard (by the manager's clock), and camerad's last
+  frame. Raw frames with conflate: the manager pays no decoding for watching."""
+
+  def __init__(self, services: set[str]):
+    self.socks = {s: sub_sock(s, conflate=True) for s in services}
+    self.last: dict[str, float] = dict.fromkeys(services, 0.0)
+    self.last_frame_id = -1
+
+  def update(self) -> None:
+    now = time.monotonic()
+    for s, sock in self.socks.items():
+      frames = drain_sock_raw(sock)
+      if frames:
+        self.last[s] = now
+        if s == "roadCameraState":
+          with contextlib.suppress(ValueError):
+            self.last_frame_id = max(self.last_frame_id, decode_event(frames[-1], s).roadCameraState.frameId)
+
+  def close(self) -> None:
+    for sock in self.socks.values():
+      sock.close()
+
 
 class Manager:
   def __init__(self, cfg: RunConfig, netns: str | None = None, quiet: bool = False):
@@ -61,28 +126,42 @@ class Manager:
     self.procs: list[Managed] = []
     self.stderr_dir = cfg.out / "stderr"
     self.pm: PubMaster | None = None
-    self.interrupted = False
+    self.heard: Heard | None = None
+    self.reaper: subprocess.Popen | None = None
+    self.signal_received = 0
+    self.drive_started = 0.0
+    self.on_ready = None  # called with the manager once the daemons are ready (tests inject faults there)
 
   def say(self, msg: str) -> None:
     if not self.quiet:
       print(f"manager: {msg}", file=sys.stderr, flush=True)
 
+  @property
+  def interrupted(self) -> bool:
+    return self.signal_received != 0
+
   # --- processes ---
 
-  def spawn(self, m: Managed) -> None:
-    cmd = [sys.executable, "-m", m.cfg.module, *m.args]
+  def spawn(self, m: Managed, extra: list[str] | None = None) -> None:
+    cmd = [sys.executable, "-m", m.cfg.module, *m.args, *(extra or [])]
     if m.cfg.netns and self.netns:
-      cmd = ["ip", "netns", "exec", self.netns, *cmd]
-    log = open(self.stderr_dir / f"{m.cfg.name}.log", "ab")  # noqa: SIM115 (the child owns it)
-    nice = m.cfg.nice
+      cmd = ["ip", "netns", "exec", self.netns, *cmd]  # ip execs the command: the pid stays the daemon's
+    fd = os.open(self.stderr_dir / f"{m.cfg.name}.log", os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_NOFOLLOW, 0o644)
+    nice, parent = m.cfg.nice, os.getpid()
 
-    def set_priority() -> None:
-      with contextlib.suppress(PermissionError):  # not root: every process at the default priority
-        os.nice(nice)
+    def in_child() -> None:
+      die_with_parent(parent)
+      if nice:
+        with contextlib.suppress(PermissionError):  # not root: every process at the default priority
+          os.nice(nice)
 
-    m.proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=log, stderr=log, start_new_session=True,
-                              preexec_fn=set_priority if nice else None)
-    log.close()
+    try:
+      m.proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=fd, stderr=fd, start_new_session=True,
+                                preexec_fn=in_child)
+    finally:
+      os.close(fd)
+    m.started_at, m.stopped_since = time.monotonic(), 0.0
+    self.tell_reaper(str(m.proc.pid))
 
   def start(self, cfgs: list[ProcessConfig]) -> None:
     for pc in cfgs:
@@ -91,15 +170,17 @@ class Manager:
       self.procs.append(m)
 
   def wait_ready(self, names: list[str]) -> list[str]:
-    """Wait for the daemons' ready marks; those that died or never said so are returned."""
+    """Wait for the daemons' ready marks; those that died or never said so are returned. A
+    configuration error of any of them ends the run."""
     deadline = time.monotonic() + READY_TIMEOUT_S
     pending = set(names)
-    while pending and time.monotonic() < deadline:
+    while pending and time.monotonic() < deadline and not self.interrupted:
       for m in self.procs:
         if m.cfg.name in pending:
           if ready_path(m.cfg.name).exists():
             pending.discard(m.cfg.name)
           elif m.proc.poll() is not None:
+            self.check_config_error(m, m.proc.returncode)
             pending.discard(m.cfg.name)
             self.say(f"{m.cfg.name} exited with {m.proc.returncode} while starting: {self.last_line(m)}")
       time.sleep(0.05)
@@ -111,6 +192,11 @@ class Manager:
       return lines[-1] if lines else "(no output)"
     except OSError:
       return "(no output)"
+
+  def check_config_error(self, m: Managed, rc: int) -> None:
+    if rc == EXIT_CONFIG:
+      m.finished = True
+      raise RunFailed(self.last_line(m))
 
   def watch(self) -> bool:
     """One pass over the processes; True once the drive is over."""
@@ -127,21 +213,73 @@ class Manager:
           m.restarts += 1
           self.say(f"restarting {m.cfg.name} (restart {m.restarts})")
           m.cpu_done, m.cpu_now = m.cpu_done + m.cpu_now, 0.0
-          self.spawn(m)
+          self.spawn(m, self.resume_args(m))
         continue
       m.exit_codes.append(rc)
+      self.check_config_error(m, rc)
       if m.cfg.drive and rc == 0:
         m.finished = True
         continue
-      if m.cfg.drive or m.restarts >= MAX_RESTARTS:
+      if not m.cfg.restartable or m.restarts >= MAX_RESTARTS:
         self.say(f"{m.cfg.name} exited with {rc}: {self.last_line(m)}; not restarted")
         m.finished = True
         continue
       delay = BACKOFF_S[min(m.restarts, len(BACKOFF_S) - 1)]
       m.restart_at = now + delay
       self.say(f"{m.cfg.name} exited with {rc}: {self.last_line(m)}; restart in {delay} s")
-    camerad = next((m for m in self.procs if m.cfg.name == "camerad"), None)
-    return camerad is None or camerad.finished
+    drive = [m for m in self.procs if m.cfg.drive and m.cfg.resumes]
+    return not drive or all(m.finished for m in drive)
+
+  def resume_args(self, m: Managed) -> list[str]:
+    if m.cfg.resumes and self.heard is not None and self.heard.last_frame_id >= 0:
+      return ["--first-frame", str(self.heard.last_frame_id + 1)]
+    return []
+
+  # --- liveness ---
+
+  def hang_timeout(self, m: Managed) -> float:
+    periods = HANG_PERIODS / SERVICES[m.cfg.publishes].frequency if m.cfg.publishes else 0.0
+    return max(HANG_MIN_S, periods) + m.cfg.may_wait(self.cfg)
+
+  def hang_reason(self, m: Managed, now: float) -> str | None:
+    if m.proc_state() == "T":  # stopped (SIGSTOP, a debugger): it answers nothing
+      m.stopped_since = m.stopped_since or now
+      if now - m.stopped_since > HANG_MIN_S:
+        return f"stopped for {now - m.stopped_since:.1f} s"
+    else:
+      m.stopped_since = 0.0
+    since = m.started_at if not m.cfg.drive else max(m.started_at, self.drive_started)
+    if not since or now - since < STARTUP_GRACE_S:
+      return None
+    timeout = self.hang_timeout(m)
+    if m.cfg.publishes:
+      last_out = max(self.heard.last[m.cfg.publishes], since)
+      fed = m.cfg.fed_by is None or now - self.heard.last[m.cfg.fed_by] < timeout
+      if fed and now - last_out > timeout:
+        return f"published no {m.cfg.publishes} for {now - last_out:.1f} s"
+    if m.cfg.writes is not None:
+      folder = m.cfg.writes(self.cfg)
+      newest = max((p.stat().st_mtime for p in folder.glob("*")), default=0.0) if folder.is_dir() else 0.0
+      idle = time.time() - max(newest, time.time() - (now - since))
+      if idle > timeout:
+        return f"wrote nothing into {folder} for {idle:.1f} s"
+    return None
+
+  def check_liveness(self) -> None:
+    self.heard.update()
+    now = time.monotonic()
+    for m in self.procs:
+      if m.finished or m.restart_at or not m.running:
+        continue
+      reason = self.hang_reason(m, now)
+      if reason:
+        m.hangs += 1
+        self.say(f"{m.cfg.name} hangs ({reason}): killed, to be restarted")
+        with contextlib.suppress(ProcessLookupError):
+          os.killpg(m.proc.pid, signal.SIGKILL)
+        m.proc.wait()
+
+  # --- state and stopping ---
 
   def publish_state(self) -> None:
     msg = new_message("managerState")
@@ -149,22 +287,25 @@ class Manager:
     for out, m in zip(ps, self.procs, strict=True):
       m.sample_cpu()
       out.cpuSeconds = m.cpu_seconds
-      running = m.proc is not None and m.proc.poll() is None
-      out.name, out.pid, out.running, out.restarts = m.cfg.name, m.proc.pid if m.proc else 0, running, m.restarts
+      out.name, out.pid, out.running, out.restarts = m.cfg.name, m.proc.pid if m.proc else 0, m.running, m.restarts
       out.exitCode = m.exit_codes[-1] if m.exit_codes else 0
+      out.hangs = m.hangs
     self.pm.send("managerState", msg)
 
   def stop(self, names: list[str] | None = None, timeout: float = 5.0) -> None:
-    targets = [m for m in self.procs if (names is None or m.cfg.name in names) and m.proc and m.proc.poll() is None]
+    targets = [m for m in self.procs if (names is None or m.cfg.name in names) and m.running]
     for m in targets:
-      os.killpg(m.proc.pid, signal.SIGTERM)
+      for sig in (signal.SIGTERM, signal.SIGCONT):  # a stopped daemon must see its SIGTERM
+        with contextlib.suppress(ProcessLookupError):
+          os.killpg(m.proc.pid, sig)
     deadline = time.monotonic() + timeout
     for m in targets:
       try:
         m.proc.wait(max(0.1, deadline - time.monotonic()))
       except subprocess.TimeoutExpired:
         self.say(f"{m.cfg.name} did not stop in {timeout} s: killed")
-        os.killpg(m.proc.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):
+          os.killpg(m.proc.pid, signal.SIGKILL)
         m.proc.wait()
 
   def cleanup(self) -> None:
@@ -176,60 +317,109 @@ class Manager:
         p.unlink() if not p.is_dir() else p.rmdir()
       d.rmdir()
 
+  def start_reaper(self) -> None:
+    self.reaper = subprocess.Popen(
+      [sys.executable, "-m", "runtime.lib.reaper", "--ipc-dir", str(ipc_dir(self.namespace)), "--shm-dir", str(SHM_DIR),
+       "--shm-prefix", f"dualpilot-{self.namespace}-", *(["--netns", self.netns] if self.netns else [])],
+      cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=sys.stderr, start_new_session=True, text=True)
+
+  def tell_reaper(self, line: str) -> None:
+    if self.reaper is not None and self.reaper.stdin is not None:
+      with contextlib.suppress(BrokenPipeError, ValueError):
+        self.reaper.stdin.write(line + "\n")
+        self.reaper.stdin.flush()
+
   # --- a run ---
 
   def run(self, on_ready=None) -> int:
+    """0 when the drive played to its end; 1 on a configuration error, EXIT_DEADLINE when the drive
+    passed its deadline, 128 + the signal when stopped by one. The log is kept in every case."""
     cfg = self.cfg
     cfg.out.mkdir(parents=True, exist_ok=True)
     self.stderr_dir.mkdir(exist_ok=True)
     os.environ[NAMESPACE_ENV] = self.namespace
-    self.pm = PubMaster(["managerState"])
+    runtime_dir(self.namespace)
+    self.start_reaper()
+    previous = {sig: signal.signal(sig, self._on_signal) for sig in STOP_SIGNALS}
+    self.on_ready = on_ready
+    rc = 0
+    try:
+      self.pm = PubMaster(["managerState"])
+      rc = self.play()
+    except RunFailed as e:
+      self.say(f"stopping the run: {e}")
+      rc = 1
+    finally:
+      for sig, handler in previous.items():
+        signal.signal(sig, handler)
+      self.stop()
+      if self.heard is not None:
+        self.heard.close()
+      self.cleanup()
+      self.tell_reaper("done")
+      if self.reaper is not None:
+        self.reaper.stdin.close()
+        self.reaper.wait(5)
+    return rc
+
+  def play(self) -> int:
+    cfg = self.cfg
     enabled = [pc for pc in PROCS if pc.enabled(cfg)]
     daemons = [pc for pc in enabled if not pc.drive]
-    previous = signal.signal(signal.SIGINT, self._interrupt)
-    try:
-      self.start(daemons[:1])  # loggerd first: it must hear everything
-      self.wait_ready([daemons[0].name])
-      self.start(daemons[1:])
-      not_ready = self.wait_ready([pc.name for pc in daemons[1:]])
-      if not_ready:
-        self.say(f"not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(not_ready)}; the run goes on without them")
-      if on_ready is not None:
-        on_ready(self)
-      # the drive processes set up (video open, bus joined, subscribers connected), say ready, and
-      # wait for one start time: frames and CAN then keep the drive's relative timing
-      cfg.sync_file = ipc_dir(self.namespace) / "drive_start"
-      drive = [pc for pc in enabled if pc.drive]
+    self.heard = Heard({s for pc in enabled for s in (pc.publishes, pc.fed_by) if s})
+    self.start(daemons[:1])  # loggerd first: it must hear everything
+    self.wait_ready([daemons[0].name])
+    self.start(daemons[1:])
+    not_ready = self.wait_ready([pc.name for pc in daemons[1:]])
+    if not_ready and not self.interrupted:
+      self.say(f"not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(not_ready)}; the run goes on without them")
+    if self.on_ready is not None:
+      self.on_ready(self)
+    # the drive processes set up (video open, bus joined, subscribers connected), say ready, and
+    # wait for one start time: frames and CAN then keep the drive's relative timing
+    cfg.sync_file = ipc_dir(self.namespace) / "drive_start"
+    drive = [pc for pc in enabled if pc.drive]
+    if not self.interrupted:
       self.start(drive)
       late = self.wait_ready([pc.name for pc in drive])
-      if late:
+      if late and not self.interrupted:
         self.say(f"not ready: {', '.join(late)}; the drive starts without them")
       tmp = cfg.sync_file.with_suffix(".tmp")
-      tmp.write_text(str(time.monotonic_ns() + int(START_MARGIN_S * 1e9)))
+      create_private_file(tmp, str(time.monotonic_ns() + int(START_MARGIN_S * 1e9)).encode(), exclusive=True)
       tmp.rename(cfg.sync_file)  # whole, at once
-      next_state = time.monotonic()
-      while not self.interrupted:
-        if self.watch():
-          break
-        if time.monotonic() >= next_state:  # 2 Hz, on a fixed schedule
-          self.publish_state()
-          next_state += 0.5
-        time.sleep(0.02)
-      if self.interrupted:
-        self.say("interrupted: stopping")
+      self.drive_started = time.monotonic()
+    rc = self.drive_loop()
+    if not self.interrupted:
       time.sleep(0.5)  # the last frame's outputs travel through the stack
-      self.publish_state()
-      self.stop([m.cfg.name for m in self.procs if m.cfg.name != "loggerd"])
-      time.sleep(0.3)
-      self.stop(["loggerd"])  # last: it flushes what everyone said
-    finally:
-      signal.signal(signal.SIGINT, previous)
-      self.stop()
-      self.cleanup()
-    return 130 if self.interrupted else 0
+    self.publish_state()
+    self.stop([m.cfg.name for m in self.procs if m.cfg.name != "loggerd"])
+    time.sleep(0.3)
+    self.stop(["loggerd"])  # last: it flushes what everyone said
+    return rc
 
-  def _interrupt(self, *_) -> None:
-    self.interrupted = True
+  def drive_loop(self) -> int:
+    deadline = self.drive_started + self.cfg.drive_deadline()
+    next_state = next_watch = time.monotonic()
+    while not self.interrupted:
+      if self.watch():
+        return 0
+      now = time.monotonic()
+      if now >= next_watch:  # 10 Hz
+        self.check_liveness()
+        next_watch += 0.1
+      if now >= next_state:  # 2 Hz, on a fixed schedule
+        self.publish_state()
+        next_state += 0.5
+      if now > deadline:
+        self.say(f"the drive did not end within its deadline of {self.cfg.drive_deadline():.0f} s "
+                 f"(last frame published: {self.heard.last_frame_id}); stopping, the log is kept")
+        return EXIT_DEADLINE
+      time.sleep(0.02)
+    self.say(f"{signal.Signals(self.signal_received).name}: stopping")
+    return 128 + self.signal_received
+
+  def _on_signal(self, signum, _frame) -> None:
+    self.signal_received = signum
 
   def process(self, name: str) -> Managed | None:
     return next((m for m in self.procs if m.cfg.name == name), None)

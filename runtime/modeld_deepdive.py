@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from msgs.messaging import PubMaster, new_message
-from runtime.lib.daemon import exit_on_sigterm, mark_ready
+from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.model_contract import DEEPDIVE
 from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, load_model
 from runtime.lib.parse_deepdive import fill_plan, parse
@@ -22,7 +22,7 @@ DAEMON = "modeld_deepdive"
 
 
 def main(argv: list[str] | None = None) -> int:
-  exit_on_sigterm()
+  daemon_setup(DAEMON)
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   add_model_arguments(p, "deepdive")
   args = p.parse_args(argv)

@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from msgs.messaging import PubMaster, SubMaster, new_message
-from runtime.lib.daemon import exit_on_sigterm, mark_ready
+from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.model_contract import SUPERCOMBO
 from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, load_model
 from runtime.lib.parse_supercombo import HardBrakePredictor, fill_model, fill_odometry, parse
@@ -41,7 +41,7 @@ def traffic_convention(left_hand: bool) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> int:
-  exit_on_sigterm()
+  daemon_setup(DAEMON)
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   add_model_arguments(p, "supercombo")
   p.add_argument("--left-hand-traffic", action="store_true", help="the car drives on the left (RHD countries)")

@@ -17,7 +17,7 @@ from car.bus import DEFAULT_CAN, BusError, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from car.safety import SENDCAN_MAX_AGE, safety_for
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-from runtime.lib.daemon import exit_on_sigterm, fatal, mark_ready
+from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 
 DAEMON = "pandad"
 
@@ -131,7 +131,7 @@ class Pandad:
 
 
 def main(argv: list[str] | None = None) -> int:
-  exit_on_sigterm()
+  daemon_setup(DAEMON)
   Pandad(parse_args(argv)).run()
   return 0
 

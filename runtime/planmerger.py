@@ -13,12 +13,14 @@ from collections import deque
 import zmq
 
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-from runtime.lib.daemon import exit_on_sigterm, mark_ready
+from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.merge import MODES, MergePolicy, build_merged
+
+DAEMON = "planmerger"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-  p = argparse.ArgumentParser(prog="planmerger", description=__doc__)
+  p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   p.add_argument("--mode", choices=MODES, default="dual")
   p.add_argument("--wait-budget", type=float, default=0.030, help="s to wait for the same frame's OP-Deepdive plan")
   p.add_argument("--max-age", type=float, default=0.200, help="s: the oldest OP-Deepdive plan still usable")
@@ -75,10 +77,10 @@ class PlanMerger:
 
 
 def main(argv: list[str] | None = None) -> int:
-  exit_on_sigterm()
+  daemon_setup(DAEMON)
   args = parse_args(argv)
   merger = PlanMerger(args.mode, args.wait_budget, args.max_age)
-  mark_ready("planmerger")
+  mark_ready(DAEMON)
   while True:
     merger.step()
 

@@ -3,6 +3,11 @@
 `drive` processes play the logged drive and start last, together, at an agreed moment, once the
 others said they are ready; their exit 0 means the drive is over. `netns` processes touch the
 CAN bus and run inside the run's network namespace when it has one.
+
+Liveness: a process that `publishes` a service is hung when that service stays silent for
+HANG_PERIODS of its rate in the services table (at least HANG_MIN_S, plus the waits its own
+logic may add) while its input `fed_by` keeps coming; one that `writes` a folder is hung when
+nothing in it changes for HANG_MIN_S. The manager kills a hung process and restarts it.
 """
 from __future__ import annotations
 
@@ -29,10 +34,23 @@ class RunConfig:
   sync_file: Path | None = None       # the drive processes' start handshake (see runtime/lib/daemon.py)
   drive_t0: float = 0.0
   wait_budget: float | None = None
+  drive_seconds: float = 0.0          # of the drive that plays (after --seconds)
+  deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
+  lockstep_timeout: float = 5.0       # camerad's wait for each frame's plan in lockstep
 
   @property
   def log_dir(self) -> Path:
     return self.out / "log"
+
+  def drive_deadline(self) -> float:
+    """How long the drive may take before the run is stopped as stuck: realtime, its length at
+    the replay speed with a margin; lockstep, 4 frames a second at least (the real OP-Deepdive
+    runs about 30 a second here), plus room for a few restarts."""
+    if self.deadline is not None:
+      return self.deadline
+    if self.lockstep:
+      return 60.0 + self.drive_seconds * 20 / 4
+    return 30.0 + 1.5 * self.drive_seconds / self.speed
 
 
 @dataclass(frozen=True)
@@ -45,6 +63,12 @@ class ProcessConfig:
   netns: bool = False
   nice: int = 0  # the latency-critical light daemons preempt the two CPU-bound models (negative needs root)
   reads_frames: bool = False  # subscribes to roadCameraState: camerad waits for it before the first frame
+  publishes: str | None = None  # the service whose silence means it hangs
+  fed_by: str | None = None     # ... judged only while this service keeps coming
+  writes: Callable[[RunConfig], Path] | None = None  # the folder whose stillness means it hangs
+  may_wait: Callable[[RunConfig], float] = lambda c: 0.0  # s its logic may legitimately stay silent
+  restartable: bool = True
+  resumes: bool = False  # restarted with --first-frame after the last frame it published
 
 
 def _seconds(c: RunConfig) -> list[str]:
@@ -55,7 +79,7 @@ def _camerad(c: RunConfig) -> list[str]:
   # every reader of the frames must be connected before the first one: loggerd and the models
   readers = sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
   a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file), "--subscribers",
-       str(readers), *_seconds(c)]
+       str(readers), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c)]
   if c.lockstep:
     a.append("--lockstep")
   if c.can_mode == "log":
@@ -80,17 +104,22 @@ def _controlsd(c: RunConfig) -> list[str]:
 
 
 PROCS: list[ProcessConfig] = [
-  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5, reads_frames=True),
+  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5, reads_frames=True,
+                writes=lambda c: c.log_dir),
   ProcessConfig("pandad", "runtime.pandad", lambda c: ["--can", c.can, "--car", c.car],
-                enabled=lambda c: c.can_mode == "bus", netns=True, nice=-10),
-  ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10),
-  ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10),
+                enabled=lambda c: c.can_mode == "bus", netns=True, nice=-10, publishes="can"),
+  ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, publishes="carState"),
+  ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10, publishes="modelV2", fed_by="modelV2Supercombo",
+                may_wait=lambda c: c.wait_budget or 0.0),
   ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo",
-                lambda c: ["--model", str(c.supercombo), "--threads", str(c.threads)], reads_frames=True),
+                lambda c: ["--model", str(c.supercombo), "--threads", str(c.threads)], reads_frames=True,
+                publishes="modelV2Supercombo", fed_by="roadCameraState"),
   ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive",
                 lambda c: ["--model", str(c.deepdive), "--threads", str(c.threads)], enabled=lambda c: c.mode != "supercombo",
-                reads_frames=True),
-  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, nice=-10),
+                reads_frames=True, publishes="deepdivePlan", fed_by="roadCameraState"),
+  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, nice=-10, publishes="roadCameraState",
+                may_wait=lambda c: c.lockstep_timeout if c.lockstep else 0.0, resumes=True),
+  # its restart would replay the log from its start: a crash leaves the bus silent (controlsd alerts)
   ProcessConfig("can_replay", "tools.cli", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True,
-                nice=-10),
+                nice=-10, restartable=False),
 ]

@@ -11,8 +11,8 @@ W, H = 1164, 874
 
 SERVER = """
 import time, numpy as np
-from runtime.lib.daemon import exit_on_sigterm
-exit_on_sigterm()
+from runtime.lib.daemon import daemon_setup
+daemon_setup("test_server")
 from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 W, H = 1164, 874

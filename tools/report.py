@@ -88,7 +88,8 @@ def analyse(run_dir: Path) -> dict[str, Any]:
   processes = {}
   if events["managerState"]:
     for p in events["managerState"][-1].managerState.processes:
-      processes[p.name] = {"cpu_percent": 100.0 * p.cpuSeconds / duration, "restarts": p.restarts, "exit_code": p.exitCode}
+      processes[p.name] = {"cpu_percent": 100.0 * p.cpuSeconds / duration, "restarts": p.restarts, "exit_code": p.exitCode,
+                         "hangs": p.hangs}
   replay = events["cameraReplayState"][-1].cameraReplayState if events["cameraReplayState"] else None
   return {
     "run": str(run_dir), "duration_s": duration, "frames": len(eof), "stand_in_weights": stand_in,

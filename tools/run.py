@@ -9,6 +9,7 @@ from car.bus import vcan0_exists
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from runtime.lib.merge import MODES
 from runtime.process_config import RunConfig
+from tools.lib.argtypes import non_negative_float, positive_float, positive_int
 from tools.lib.comma2k19 import DriveError, Segment
 
 UDP_GROUP = "udp_multicast:239.74.163.2"
@@ -20,15 +21,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--mode", choices=MODES, default="dual")
   timing = p.add_mutually_exclusive_group()
   timing.add_argument("--lockstep", action="store_true", help="no frame lost: each frame waits for the last one's plan")
-  timing.add_argument("--speed", type=float, default=1.0, help="realtime replay speed")
+  timing.add_argument("--speed", type=positive_float, default=1.0, help="realtime replay speed")
   p.add_argument("--can", default="auto", help="auto | log | socketcan:vcan0 | udp_multicast:GROUP")
   p.add_argument("--car", default="auto", help=f"opendbc platform; auto: the drive's CAR file, else {DEFAULT_CAR}")
   p.add_argument("--supercombo", type=Path, default=None, help="supercombo.onnx (default: full stand-in)")
   p.add_argument("--deepdive", type=Path, default=None, help="deepdive.onnx (default: full stand-in)")
-  p.add_argument("--seconds", type=float, default=None)
+  p.add_argument("--seconds", type=positive_float, default=None)
+  p.add_argument("--deadline", type=positive_float, default=None,
+                 help="s the drive may take before the run is stopped as stuck (default: from its length and speed)")
   p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state")
-  p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per model")
-  p.add_argument("--wait-budget", type=float, default=None, help="planmerger's wait for the same frame's plan (s)")
+  p.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads per model")
+  p.add_argument("--wait-budget", type=non_negative_float, default=None, help="planmerger's wait for the same frame's plan (s)")
   p.add_argument("--quiet", action="store_true")
 
 
@@ -45,6 +48,9 @@ def resolve(args: argparse.Namespace) -> RunConfig:
                   supercombo=args.supercombo or models["supercombo"], deepdive=args.deepdive or models["deepdive"],
                   seconds=args.seconds, engage=args.engage, threads=args.threads, drive_t0=float(seg.frame_times[0]))
   cfg.wait_budget = args.wait_budget if args.wait_budget is not None else (10.0 if args.lockstep else None)
+  times = seg.frame_times
+  cfg.drive_seconds = float(times[-1] - times[0]) if args.seconds is None else min(args.seconds, float(times[-1] - times[0]))
+  cfg.deadline = args.deadline
   return cfg
 
 
@@ -92,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
   finally:
     if ns:
       netns.delete(ns)
+  if rc == 1:  # a configuration error: the manager said which daemon and why
+    print(f"run: failed; what was recorded is in {cfg.log_dir}", file=sys.stderr)
+    return rc
   report = write_report(cfg.out)
   if not args.quiet:
     print_summary(report)

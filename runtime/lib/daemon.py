@@ -1,39 +1,72 @@
-"""What every daemon shares: turning SIGTERM into a clean exit, and a one-line fatal error."""
+"""What every daemon shares: a clean exit on SIGTERM, one-line fatal errors with an exit code
+that tells the manager whether a restart can help, ready marks and the drive start handshake."""
 from __future__ import annotations
 
+import ctypes
+import os
 import signal
 import sys
+import time
+from pathlib import Path
 from typing import NoReturn
 
+# The exit code of a daemon that cannot start because of its inputs (a model file that fails its
+# contract, an unknown car, a missing video, no bus): restarting cannot help, so the manager
+# stops the run and shows the reason. sysexits.h's EX_CONFIG.
+EXIT_CONFIG = 78
+EXIT_TRANSIENT = 1
 
-def exit_on_sigterm() -> None:
-  """SIGTERM raises SystemExit, so atexit handlers (shared-memory cleanup, log flush) run."""
+PR_SET_PDEATHSIG = 1
+
+
+def daemon_setup(daemon: str) -> None:
+  """SIGTERM raises SystemExit, so atexit handlers (shared-memory cleanup, log flush) run; an
+  unsafe runtime folder ends the daemon in one line as a configuration error."""
   signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+  default_hook = sys.excepthook
+
+  def hook(kind, value, tb) -> None:
+    from msgs.messaging import UnsafeRuntimeDir
+    if issubclass(kind, UnsafeRuntimeDir):
+      print(f"{daemon}: {value}", file=sys.stderr, flush=True)
+      os._exit(EXIT_CONFIG)
+    default_hook(kind, value, tb)
+
+  sys.excepthook = hook
 
 
-def fatal(daemon: str, message: str, code: int = 1) -> NoReturn:
+def fatal(daemon: str, message: str, code: int = EXIT_CONFIG) -> NoReturn:
   print(f"{daemon}: {message}", file=sys.stderr, flush=True)
   sys.exit(code)
 
 
-def ready_path(daemon: str):
+def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> None:
+  """For a child between fork and exec: the kernel sends `sig` when the parent dies, even of
+  SIGKILL, so no daemon outlives its manager. Survives exec (not of set-uid programs)."""
+  libc = ctypes.CDLL(None, use_errno=True)
+  libc.prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0)
+  if os.getppid() != parent_pid:  # the parent died before prctl took effect
+    os.kill(os.getpid(), sig)
+
+
+def ready_path(daemon: str) -> Path:
   from msgs.messaging import ipc_dir
   return ipc_dir() / "ready" / daemon
 
 
 def mark_ready(daemon: str) -> None:
   """Tell the manager this daemon finished starting (models loaded, sockets connected)."""
+  from msgs.messaging import create_private_file, private_dir, runtime_dir
+  runtime_dir()
   path = ready_path(daemon)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  path.touch()
+  private_dir(path.parent)
+  create_private_file(path)
 
 
 def wait_for_start(sync_file: str | None, daemon: str, timeout: float = 120.0) -> int:
   """The drive processes' start handshake: say ready, then wait for the manager to write the
   monotonic ns at which the drive starts into `sync_file` (once every drive process is ready).
   Without a sync file: now."""
-  import time
-  from pathlib import Path
   if not sync_file:
     return time.monotonic_ns()
   mark_ready(daemon)
@@ -46,4 +79,4 @@ def wait_for_start(sync_file: str | None, daemon: str, timeout: float = 120.0) -
     except (FileNotFoundError, ValueError):
       pass
     time.sleep(0.002)
-  fatal(daemon, f"no start time in {sync_file} after {timeout:.0f} s")
+  fatal(daemon, f"no start time in {sync_file} after {timeout:.0f} s", EXIT_TRANSIENT)

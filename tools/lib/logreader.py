@@ -1,16 +1,36 @@
 """Reader of dualpilot logs (loggerd's segments): Events in the order they were recorded.
 
-Tolerant of what a crash leaves: a segment cut mid-flush is read up to its last whole zstd
-frame, malformed events are skipped, and both are reported once on stderr.
+A segment is a series of independent zstd frames, each holding whole Events and carrying a
+checksum. The reader is tolerant of what a crash or a bad disk leaves: a damaged frame is
+skipped and reading resynchronises at the next intact one; a cut-off last frame is read up to
+its last whole frame; events that fail validation are skipped. Each is reported on stderr, once
+per segment, with what was skipped.
 """
 from __future__ import annotations
 
 import sys
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import zstandard as zstd
+
+from msgs.messaging import MalformedMessage, decode_event, message_length
+
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+
+
+@dataclass
+class Damage:
+  """What reading a segment had to skip."""
+  bytes_skipped: int = 0
+  frames_skipped: int = 0
+  events_skipped: int = 0
+  notes: list[str] = field(default_factory=list)
+
+  def __bool__(self) -> bool:
+    return bool(self.bytes_skipped or self.events_skipped)
 
 
 def segments(log_dir: str | Path) -> list[Path]:
@@ -23,42 +43,67 @@ def segments(log_dir: str | Path) -> list[Path]:
   return found
 
 
-def _decompress_frames(data: bytes, name: str) -> bytes:
-  """Every whole zstd frame of `data`; a cut-off last frame is dropped (and said)."""
-  out, pos = [], 0
-  while pos < len(data):
-    try:
-      dobj = zstd.ZstdDecompressor().decompressobj()
-      chunk = dobj.decompress(data[pos:])
-      if not dobj.eof:
-        raise zstd.ZstdError("frame cut off")
-      out.append(chunk)
-      used = len(data) - pos - len(dobj.unused_data)
-      pos += used
-    except zstd.ZstdError:
-      print(f"logreader: {name}: last {len(data) - pos} bytes are not a whole zstd frame (cut off by a crash?); "
-            f"read up to them", file=sys.stderr)
-      break
-  return b"".join(out)
-
-
-def _split_events(raw: bytes, name: str) -> Iterator[Any]:
-  from msgs.schema import log
+def _one_frame(data: bytes, pos: int) -> tuple[bytes, int] | None:
+  """The zstd frame at `pos` decompressed, and where it ends; None when it is damaged or cut off."""
   try:
-    for msg in log.Event.read_multiple_bytes(raw, traversal_limit_in_words=2**63):
-      try:
-        getattr(msg, msg.which())
-      except Exception:  # an event of a schema this reader does not know: skip it
-        continue
-      yield msg
-  except Exception as e:  # capnp raises KjException on a cut-off message at the end
-    print(f"logreader: {name}: stops at a malformed event ({str(e).splitlines()[0][:120]})", file=sys.stderr)
+    dobj = zstd.ZstdDecompressor().decompressobj()
+    out = dobj.decompress(data[pos:])
+  except zstd.ZstdError:
+    return None
+  if not dobj.eof:
+    return None
+  return out, len(data) - len(dobj.unused_data)
+
+
+def decompress_frames(data: bytes, damage: Damage) -> Iterator[bytes]:
+  """Every intact zstd frame of `data`; damaged stretches are skipped up to the next intact frame."""
+  pos = 0
+  while pos < len(data):
+    got = _one_frame(data, pos) if data.startswith(ZSTD_MAGIC, pos) else None
+    if got is not None:
+      yield got[0]
+      pos = got[1]
+      continue
+    nxt = data.find(ZSTD_MAGIC, pos + 1)
+    while nxt != -1 and _one_frame(data, nxt) is None:  # a magic inside damaged bytes is no frame
+      nxt = data.find(ZSTD_MAGIC, nxt + 1)
+    end = len(data) if nxt == -1 else nxt
+    damage.frames_skipped += 1
+    damage.bytes_skipped += end - pos
+    damage.notes.append(f"bytes {pos}-{end} damaged or cut off" + ("" if nxt == -1 else "; resumed at the next intact frame"))
+    pos = end
+
+
+def split_events(raw: bytes, damage: Damage) -> Iterator[Any]:
+  """The Events of one decompressed frame, each validated as a bus message is."""
+  pos, view = 0, memoryview(raw)
+  while pos < len(raw):
+    n = message_length(view, pos)
+    if n is None:
+      damage.events_skipped += 1
+      damage.notes.append(f"{len(raw) - pos} bytes at the end of a frame are not a whole event")
+      return
+    try:
+      yield decode_event(bytes(view[pos:pos + n]))
+    except MalformedMessage as e:
+      damage.events_skipped += 1
+      damage.notes.append(f"malformed event skipped ({e})")
+    pos += n
+
+
+def read_segment(path: Path, damage: Damage | None = None) -> Iterator[Any]:
+  damage = Damage() if damage is None else damage
+  for raw in decompress_frames(path.read_bytes(), damage):
+    yield from split_events(raw, damage)
+  if damage:
+    first = damage.notes[0] if damage.notes else ""
+    print(f"logreader: {path.name}: skipped {damage.bytes_skipped} damaged bytes ({damage.frames_skipped} frames) and "
+          f"{damage.events_skipped} events; read the rest (first: {first})", file=sys.stderr)
 
 
 def read_log(log_dir: str | Path, services: Iterable[str] | None = None) -> Iterator[Any]:
   wanted = set(services) if services is not None else None
   for seg in segments(log_dir):
-    raw = _decompress_frames(seg.read_bytes(), seg.name)
-    for ev in _split_events(raw, seg.name):
+    for ev in read_segment(seg):
       if wanted is None or ev.which() in wanted:
         yield ev

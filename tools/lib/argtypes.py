@@ -1,0 +1,22 @@
+"""argparse value types that refuse nonsense in argparse's own one-line error."""
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def _number(kind, test, what: str):
+  def parse(text: str):
+    try:
+      value = kind(text)
+    except ValueError:
+      raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and test(value)):
+      raise argparse.ArgumentTypeError(f"{text!r}: must be {what}")
+    return value
+  return parse
+
+
+positive_float = _number(float, lambda v: v > 0, "greater than 0")
+non_negative_float = _number(float, lambda v: v >= 0, "0 or more")
+positive_int = _number(int, lambda v: v > 0, "a whole number greater than 0")
