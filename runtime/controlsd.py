@@ -94,9 +94,12 @@ class Controlsd:
     md = self.sm["modelV2"]
     fresh = self.sm.seen["modelV2"] and (self.args.lockstep or time.monotonic() - self.sm.recv_time["modelV2"] < self.args.plan_timeout)
     plan = Plan.from_model(md) if fresh else None
+    finite = plan is None or plan.finite()
+    if not finite:
+      plan = None
     v_ego = cs.vEgo
     fcw = plan is not None and forward_collision_warning(plan, v_ego)
-    alerts = self.alerts(cs, plan is not None, self.sm.valid["modelV2"], md.frameDropPerc, fcw)
+    alerts = self.alerts(cs, plan is not None or not finite, self.sm.valid["modelV2"] and finite, md.frameDropPerc, fcw)
     state = self.engagement.update(cs.cruiseState.enabled, cs.brakePressed, alerts)
     enabled = state == "enabled"
     desire = self.lane_change.update(enabled, v_ego, cs.leftBlinker, cs.rightBlinker,

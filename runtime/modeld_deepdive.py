@@ -14,7 +14,7 @@ import numpy as np
 from msgs.messaging import PubMaster, new_message
 from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.model_contract import DEEPDIVE
-from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, load_model
+from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, finite_or_zeros, load_model
 from runtime.lib.parse_deepdive import fill_plan, parse
 from runtime.lib.preprocess import DeepdiveInput
 
@@ -38,12 +38,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     out = model.run({"input_imgs": imgs, "hidden_state": hidden})
     t_exec = time.perf_counter() - t0
-    hidden = out["hidden_state_out"].astype(np.float32)
+    hidden, hidden_ok = finite_or_zeros(out["hidden_state_out"].astype(np.float32))  # zeros: a fresh GRU state
+    raw, raw_ok = finite_or_zeros(out["plan"])
+    parsed = parse(raw)
 
-    msg = new_message("deepdivePlan", valid=loop.valid(frame))
+    msg = new_message("deepdivePlan", valid=loop.valid(frame) and hidden_ok and raw_ok and parsed.finite())
     dp = msg.deepdivePlan
     loop.fill_header(dp, frame, t_exec, t_pre, model.stand_in)
-    fill_plan(dp, parse(out["plan"]))
+    fill_plan(dp, parsed)
     pm.send("deepdivePlan", msg)
   return 0
 

@@ -13,7 +13,7 @@ import numpy as np
 from msgs.messaging import PubMaster, SubMaster, new_message
 from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.model_contract import SUPERCOMBO
-from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, load_model
+from runtime.lib.modeld_loop import FrameLoop, add_model_arguments, finite_or_zeros, load_model
 from runtime.lib.parse_supercombo import HardBrakePredictor, fill_model, fill_odometry, parse
 from runtime.lib.preprocess import SupercomboInput
 from runtime.lib.supercombo_layout import DESIRE_LEN
@@ -64,10 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     out = model.run({"input_imgs": imgs, "desire": desire.update(controls["controlsState"].desire),
                      "traffic_convention": traffic, "initial_state": state})["outputs"]
     t_exec = time.perf_counter() - t0
+    out, finite = finite_or_zeros(out)  # zeros also reset the recurrent state
     parsed = parse(out)
     state = parsed.state[None].astype(np.float32)  # the recurrent state feeds the next frame
 
-    valid = loop.valid(frame)
+    valid = loop.valid(frame) and finite and parsed.finite()
     msg = new_message("modelV2Supercombo", valid=valid)
     md = msg.modelV2Supercombo
     loop.fill_header(md, frame, t_exec, t_pre, model.stand_in)

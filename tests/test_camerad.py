@@ -92,6 +92,6 @@ def test_missing_video_fails_at_start_in_one_line(tmp_path, synth_drive_10s):
   (seg / "video.hevc").unlink()
   p = _camerad(seg)
   _, err = p.communicate(timeout=30)
-  assert p.returncode == 1
+  assert p.returncode == 78  # EX_CONFIG: the manager does not restart it
   lines = err.strip().splitlines()
   assert len(lines) == 1 and "video.hevc: missing" in lines[0]

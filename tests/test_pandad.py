@@ -188,7 +188,7 @@ def test_missing_socketcan_is_one_clear_line(netns):
     pytest.skip("this kernel has SocketCAN")
   r = subprocess.run(in_netns(netns, sys.executable, "-m", "runtime.pandad", "--can", "socketcan:vcan0"), cwd=REPO,
                      capture_output=True, text=True, timeout=60)
-  assert r.returncode == 1
+  assert r.returncode == 78  # a configuration error: not restarted
   lines = r.stderr.strip().splitlines()
   assert len(lines) == 1 and "no SocketCAN" in lines[0] and "ip link add dev vcan0 type vcan" in lines[0]
   assert "--can udp_multicast" in lines[0]

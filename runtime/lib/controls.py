@@ -38,6 +38,12 @@ class Plan:
   hard_brake: bool = False
   lane_change_prob: float = 0.0
 
+  def finite(self) -> bool:
+    """A model that produced NaN or inf gives no plan to act on (controlsd alerts, never crashes)."""
+    arrays = (self.yaw, self.yaw_rate, self.vel_x, self.acc_x)
+    return all(np.isfinite(a).all() for a in arrays) and np.isfinite([self.lead_prob, self.lead_x, self.lead_v,
+                                                                      self.lane_change_prob]).all()
+
   @classmethod
   def from_model(cls, md) -> Plan | None:
     if len(md.position.x) != len(T_IDXS):

@@ -47,6 +47,14 @@ def load_model(daemon: str, path: str, contract: Contract, threads: int) -> Mode
   return model
 
 
+def finite_or_zeros(raw: np.ndarray) -> tuple[np.ndarray, bool]:
+  """A model output with NaN or inf (a broken model file, overflowing weights) becomes zeros, and
+  the daemon publishes it as invalid: downstream sees an invalid plan, never a NaN."""
+  if np.isfinite(raw).all():
+    return raw, True
+  return np.zeros_like(raw), False
+
+
 @dataclass
 class Frame:
   buf: VisionBuf

@@ -17,18 +17,26 @@ class DeepdiveOutput:
   probs: np.ndarray         # (5,) softmax of the class logits
   trajectories: np.ndarray  # (5, 33, 3) x forward, y, z in metres
   best: int
+  all_finite: bool = True  # False: the raw output overflowed; trajectories were zeroed there
 
   @property
   def plan(self) -> np.ndarray:
     return self.trajectories[self.best]
+
+  def finite(self) -> bool:
+    return self.all_finite
 
 
 def parse(raw: np.ndarray) -> DeepdiveOutput:
   raw = np.asarray(raw, np.float64).reshape(-1)
   logits = raw[:M]
   traj = raw[M:].reshape(M, TRAJECTORY_SIZE, 3)
-  xyz = np.stack([np.exp(traj[..., 0]), np.sinh(traj[..., 1]), traj[..., 2]], axis=-1)
-  return DeepdiveOutput(softmax(logits).astype(np.float32), xyz.astype(np.float32), int(np.argmax(logits)))
+  with np.errstate(over="ignore"):  # an overflow is caught by finite(): the plan is published invalid
+    xyz = np.stack([np.exp(traj[..., 0]), np.sinh(traj[..., 1]), traj[..., 2]], axis=-1).astype(np.float32)
+  probs = softmax(logits).astype(np.float32)
+  finite = bool(np.isfinite(xyz).all() and np.isfinite(probs).all())
+  return DeepdiveOutput(np.nan_to_num(probs), np.nan_to_num(xyz, nan=0.0, posinf=0.0, neginf=0.0), int(np.argmax(logits)),
+                        finite)
 
 
 def fill_plan(dp, o: DeepdiveOutput) -> None:

@@ -72,6 +72,11 @@ class SupercomboOutput:
   pose_std: np.ndarray        # (6,)
   state: np.ndarray           # (512,) recurrent state for the next frame
 
+  def finite(self) -> bool:
+    """Everything a consumer computes with is finite (lane_line_t is NaN beyond the plan by design)."""
+    return all(np.isfinite(a).all() for a in (self.plan, self.plan_std, self.lane_lines, self.road_edges, self.leads,
+                                              self.lead_stds, self.lead_probs, self.desire_state, self.pose))
+
 
 def plan_t_from_x(plan_x: np.ndarray) -> np.ndarray:
   """When the plan reaches each of X_IDXS (driving.cc's plan_t_arr): NaN beyond its reach,
@@ -92,7 +97,11 @@ def plan_t_from_x(plan_x: np.ndarray) -> np.ndarray:
 
 
 def parse(out: np.ndarray) -> SupercomboOutput:
-  out = np.asarray(out, np.float32).reshape(-1)
+  with np.errstate(over="ignore"):  # exp of a huge output: inf, caught by SupercomboOutput.finite()
+    return _parse(np.asarray(out, np.float32).reshape(-1))
+
+
+def _parse(out: np.ndarray) -> SupercomboOutput:
   plans = out[:PLAN_MHP_N * PLAN_MHP_GROUP_SIZE].reshape(PLAN_MHP_N, PLAN_MHP_GROUP_SIZE)
   weights = plans[:, -1]
   best = int(np.argmax(weights))

@@ -9,6 +9,7 @@ import av
 import numpy as np
 
 from tools.lib.comma2k19 import DriveError, VideoFrame
+from tools.lib.hevc import display_order
 
 
 def yuv420p_to_nv12(frame: av.VideoFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -23,34 +24,57 @@ def yuv420p_to_nv12(frame: av.VideoFrame) -> tuple[np.ndarray, np.ndarray]:
 
 
 def decode_nv12(path: Path, start: int = 0) -> Iterator[VideoFrame]:
-  """Every frame of a raw HEVC file in order. A packet that fails to decode yields a frame with
-  y=None and the error, so the frame numbers after it stay right; decoding goes on."""
+  """Every frame of a raw HEVC file in display order, numbered by its place in the stream (its
+  POC, see tools/lib/hevc.py), not by how many frames the decoder returned: a picture that
+  cannot be decoded, or that the decoder drops, yields a frame with y=None and the reason, and
+  the frames after it keep their numbers."""
   try:
     container = av.open(str(path), format="hevc")
   except (av.error.FFmpegError, OSError) as e:
     raise DriveError(f"{path}: cannot open as raw HEVC ({e})") from None
-  index = 0
   try:
     stream = container.streams.video[0]
     stream.thread_type = "AUTO"
-    for packet in container.demux(stream):
-      try:
-        decoded = packet.decode()
-      except av.error.FFmpegError as e:
-        if packet.size:  # a packet that held a frame we could not decode
-          if index >= start:
-            yield VideoFrame(index, None, None, f"frame {index}: {e}")
-          index += 1
-        continue
-      for frame in decoded:
-        if index >= start:
-          y, uv = yuv420p_to_nv12(frame)
-          yield VideoFrame(index, y, uv)
-        index += 1
-  except av.error.FFmpegError as e:
-    yield VideoFrame(index, None, None, f"frame {index}: stream ends in error ({e})")
+    try:
+      packets = [p for p in container.demux(stream) if p.size]
+    except av.error.FFmpegError as e:
+      raise DriveError(f"{path}: not a readable raw HEVC stream ({e})") from None
+    order = display_order([bytes(p) for p in packets])
+    total = max((o + 1 for o in order if o is not None), default=0)
+    if packets and not total:
+      raise DriveError(f"{path}: no HEVC picture in it (not a raw .hevc video?)")
+    expected, errors = 0, {}
+    for dts, (packet, number) in enumerate(zip(packets, order, strict=True)):
+      packet.dts, packet.pts = dts, number if number is not None else -1
+      for frame in _decode(stream.codec_context, packet, number, errors):
+        yield from _lost(expected, frame.pts, start, errors)
+        expected = max(expected, frame.pts + 1)
+        if frame.pts >= start:
+          yield VideoFrame(frame.pts, *yuv420p_to_nv12(frame))
+    for frame in _decode(stream.codec_context, None, None, errors):  # what the decoder still holds
+      yield from _lost(expected, frame.pts, start, errors)
+      expected = max(expected, frame.pts + 1)
+      if frame.pts >= start:
+        yield VideoFrame(frame.pts, *yuv420p_to_nv12(frame))
+    yield from _lost(expected, total, start, errors)
   finally:
     container.close()
+
+
+def _decode(codec, packet, number: int | None, errors: dict[int, str]) -> list:
+  """Frames the decoder returns for this packet (None: flush), only those with a known place."""
+  try:
+    frames = codec.decode(packet)
+  except av.error.FFmpegError as e:
+    if number is not None:
+      errors[number] = str(e)
+    return []
+  return [f for f in frames if f.pts is not None and f.pts >= 0]
+
+
+def _lost(expected: int, upto: int, start: int, errors: dict[int, str]) -> Iterator[VideoFrame]:
+  for i in range(max(expected, start), upto):
+    yield VideoFrame(i, None, None, f"frame {i}: {errors.get(i, 'lost: the decoder returned no picture for it')}")
 
 
 class HevcWriter:
