@@ -54,6 +54,11 @@ class CanBus:
   lock: threading.Lock = field(default_factory=threading.Lock)  # pandad sends and receives in two threads
   sends: int = 0
 
+  @property
+  def channels(self) -> int | None:
+    """How many panda buses it carries: one per socketcan channel; None on a shared bus (any)."""
+    return None if self.shared else len(self.buses)
+
   def send(self, address: int, dat: bytes, bus: int) -> None:
     msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
     if self.shared:  # expect the echo before sending: it can come back before send() returns
@@ -64,6 +69,9 @@ class CanBus:
         if self.sends % 1000 == 0:  # forget echoes that never came
           for key in [k for k, times in self.own.items() if now - times[-1] > OWN_ECHO_S]:
             del self.own[key]
+    if not self.shared and bus >= len(self.buses):
+      raise BusError(f"{self.spec}: no channel for bus {bus} (it has {len(self.buses)}); name one per bus, "
+                     f"e.g. socketcan:vcan0,vcan1,vcan2")
     (self.buses[0] if self.shared else self.buses[bus]).send(msg)
 
   def _is_own(self, key: tuple[int, bytes, int]) -> bool:

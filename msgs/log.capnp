@@ -281,6 +281,7 @@ struct ControlsState {
   cumLagMs @15 :Float32;
   loopTimeMs @17 :Float32;      # how long this 100 Hz step took, CAN parse to sendcan
   desire @16 :UInt8;            # openpilot's Desire: 0 none, 3 laneChangeLeft, 4 laneChangeRight
+  malformedMessages @18 :UInt32;  # can / modelV2 frames that were not whole, in-bounds Events
 
   enum OpenpilotState {
     disabled @0;
@@ -317,6 +318,7 @@ struct PandaState {
   sendcanStale @9 :UInt32;
   busChannel @10 :Text;
   blockedAddresses @11 :List(UInt32);
+  malformedMessages @12 :UInt32;  # sendcan / carControl frames that were not whole, in-bounds Events
 }
 
 # --- manager ------------------------------------------------------------------------------------

@@ -66,10 +66,15 @@ class VisionIpcServer:
     uv_offset, buf_size = nv12_size(width, height)
     total = HEADER_SIZE + num_buffers * buf_size
     self.path.unlink(missing_ok=True)  # a killed server's segment: replace it, never pile up
-    fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+    fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
     try:
       os.ftruncate(fd, total)
+      # reserve the pages now: on a full /dev/shm a sparse segment would SIGBUS at the first frame
+      os.posix_fallocate(fd, 0, total)
       mm = mmap.mmap(fd, total)
+    except OSError:
+      self.path.unlink(missing_ok=True)
+      raise
     finally:
       os.close(fd)
     np.ndarray((8,), np.uint64, buffer=mm)[:6] = [MAGIC, num_buffers, width, height, uv_offset, buf_size]

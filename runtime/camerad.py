@@ -14,7 +14,7 @@ import threading
 import time
 
 from msgs.messaging import PubMaster, SubMaster, new_message
-from msgs.visionipc import VisionIpcServer
+from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.constants import MODEL_FREQ
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
@@ -165,9 +165,15 @@ def main(argv: list[str] | None = None) -> int:
     seg = Segment(args.drive)
     if not seg.has_video():
       raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {args.drive}`")
+    replay = Replay(seg, args)
   except DriveError as e:
     fatal(DAEMON, str(e))
-  Replay(seg, args).run()
+  except OSError as e:  # /dev/shm full or not ours: the frame ring cannot be made
+    fatal(DAEMON, f"cannot create the frame ring in {SHM_DIR} ({e.strerror or e}); free space there or set DUALPILOT_SHM_DIR")
+  try:
+    replay.run()
+  except DriveError as e:  # the video turned out unreadable
+    fatal(DAEMON, str(e))
   return 0
 
 

@@ -55,12 +55,14 @@ class Controlsd:
     self.sm = SubMaster(["modelV2"], conflate=True)
     self.pm = PubMaster(["carState", "carControl", "controlsState", "sendcan"])
     self.curvature = 0.0
+    self.malformed = 0
     self.last_can_time = 0.0
     self.last_can_mono = 0
     self.start = time.monotonic()
 
   def read_can(self):
-    events, _ = drain_sock(self.can_sock, "can")
+    events, bad = drain_sock(self.can_sock, "can")
+    self.malformed += bad
     cs = None
     for ev in events:  # every batch, in order: the parsers judge counters and timing per message
       frames = [(f.address, bytes(f.dat), f.src) for f in ev.can if f.src < 128]
@@ -149,6 +151,7 @@ class Controlsd:
     st.modelFrameId, st.modelMonoTime, st.cumLagMs = md.frameId, model_mono, rk.lag * 1e3
     st.planSource = md.provenance.source
     st.loopTimeMs = (time.perf_counter() - t_start) * 1e3
+    st.malformedMessages = self.malformed + self.sm.malformed["modelV2"]
     if alerts:
       top = max(alerts, key=lambda al: (al.status == "critical", al.disengage))
       st.alertText1, st.alertText2, st.alertType, st.alertStatus = top.text1, top.text2, top.name, top.status

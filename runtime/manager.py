@@ -45,7 +45,6 @@ READY_TIMEOUT_S = 90.0
 START_MARGIN_S = 0.2  # from the start time being written to the first frame: the drive processes read it
 STARTUP_GRACE_S = 10.0  # a (re)started daemon loads its model and connects before it is judged hung
 HANG_PERIODS = 20
-HANG_MIN_S = 3.0
 EXIT_DEADLINE = 3
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -68,6 +67,7 @@ class Managed:
   cpu_now: float = 0.0     # CPU seconds of the current run, last sampled
   started_at: float = 0.0  # monotonic s its current run started (drive processes: the drive's start)
   stopped_since: float = 0.0  # monotonic s it was first seen stopped (SIGSTOP), 0 while running
+  unanswered_since: float = 0.0  # monotonic s its input first came after its last output, 0 if none
   hangs: int = 0
 
   def proc_state(self) -> str:
@@ -130,6 +130,7 @@ class Manager:
     self.reaper: subprocess.Popen | None = None
     self.signal_received = 0
     self.drive_started = 0.0
+    self.failure = ""  # the one-line reason of a run that failed (configuration error)
     self.on_ready = None  # called with the manager once the daemons are ready (tests inject faults there)
 
   def say(self, msg: str) -> None:
@@ -160,7 +161,7 @@ class Manager:
                                 preexec_fn=in_child)
     finally:
       os.close(fd)
-    m.started_at, m.stopped_since = time.monotonic(), 0.0
+    m.started_at, m.stopped_since, m.unanswered_since = time.monotonic(), 0.0, 0.0
     self.tell_reaper(str(m.proc.pid))
 
   def start(self, cfgs: list[ProcessConfig]) -> None:
@@ -220,31 +221,31 @@ class Manager:
       if m.cfg.drive and rc == 0:
         m.finished = True
         continue
-      if not m.cfg.restartable or m.restarts >= MAX_RESTARTS:
+      if m.restarts >= MAX_RESTARTS:
         self.say(f"{m.cfg.name} exited with {rc}: {self.last_line(m)}; not restarted")
         m.finished = True
         continue
       delay = BACKOFF_S[min(m.restarts, len(BACKOFF_S) - 1)]
       m.restart_at = now + delay
       self.say(f"{m.cfg.name} exited with {rc}: {self.last_line(m)}; restart in {delay} s")
-    drive = [m for m in self.procs if m.cfg.drive and m.cfg.resumes]
-    return not drive or all(m.finished for m in drive)
+    ends = [m for m in self.procs if m.cfg.ends_drive]
+    return not ends or all(m.finished for m in ends)
 
   def resume_args(self, m: Managed) -> list[str]:
-    if m.cfg.resumes and self.heard is not None and self.heard.last_frame_id >= 0:
-      return ["--first-frame", str(self.heard.last_frame_id + 1)]
-    return []
+    if m.cfg.resume is None or self.heard is None:
+      return []
+    return m.cfg.resume(self.heard.last_frame_id)
 
   # --- liveness ---
 
   def hang_timeout(self, m: Managed) -> float:
     periods = HANG_PERIODS / SERVICES[m.cfg.publishes].frequency if m.cfg.publishes else 0.0
-    return max(HANG_MIN_S, periods) + m.cfg.may_wait(self.cfg)
+    return max(self.cfg.hang_seconds, periods) + m.cfg.may_wait(self.cfg)
 
   def hang_reason(self, m: Managed, now: float) -> str | None:
     if m.proc_state() == "T":  # stopped (SIGSTOP, a debugger): it answers nothing
       m.stopped_since = m.stopped_since or now
-      if now - m.stopped_since > HANG_MIN_S:
+      if now - m.stopped_since > self.cfg.hang_seconds:
         return f"stopped for {now - m.stopped_since:.1f} s"
     else:
       m.stopped_since = 0.0
@@ -254,9 +255,17 @@ class Manager:
     timeout = self.hang_timeout(m)
     if m.cfg.publishes:
       last_out = max(self.heard.last[m.cfg.publishes], since)
-      fed = m.cfg.fed_by is None or now - self.heard.last[m.cfg.fed_by] < timeout
-      if fed and now - last_out > timeout:
-        return f"published no {m.cfg.publishes} for {now - last_out:.1f} s"
+      if m.cfg.fed_by is None:
+        waiting = last_out
+      else:  # silent only counts from the first input it has not answered
+        if self.heard.last[m.cfg.fed_by] > last_out and not m.unanswered_since:
+          m.unanswered_since = now
+        elif self.heard.last[m.cfg.fed_by] <= last_out:
+          m.unanswered_since = 0.0
+        waiting = m.unanswered_since or now
+      if now - waiting > timeout:
+        after = f" after its {m.cfg.fed_by} came" if m.cfg.fed_by else ""
+        return f"published no {m.cfg.publishes} for {now - waiting:.1f} s{after}"
     if m.cfg.writes is not None:
       folder = m.cfg.writes(self.cfg)
       newest = max((p.stat().st_mtime for p in folder.glob("*")), default=0.0) if folder.is_dir() else 0.0
@@ -347,7 +356,7 @@ class Manager:
       self.pm = PubMaster(["managerState"])
       rc = self.play()
     except RunFailed as e:
-      self.say(f"stopping the run: {e}")
+      self.failure = str(e)  # the caller says it, in one line
       rc = 1
     finally:
       for sig, handler in previous.items():

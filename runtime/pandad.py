@@ -43,7 +43,7 @@ class Pandad:
       fatal(DAEMON, str(e))
     self.spec = args.can
     self.rx: deque = deque()
-    self.rx_count = self.tx_count = self.send_errors = self.rx_errors = self.stale = 0
+    self.rx_count = self.tx_count = self.send_errors = self.rx_errors = self.stale = self.malformed = 0
     self.sendcan = sub_sock("sendcan")
     self.heartbeat = sub_sock("carControl")
     self.pm = PubMaster(["can", "pandaStates"])
@@ -68,9 +68,12 @@ class Pandad:
 
   def handle_sendcan(self) -> None:
     now = time.monotonic()
-    for _ in drain_sock(self.heartbeat, "carControl")[0]:
+    beats, bad_beats = drain_sock(self.heartbeat, "carControl")
+    sends, bad_sends = drain_sock(self.sendcan, "sendcan")
+    self.malformed += bad_beats + bad_sends  # counted, dropped: never raised into this loop
+    for _ in beats:
       self.safety.heartbeat(now)
-    for ev in drain_sock(self.sendcan, "sendcan")[0]:
+    for ev in sends:
       if time.monotonic_ns() - ev.logMonoTime > SENDCAN_MAX_AGE * 1e9:
         self.stale += 1
         continue
@@ -106,6 +109,7 @@ class Pandad:
     ps.rxCount, ps.txCount, ps.canSendErrs, ps.canRxErrs = self.rx_count, self.tx_count, self.send_errors, self.rx_errors
     ps.heartbeatLost, ps.sendcanStale, ps.busChannel = not s.heartbeat_ok(time.monotonic()), self.stale, self.spec
     ps.blockedAddresses = sorted(s.blocked)
+    ps.malformedMessages = self.malformed
     self.pm.send("pandaStates", msg)
 
   def run(self) -> None:

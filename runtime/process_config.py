@@ -5,9 +5,10 @@ others said they are ready; their exit 0 means the drive is over. `netns` proces
 CAN bus and run inside the run's network namespace when it has one.
 
 Liveness: a process that `publishes` a service is hung when that service stays silent for
-HANG_PERIODS of its rate in the services table (at least HANG_MIN_S, plus the waits its own
+HANG_PERIODS of its rate in the services table (at least `hang_seconds`, plus the waits its own
 logic may add) while its input `fed_by` keeps coming; one that `writes` a folder is hung when
-nothing in it changes for HANG_MIN_S. The manager kills a hung process and restarts it.
+nothing in it changes for that long; any process stopped (SIGSTOP) that long is hung. The
+manager kills a hung process and restarts it.
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ class RunConfig:
   drive_seconds: float = 0.0          # of the drive that plays (after --seconds)
   deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
   lockstep_timeout: float = 5.0       # camerad's wait for each frame's plan in lockstep
+  hang_seconds: float = 3.0           # the shortest silence (or stop) that counts as a hang
 
   @property
   def log_dir(self) -> Path:
@@ -67,8 +69,10 @@ class ProcessConfig:
   fed_by: str | None = None     # ... judged only while this service keeps coming
   writes: Callable[[RunConfig], Path] | None = None  # the folder whose stillness means it hangs
   may_wait: Callable[[RunConfig], float] = lambda c: 0.0  # s its logic may legitimately stay silent
-  restartable: bool = True
-  resumes: bool = False  # restarted with --first-frame after the last frame it published
+  ends_drive: bool = False  # its exit 0 means the drive is over
+  # extra arguments of a restart, given the last frame camerad published: the drive goes on
+  # where it was instead of starting again
+  resume: Callable[[int], list[str]] | None = None
 
 
 def _seconds(c: RunConfig) -> list[str]:
@@ -118,8 +122,8 @@ PROCS: list[ProcessConfig] = [
                 lambda c: ["--model", str(c.deepdive), "--threads", str(c.threads)], enabled=lambda c: c.mode != "supercombo",
                 reads_frames=True, publishes="deepdivePlan", fed_by="roadCameraState"),
   ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, nice=-10, publishes="roadCameraState",
-                may_wait=lambda c: c.lockstep_timeout if c.lockstep else 0.0, resumes=True),
-  # its restart would replay the log from its start: a crash leaves the bus silent (controlsd alerts)
+                may_wait=lambda c: c.lockstep_timeout if c.lockstep else 0.0, ends_drive=True,
+                resume=lambda last_frame: ["--first-frame", str(last_frame + 1)]),
   ProcessConfig("can_replay", "tools.cli", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True,
-                nice=-10, restartable=False),
+                nice=-10, resume=lambda last_frame: ["--skip-late"]),
 ]

@@ -62,3 +62,14 @@ def deepdive_echo(path):
     helper.make_node("Add", ["hidden_state", "one"], ["hidden_state_out"]),
   ]
   return _save(nodes, inits, DEEPDIVE, path)
+
+
+def deepdive_nan(path):
+  """A broken model file: NaN class logits, a trajectory whose exp() overflows, a NaN GRU state."""
+  raw = np.zeros((1, 500), np.float32)
+  raw[0, :5] = np.nan
+  raw[0, 5] = 1e4  # x = exp(1e4): inf
+  inits = [numpy_helper.from_array(raw, "raw"), numpy_helper.from_array(np.full((2, 1, 512), np.nan, np.float32), "nan")]
+  nodes = [helper.make_node("Identity", ["raw"], ["plan"]),
+           helper.make_node("Mul", ["hidden_state", "nan"], ["hidden_state_out"])]
+  return _save(nodes, inits, DEEPDIVE, path)

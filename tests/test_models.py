@@ -217,8 +217,9 @@ def test_wrong_model_is_refused_in_one_line_before_the_bus(tmp_path, bus_namespa
 
 # --- the daemons ---------------------------------------------------------------------------------
 
-def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, chroma=None):
-  """Be camerad for a model daemon: one frame at a time, each only after the previous output."""
+def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, chroma=None, valid=None):
+  """Be camerad for a model daemon: one frame at a time, each only after the previous output
+  (each output's `valid` flag goes into the list `valid` when given)."""
   daemon = subprocess.Popen([sys.executable, "-m", module, "--model", str(model)], cwd=REPO)
   try:
     server = VisionIpcServer("road", FULL_W, FULL_H, num_buffers=4)
@@ -240,6 +241,8 @@ def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, 
         sm.update(50)
         if sm.updated[service] and sm[service].frameId == k:
           outputs.append(sm[service])
+          if valid is not None:
+            valid.append(sm.valid[service])
           break
       else:
         pytest.fail(f"no {service} for frame {k}")

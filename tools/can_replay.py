@@ -13,6 +13,8 @@ from runtime.lib.daemon import wait_for_start
 from tools.lib.can_logs import read_can_log
 from tools.lib.comma2k19 import DriveError
 
+LATE_S = 0.05  # --skip-late: a frame this far behind its time is dropped
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("source", type=Path, help="comma2k19 segment, rlog/qlog, dualpilot log, candump -L .log, .asc, .blf")
@@ -27,6 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--t0", type=float, default=None, help="log time that plays first (with a drive: its first frame's)")
   p.add_argument("--sync-file", default=None, help="start handshake with the manager (see camerad): log time --t0 plays "
                  "at the monotonic ns written into this file")
+  p.add_argument("--skip-late", action="store_true", help="with --sync-file: drop frames whose time has passed (a "
+                 "restart mid-drive goes on where the drive is, instead of bursting what it missed)")
   p.add_argument("--quiet", action="store_true")
 
 
@@ -62,21 +66,42 @@ def load_frames(source: Path, args: argparse.Namespace) -> list[tuple[float, int
   return frames
 
 
+def fit_channels(frames: list[tuple[float, int, bytes, int]], channels: int | None,
+                 args: argparse.Namespace) -> list[tuple[float, int, bytes, int]]:
+  """The stated default when the log has more buses than --can has channels: only the buses that
+  have a channel are replayed (bus 0 alone onto one channel; mixing buses onto one channel
+  would put e.g. the camera's and the car's copies of one address on the same wire)."""
+  if channels is None:
+    return frames
+  kept = [f for f in frames if f[3] < channels]
+  if len(kept) < len(frames) and not args.quiet:
+    left = sorted({f[3] for f in frames if f[3] >= channels})
+    print(f"can-replay: {args.can} has {channels} channel(s): {len(frames) - len(kept)} frames of bus "
+          f"{', '.join(map(str, left))} left out; name a channel per bus (socketcan:vcan0,vcan1,...) or map them "
+          f"with --bus-map (e.g. 0:0,1:0)", file=sys.stderr)
+  return kept
+
+
 def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progress: bool,
-           t_log0: float | None = None, sync_start_ns: int = 0) -> int:
-  """Send every frame at its logged time / speed, against absolute deadlines (no drift)."""
+           t_log0: float | None = None, sync_start_ns: int = 0, skip_late: bool = False) -> int:
+  """Send every frame at its logged time / speed, against absolute deadlines (no drift);
+  returns how many were sent."""
   t_log0 = frames[0][0] if t_log0 is None else t_log0
   t_wall0 = sync_start_ns / 1e9 if sync_start_ns else time.monotonic()  # monotonic_ns()/1e9 == monotonic()
   last_report = t_wall0
+  sent = 0
   for i, (t, address, data, b) in enumerate(frames):
     delay = t_wall0 + (t - t_log0) / speed - time.monotonic()
+    if skip_late and delay < -LATE_S:
+      continue
     if delay > 0.0005:
       time.sleep(delay)
     bus.send(address, data, b)
+    sent += 1
     if progress and time.monotonic() - last_report > 5.0:
       last_report = time.monotonic()
       print(f"can-replay: {i + 1}/{len(frames)} frames, {t - t_log0:.1f} s of log", file=sys.stderr)
-  return len(frames)
+  return sent
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,10 +118,11 @@ def run(args: argparse.Namespace) -> int:
   except BusError as e:
     print(f"can-replay: {e}", file=sys.stderr)
     return 1
+  frames = fit_channels(frames, bus.channels, args)
   try:
     while True:
       start = wait_for_start(args.sync_file, "can_replay")
-      n = replay(bus, frames, args.speed, not args.quiet, args.t0, start)
+      n = replay(bus, frames, args.speed, not args.quiet, args.t0, start, args.skip_late)
       args.sync_file = None  # a --loop starts again from now
       if not args.quiet:
         print(f"can-replay: sent {n} frames ({frames[-1][0] - frames[0][0]:.1f} s of log) on {args.can}", file=sys.stderr)

@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+DEBUG_ENV = "DUALPILOT_DEBUG"
 
 # name -> (module with add_arguments(parser) and run(args) -> int, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -28,7 +31,31 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(_module=module)
     importlib.import_module(module).add_arguments(p)
   args = parser.parse_args(argv)
-  return int(importlib.import_module(args._module).run(args) or 0)
+  try:
+    return int(importlib.import_module(args._module).run(args) or 0)
+  except KeyboardInterrupt:
+    return 130
+  except Exception as e:  # no traceback reaches a user: one line, the traceback on request
+    if os.environ.get(DEBUG_ENV):
+      raise
+    known = isinstance(e, user_errors())
+    what = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    if known:
+      print(f"{args.command}: {what}", file=sys.stderr)
+      return 1
+    print(f"{args.command}: unexpected {type(e).__name__}: {what} (run again with {DEBUG_ENV}=1 for the traceback, "
+          f"and please report it)", file=sys.stderr)
+    return 70  # sysexits' EX_SOFTWARE
+
+
+def user_errors() -> tuple[type[Exception], ...]:
+  """The errors that mean bad input (each message one line saying what is wrong and what to do)."""
+  from car.bus import BusError
+  from car.interface import CarError
+  from msgs.messaging import UnsafeRuntimeDir
+  from runtime.lib.model_contract import ContractError
+  from tools.lib.comma2k19 import DriveError
+  return (BusError, CarError, ContractError, DriveError, UnsafeRuntimeDir, OSError)
 
 
 if __name__ == "__main__":

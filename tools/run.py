@@ -11,6 +11,7 @@ from runtime.lib.merge import MODES
 from runtime.process_config import RunConfig
 from tools.lib.argtypes import non_negative_float, positive_float, positive_int
 from tools.lib.comma2k19 import DriveError, Segment
+from tools.lib.video import probe_video
 
 UDP_GROUP = "udp_multicast:239.74.163.2"
 
@@ -41,6 +42,7 @@ def resolve(args: argparse.Namespace) -> RunConfig:
   seg = Segment(drive)
   if not seg.has_video():
     raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {drive}`")
+  probe_video(seg.video_path)
   models = stand_in_models("full") if args.supercombo is None or args.deepdive is None else {}
   car = (seg.car or DEFAULT_CAR) if args.car == "auto" else args.car
   CarInterface(car)  # an unknown car fails here, in one line
@@ -93,13 +95,14 @@ def run(args: argparse.Namespace) -> int:
   if not args.quiet:
     timing = "lockstep" if cfg.lockstep else f"realtime x{cfg.speed:g}"
     print(f"run: {cfg.mode} mode, {timing}, car {cfg.car}; {why}", file=sys.stderr)
+  manager = Manager(cfg, netns=ns, quiet=args.quiet)
   try:
-    rc = Manager(cfg, netns=ns, quiet=args.quiet).run()
+    rc = manager.run()
   finally:
     if ns:
       netns.delete(ns)
-  if rc == 1:  # a configuration error: the manager said which daemon and why
-    print(f"run: failed; what was recorded is in {cfg.log_dir}", file=sys.stderr)
+  if manager.failure:  # a configuration error of one daemon: its reason, in one line
+    print(f"run: {manager.failure} (what was recorded is in {cfg.log_dir})", file=sys.stderr)
     return rc
   report = write_report(cfg.out)
   if not args.quiet:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import bz2
 import re
+import struct
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -81,13 +82,17 @@ def _openpilot(path: Path) -> Iterator[CanRecord]:
   def can_events(fn: str) -> list[tuple[int, list[tuple[int, bytes, int]]]]:
     return [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can]) for e in LogReader(fn) if e.which() == "can"]
 
-  if path.name.endswith(".bz2"):  # opendbc reads zstd and raw logs; bz2 (older routes) is unpacked first
-    with tempfile.NamedTemporaryFile(suffix=".rlog") as tmp:
-      tmp.write(bz2.decompress(path.read_bytes()))
-      tmp.flush()
-      events = can_events(tmp.name)
-  else:
-    events = can_events(str(path))
+  try:
+    if path.name.endswith(".bz2"):  # opendbc reads zstd and raw logs; bz2 (older routes) is unpacked first
+      with tempfile.NamedTemporaryFile(suffix=".rlog") as tmp:
+        tmp.write(bz2.decompress(path.read_bytes()))
+        tmp.flush()
+        events = can_events(tmp.name)
+    else:
+      events = can_events(str(path))
+  except Exception as e:  # bz2's OSError, zstd's ZstdError, capnp's KjException: all mean "not an rlog"
+    raise DriveError(f"{path}: not a readable openpilot rlog/qlog ({type(e).__name__}: "
+                     f"{str(e).splitlines()[0][:120] if str(e) else 'no detail'})") from None
   for mono, frames in sorted(events, key=lambda e: e[0]):
     for a, d, b in frames:
       yield CanRecord(mono / 1e9, a, d, b)
@@ -95,11 +100,32 @@ def _openpilot(path: Path) -> Iterator[CanRecord]:
 
 def _python_can(path: Path) -> Iterator[CanRecord]:
   import can
+  from can.io.blf import BLFParseError
+  if path.suffix.lower() == ".log":
+    _check_candump(path)
   channels: dict[object, int] = {}
-  for msg in can.LogReader(str(path)):
-    if msg.is_error_frame or msg.is_remote_frame:
-      continue
-    yield CanRecord(msg.timestamp, msg.arbitration_id, bytes(msg.data), _bus_number(msg.channel, channels))
+  try:
+    for msg in can.LogReader(str(path)):
+      if msg.is_error_frame or msg.is_remote_frame:
+        continue
+      yield CanRecord(msg.timestamp, msg.arbitration_id, bytes(msg.data), _bus_number(msg.channel, channels))
+  except (ValueError, OSError, struct.error, can.CanError, BLFParseError) as e:
+    detail = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
+    raise DriveError(f"{path}: not a readable {path.suffix} CAN log ({detail})") from None
+
+
+CANDUMP_LINE = re.compile(r"\(\d+(\.\d+)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}(#[0-9A-Fa-f]*|##[0-9A-Fa-f][0-9A-Fa-f]*|#R\d*)\s*")
+
+
+def _check_candump(path: Path) -> None:
+  """candump -L lines are `(time) channel id#data`; say which line is not, before replaying any."""
+  try:
+    with open(path, errors="replace") as f:
+      for number, line in enumerate(f, 1):
+        if line.strip() and not CANDUMP_LINE.fullmatch(line.strip() + " "):
+          raise DriveError(f"{path}:{number}: not a candump -L line ({line.strip()[:60]!r}); expected `(1.000000) can0 123#1122`")
+  except UnicodeDecodeError:
+    raise DriveError(f"{path}: not a text candump -L log") from None
 
 
 def _bus_number(channel: object, seen: dict[object, int]) -> int:

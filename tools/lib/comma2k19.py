@@ -40,6 +40,23 @@ def _load(path: Path) -> np.ndarray:
     raise DriveError(f"{path}: unreadable ({str(e).splitlines()[0]})") from None
 
 
+def _check_poses(pose: Path, times: np.ndarray, positions: np.ndarray, orientations: np.ndarray) -> None:
+  """One line naming the file and what is wrong with it, before anything plays."""
+  if times.ndim != 1 or len(times) < 2:
+    raise DriveError(f"{pose / 'frame_times'}: expected a list of at least 2 times, got shape {times.shape}")
+  n = len(times)
+  for name, arr, width in (("frame_positions", positions, 3), ("frame_orientations", orientations, 4)):
+    if arr.shape != (n, width):
+      raise DriveError(f"{pose / name}: expected shape ({n}, {width}) to match frame_times, got {arr.shape}")
+  for name, arr in (("frame_times", times), ("frame_positions", positions), ("frame_orientations", orientations)):
+    bad = np.flatnonzero(~np.isfinite(arr).reshape(len(arr), -1).all(axis=1))
+    if len(bad):
+      raise DriveError(f"{pose / name}: frame {bad[0]} is not a finite number ({len(bad)} such frames)")
+  if (np.diff(times) <= 0).any():
+    k = int(np.flatnonzero(np.diff(times) <= 0)[0]) + 1
+    raise DriveError(f"{pose / 'frame_times'}: times must increase; frame {k} ({times[k]}) is not after frame {k - 1}")
+
+
 @dataclass
 class RawCan:
   t: np.ndarray        # s, the drive's clock
@@ -60,9 +77,7 @@ class Segment:
     self.frame_times = _load(pose / "frame_times").astype(np.float64)
     self.positions = _load(pose / "frame_positions").astype(np.float64)
     self.orientations = _load(pose / "frame_orientations").astype(np.float64)
-    n = len(self.frame_times)
-    if n < 2 or len(self.positions) != n or len(self.orientations) != n:
-      raise DriveError(f"{pose}: frame_times, frame_positions and frame_orientations disagree in length")
+    _check_poses(pose, self.frame_times, self.positions, self.orientations)
     self._velocities: np.ndarray | None = None
 
   # --- poses ---
@@ -132,7 +147,7 @@ class Segment:
 
 @dataclass
 class VideoFrame:
-  index: int                # frame number in the video (decode order)
+  index: int                # frame number in the video (its place in display order)
   y: np.ndarray | None      # (H, W) uint8, None when the frame could not be decoded
   uv: np.ndarray | None     # (H/2, W) uint8, interleaved U, V (NV12)
   error: str = ""

@@ -23,6 +23,22 @@ def yuv420p_to_nv12(frame: av.VideoFrame) -> tuple[np.ndarray, np.ndarray]:
   return y, uv
 
 
+def probe_video(path: Path, packets: int = 3) -> None:
+  """Fail in one line, before a stack starts, when `path` is not a raw HEVC video."""
+  units = []
+  try:
+    with av.open(str(path), format="hevc") as container:
+      for packet in container.demux(container.streams.video[0]):
+        if packet.size:
+          units.append(bytes(packet))
+        if len(units) >= packets:
+          break
+  except (av.error.FFmpegError, OSError, IndexError) as e:
+    raise DriveError(f"{path}: not a raw HEVC video ({e})") from None
+  if not any(n is not None for n in display_order(units)):
+    raise DriveError(f"{path}: no HEVC picture at its start (not a raw .hevc video?)")
+
+
 def decode_nv12(path: Path, start: int = 0) -> Iterator[VideoFrame]:
   """Every frame of a raw HEVC file in display order, numbered by its place in the stream (its
   POC, see tools/lib/hevc.py), not by how many frames the decoder returned: a picture that

@@ -1,0 +1,585 @@
+"""Fault injection: every fault and bad input of docs/reliability.md, injected into real processes,
+sockets, files, filesystems and videos, and what must survive it.
+
+Filesystems that fill up are real tmpfs mounts the test makes (root, as in CI); the CAN bus is
+python-can's udp_multicast inside a network namespace the test makes (this kernel has no
+SocketCAN); models are real ONNX files.
+"""
+import json
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+
+from msgs.messaging import PubMaster, SubMaster, decode_event, ipc_dir, new_message, sub_sock
+from msgs.visionipc import SHM_DIR
+from runtime.loggerd import Logger
+from runtime.manager import Manager
+from tests.conftest import REPO
+from tests.echo_models import deepdive_echo, deepdive_nan
+from tests.test_models import _drive_daemon
+from tests.test_pandad import listener, lka, pandad, sendcan_msg
+from tests.test_run import make_config
+from tools.lib import netns as netns_lib
+from tools.lib.logreader import read_log
+from tools.lib.video import decode_nv12
+from tools.run import choose_can
+
+CONFIG_ERROR = 78  # sysexits' EX_CONFIG: what a daemon exits with when its inputs are wrong
+
+
+def cli(*argv: str, timeout: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
+  return subprocess.run([sys.executable, "-m", "tools.cli", *argv], cwd=REPO, capture_output=True, text=True,
+                        timeout=timeout, env={**os.environ, **(env or {})})
+
+
+def assert_one_line_error(r: subprocess.CompletedProcess, *fragments: str) -> str:
+  assert r.returncode != 0, r.stderr
+  assert "Traceback" not in r.stderr, r.stderr
+  lines = r.stderr.strip().splitlines()
+  assert len(lines) == 1, r.stderr
+  for f in fragments:
+    assert f in lines[0], lines[0]
+  return lines[0]
+
+
+@contextmanager
+def tmpfs(path: Path, size: str):
+  if os.geteuid() != 0:
+    pytest.skip("mounting a small tmpfs needs root")
+  path.mkdir(parents=True, exist_ok=True)
+  subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], check=True)
+  try:
+    yield path
+  finally:
+    subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def dualpilot_netns() -> set[str]:
+  r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
+  return {line.split()[0] for line in r.stdout.splitlines() if line.startswith("dualpilot")}
+
+
+def run_dirs() -> set[Path]:
+  return set(Path("/tmp").glob("dualpilot-run*"))
+
+
+def processes_of(namespace: str) -> list[int]:
+  """Every live process started for a run's bus namespace."""
+  marker = f"DUALPILOT_NAMESPACE={namespace}".encode()
+  pids = []
+  for d in Path("/proc").iterdir():
+    if d.name.isdigit():
+      try:
+        if marker in (d / "environ").read_bytes().split(b"\0") and (d / "stat").read_text().split(") ")[1][0] != "Z":
+          pids.append(int(d.name))
+      except (OSError, IndexError):
+        pass
+  return pids
+
+
+def leftovers(namespace: str, netns_before: set[str]) -> list[str]:
+  left = [f"process {p}" for p in processes_of(namespace)]
+  left += [str(p) for p in SHM_DIR.glob(f"dualpilot-{namespace}-*")]
+  left += [str(ipc_dir(namespace))] if ipc_dir(namespace).exists() else []
+  left += [f"netns {n}" for n in dualpilot_netns() - netns_before]
+  return left
+
+
+# --- process lifetime ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_stopping_the_manager_leaves_no_process_and_no_file(tmp_path, synth_drive_10s, tiny_models, sig):
+  if os.geteuid() != 0:
+    pytest.skip("the realtime run's CAN bus lives in a network namespace (root)")
+  netns_before, dirs_before = dualpilot_netns(), run_dirs()
+  out = tmp_path / "run"
+  p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--drive", str(synth_drive_10s), "--out", str(out),
+                        "--supercombo", str(tiny_models["supercombo"]), "--deepdive", str(tiny_models["deepdive"]),
+                        "--quiet"], cwd=REPO, stderr=subprocess.PIPE, text=True)
+  deadline = time.monotonic() + 60
+  while not (out / "stderr/camerad.log").exists():  # the drive has started
+    assert time.monotonic() < deadline and p.poll() is None, p.stderr.read() if p.poll() is not None else "no drive"
+    time.sleep(0.1)
+  new = run_dirs() - dirs_before
+  assert len(new) == 1
+  namespace = new.pop().name.removeprefix("dualpilot-")
+  assert dualpilot_netns() - netns_before  # the run made its namespace
+  while not (ipc_dir(namespace) / "drive_start").exists():
+    assert time.monotonic() < deadline, "the drive never started"
+    time.sleep(0.05)
+  time.sleep(2.0)  # 40 frames into the drive
+  assert len(processes_of(namespace)) >= 7
+  p.send_signal(sig)
+  p.wait(20)
+  assert p.returncode == (128 + signal.SIGTERM if sig == signal.SIGTERM else -signal.SIGKILL)
+  deadline = time.monotonic() + 10
+  while leftovers(namespace, netns_before) and time.monotonic() < deadline:
+    time.sleep(0.1)
+  assert leftovers(namespace, netns_before) == []
+  # what was recorded is kept: the log reads up to its last flush
+  assert sum(1 for e in read_log(out / "log", services={"roadCameraState"})) > 10
+
+
+@pytest.mark.parametrize("timing", [[], ["--lockstep"]])
+def test_a_wrong_model_fails_the_run_at_once_in_one_line(tmp_path, synth_drive_10s, tiny_models, timing):
+  bad = tiny_models["supercombo"]  # a real model, but of the other contract
+  t0 = time.monotonic()
+  r = cli("run", "--drive", str(synth_drive_10s), "--out", str(tmp_path / "run"), "--supercombo",
+          str(tiny_models["supercombo"]), "--deepdive", str(bad), "--quiet", *timing)
+  elapsed = time.monotonic() - t0
+  line = assert_one_line_error(r, "modeld_deepdive", str(bad), "does not match the deepdive contract")
+  assert r.returncode == 1 and elapsed < 30, (elapsed, line)
+  log = (tmp_path / "run/stderr/modeld_deepdive.log").read_text().strip().splitlines()
+  assert len(log) == 1  # started once, never restarted
+
+
+def test_a_stopped_daemon_is_found_killed_and_restarted_and_the_drive_completes(tmp_path, synth_drive_10s, tiny_models):
+  """SIGSTOP of each daemon in turn, in one realtime run at a quarter of the drive's speed."""
+  cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models, speed=0.25, hang_seconds=1.5)
+  cfg.drive_seconds = 10.0
+  want_ns, _ = choose_can(cfg, "auto", True)
+  ns = netns_lib.create() if want_ns else None
+  manager = Manager(cfg, netns=ns, quiet=True)
+  order = ["loggerd", "pandad", "controlsd", "planmerger", "modeld_supercombo", "modeld_deepdive", "can_replay",
+           "camerad"]
+  result: dict[str, str] = {}
+
+  def stop_each() -> None:
+    while not manager.drive_started:
+      time.sleep(0.05)
+    time.sleep(1.0)
+    for name in order:
+      m = manager.process(name)
+      if m is None:  # no CAN bus here (not root): no pandad, no can_replay
+        continue
+      pid = m.proc.pid
+      os.kill(pid, signal.SIGSTOP)
+      deadline = time.monotonic() + 20
+      while time.monotonic() < deadline and not (m.proc.pid != pid and m.running):
+        time.sleep(0.05)
+      result[name] = "restarted" if m.proc.pid != pid else "still stopped"
+      time.sleep(1.0)
+
+  try:
+    rc = manager.run(on_ready=lambda _: threading.Thread(target=stop_each, daemon=True).start())
+  finally:
+    if ns:
+      netns_lib.delete(ns)
+  expected = [n for n in order if manager.process(n) is not None]
+  assert result == dict.fromkeys(expected, "restarted")
+  assert rc == 0
+  for name in expected:
+    m = manager.process(name)
+    assert m.hangs == 1 and m.restarts >= 1, name
+  events = list(read_log(cfg.log_dir, services={"roadCameraState", "managerState"}))
+  frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
+  assert frames[-1] == 200 and frames == sorted(set(frames))  # to the end, each frame once, in order
+  hangs = {p.name: p.hangs for p in [e for e in events if e.which() == "managerState"][-1].managerState.processes}
+  assert all(hangs[n] == 1 for n in expected if n != "loggerd")  # logged (loggerd's own hang predates its log)
+
+
+def test_silence_counts_only_while_the_input_is_unanswered(tmp_path, synth_drive_10s, tiny_models):
+  """The rate rule on a fake clock: a model is hung when a frame it was given stays unanswered
+  longer than its allowance, not merely because nothing came (camerad stopped)."""
+  from runtime.manager import Managed
+  from runtime.process_config import PROCS
+  cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models, hang_seconds=3.0)
+  manager = Manager(cfg, quiet=True)
+  manager.heard = type("Heard", (), {"last": {"roadCameraState": 0.0, "modelV2Supercombo": 0.0}})()
+  pc = next(p for p in PROCS if p.name == "modeld_supercombo")
+  sleeper = subprocess.Popen(["sleep", "30"])  # a running process (state S): only the rate rule applies
+  try:
+    m = Managed(pc, [], proc=sleeper, started_at=100.0)
+    heard = manager.heard.last
+    assert manager.hang_reason(m, 120.0) is None  # nothing came, nothing answered: not hung
+    heard["roadCameraState"], heard["modelV2Supercombo"] = 120.0, 120.02
+    assert manager.hang_reason(m, 121.0) is None  # answered
+    heard["roadCameraState"] = 121.05  # a frame comes, no answer
+    assert manager.hang_reason(m, 121.1) is None
+    assert manager.hang_reason(m, 123.9) is None  # within 3 s of the frame
+    assert "published no modelV2Supercombo" in manager.hang_reason(m, 124.2)
+    heard["modelV2Supercombo"] = 124.3  # it answered after all
+    assert manager.hang_reason(m, 124.4) is None
+  finally:
+    sleeper.kill()
+    sleeper.wait()
+
+
+def test_a_drive_past_its_deadline_is_stopped_and_its_log_kept(tmp_path, synth_drive_10s, tiny_models):
+  r = cli("run", "--drive", str(synth_drive_10s), "--out", str(tmp_path / "run"), "--supercombo",
+          str(tiny_models["supercombo"]), "--deepdive", str(tiny_models["deepdive"]), "--can", "log", "--deadline", "3")
+  assert r.returncode == 3, r.stderr
+  assert "deadline of 3 s" in r.stderr and "Traceback" not in r.stderr
+  report = json.loads((tmp_path / "run/report.json").read_text())
+  assert 20 < report["frames"] < 201
+
+
+# --- loggerd and the log reader --------------------------------------------------------------------
+
+def _can_event(k: int, rng: np.random.Generator) -> bytes:
+  m = new_message("can", 32)
+  for f in m.can:
+    f.address, f.dat, f.src = k, rng.bytes(8), 0  # random payloads: zstd cannot shrink them
+  return m.to_bytes()
+
+
+def test_loggerd_on_a_full_disk_keeps_running_and_loses_nothing(tmp_path):
+  with tmpfs(tmp_path / "disk", "1m") as disk:
+    filler = disk / "filler"
+    filler.write_bytes(b"\0" * (1024 * 1024 - 64 * 1024))  # 64 kB left
+    p = subprocess.Popen([sys.executable, "-m", "runtime.loggerd", "--out", str(disk / "log")], cwd=REPO,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+      pm = PubMaster(["can"])
+      assert pm.wait_for_subscriber("can", 30)
+      time.sleep(0.5)
+      rng = np.random.default_rng(0)
+      for k in range(300):  # ~380 kB of events: the disk fills after a few flushes
+        pm.send("can", _can_event(k, rng))
+        time.sleep(0.01)
+      time.sleep(1.5)
+      assert p.poll() is None  # alive on a full disk
+      filler.unlink()  # the disk has room again
+      time.sleep(2.5)
+      assert p.poll() is None
+    finally:
+      p.terminate()
+      _, err = p.communicate(timeout=10)
+    assert "No space left on device" in err and "nothing lost" in err, err
+    got = [e.can[0].address for e in read_log(disk / "log")]
+    assert got == list(range(300))  # every event, in order, once
+
+
+def _car_states(logger: Logger, values) -> None:
+  for k in values:
+    m = new_message("carState")
+    m.carState.vEgo = float(k)
+    logger.write("carState", m.to_bytes())
+
+
+def test_a_restarted_logger_continues_in_a_new_segment_and_never_follows_a_symlink(tmp_path):
+  out = tmp_path / "log"
+  victim = tmp_path / "victim"
+  victim.write_text("not a log")
+  first = Logger(out, 60.0)
+  _car_states(first, range(50))
+  first.flush()
+  (out / "rlog.001.zst").symlink_to(victim)  # planted where the next segment would go
+  first.new_segment()
+  _car_states(first, range(50, 60))
+  first.flush()  # then it "crashes": no close
+  kept = {p.name: p.read_bytes() for p in out.glob("rlog.00[02].zst")}
+  second = Logger(out, 60.0)  # a restart
+  _car_states(second, range(60, 90))
+  second.close()
+  assert {p.name: p.read_bytes() for p in out.glob("rlog.00[02].zst")} == kept  # nothing it wrote was touched
+  assert victim.read_text() == "not a log" and (out / "rlog.003.zst").exists()
+  (out / "rlog.001.zst").unlink()
+  assert [e.carState.vEgo for e in read_log(out)] == [float(k) for k in range(90)]
+
+
+def test_the_log_reader_resynchronises_after_damaged_bytes(tmp_path, capsys):
+  out = tmp_path / "log"
+  logger = Logger(out, 60.0)
+  for k in range(300):
+    m = new_message("carState")
+    m.carState.vEgo = float(k)
+    logger.write("carState", m.to_bytes())
+    if k % 100 == 99:
+      logger.flush()  # three zstd frames of 100 events
+  logger.close()
+  seg = out / "rlog.000.zst"
+  data = bytearray(seg.read_bytes())
+  frame2 = data.find(b"\x28\xb5\x2f\xfd", 4)
+  frame3 = data.find(b"\x28\xb5\x2f\xfd", frame2 + 4)
+  middle = (frame2 + frame3) // 2
+  data[middle:middle + 16] = bytes(range(16))  # 16 corrupted bytes in the second frame
+  seg.write_bytes(bytes(data))
+  got = [e.carState.vEgo for e in read_log(out)]
+  assert got == [float(k) for k in range(100)] + [float(k) for k in range(200, 300)]  # intact frames, nothing invented
+  err = capsys.readouterr().err
+  assert "rlog.000.zst: skipped" in err and "1 frames" in err
+  seg.write_bytes(bytes(data[: len(data) - 7]))  # a cut-off tail as well
+  assert [e.carState.vEgo for e in read_log(out)] == [float(k) for k in range(100)]
+
+
+# --- bounded decoding ------------------------------------------------------------------------------
+
+def _one_frame(service: str) -> bytes:
+  m = new_message(service, 1)
+  getattr(m, service)[0].address, getattr(m, service)[0].dat = 0x2E4, lka(0, req=False)
+  return m.to_bytes()
+
+
+# the tag word of a one-element List(CanData): 1 element of 2 data words and 1 pointer
+CAN_LIST_TAG = struct.pack("<Q", (1 << 48) | (2 << 32) | (1 << 2))
+
+
+def oversized(service: str = "sendcan") -> bytes:
+  """A ~80-byte message whose frame list claims 536 870 911 zero-size frames."""
+  b = _one_frame(service)
+  assert b.count(CAN_LIST_TAG) == 1
+  return b.replace(CAN_LIST_TAG, struct.pack("<Q", 536870911 << 2))
+
+
+def out_of_bounds(service: str = "sendcan") -> bytes:
+  """A message whose frame's `dat` points far outside the message."""
+  b = bytearray(_one_frame(service))
+  dat_pointer = b.index(CAN_LIST_TAG) + 8 + 2 * 8  # the element's pointer section, after its 2 data words
+  struct.pack_into("<Q", b, dat_pointer, (((len(lka(0)) << 3) | 2) << 32) | (100000 << 2) | 1)
+  return bytes(b)
+
+
+def test_malformed_messages_are_refused_quickly():
+  for bad in (oversized(), out_of_bounds(), b"\x00" * 48, b"garbage"):
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError):
+      decode_event(bad, "sendcan")
+    assert time.perf_counter() - t0 < 1.0  # refused before touching a list of half a billion frames
+  assert len(decode_event(_one_frame("sendcan"), "sendcan").sendcan) == 1
+
+
+def test_pandad_counts_malformed_sendcan_and_keeps_sending(netns, tmp_path):
+  out = tmp_path / "bus.jsonl"
+  lis = listener(netns, 6, out)
+  p = pandad(netns)
+  pm = PubMaster(["sendcan", "carControl"])
+  states = sub_sock("pandaStates")
+  try:
+    assert pm.wait_for_subscriber("sendcan", 30) and pm.wait_for_subscriber("carControl", 30)
+    time.sleep(1.0)
+    for bad in (oversized(), out_of_bounds(), b"garbage!"):
+      pm.send("sendcan", bad)
+      pm.send("carControl", bad)
+    t_good = time.monotonic_ns()
+    for _ in range(30):
+      pm.send("carControl", new_message("carControl"))
+      pm.send("sendcan", sendcan_msg([(0x2E4, lka(0, req=False), 0)]))
+      time.sleep(0.01)
+    time.sleep(0.5)
+    assert p.poll() is None  # alive
+    last = [decode_event(d, "pandaStates") for d in _drain(states)][-1].pandaStates[0]
+    lis.wait(20)
+  finally:
+    p.terminate()
+    p.wait(10)
+    lis.kill()
+  assert last.malformedMessages == 6
+  frames = [json.loads(line) for line in out.read_text().splitlines()]
+  assert sum(1 for f in frames if f[0] == 0x2E4 and f[3] > t_good) >= 25  # the good commands after them went out
+
+
+def _drain(sock) -> list[bytes]:
+  from msgs.messaging import drain_sock_raw
+  return drain_sock_raw(sock)
+
+
+# --- non-finite model outputs ----------------------------------------------------------------------
+
+def test_a_model_that_outputs_nan_publishes_invalid_finite_plans(tmp_path):
+  valid: list[bool] = []
+  outs = _drive_daemon("runtime.modeld_deepdive", deepdive_nan(tmp_path / "nan.onnx"), "deepdivePlan", frames=3,
+                       valid=valid)
+  assert valid == [False, False, False]
+  for o in outs:
+    values = [v for t in o.trajectories for v in (*t.x, *t.y, *t.z, t.prob)]
+    assert np.isfinite(values).all()
+  # and the echo model after it starts from a clean GRU state: the daemon itself is unharmed
+  assert [round(o.trajectories[0].x[0], 4) for o in _drive_daemon("runtime.modeld_deepdive",
+                                                                   deepdive_echo(tmp_path / "e.onnx"), "deepdivePlan",
+                                                                   frames=2)] == [1.0, 2.0]
+
+
+def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive(synth_drive_10s):
+  from car.interface import CarInterface
+  from tests.test_controlsd import can_batches, model_msg, straight
+  from tools.lib.comma2k19 import Segment
+  controls = sub_sock("controlsState")
+  p = subprocess.Popen([sys.executable, "-m", "runtime.controlsd", "--car", "TOYOTA_RAV4", "--engage"], cwd=REPO)
+  pm = PubMaster(["can", "modelV2"])
+  try:
+    assert pm.wait_for_subscriber("can", 30) and pm.wait_for_subscriber("modelV2", 30)
+    batches = can_batches(Segment(synth_drive_10s), CarInterface("TOYOTA_RAV4"))
+    nan = np.full((33, 3), np.nan)
+    t0 = time.monotonic()
+    for k in range(300):  # 3 s: a good plan for 1 s, then NaN plans; real CAN with malformed frames between
+      frames = next(batches)
+      m = new_message("can", len(frames))
+      for f, (a, d, b) in zip(m.can, frames, strict=True):
+        f.address, f.dat, f.src = a, d, b
+      pm.send("can", m)
+      if k % 10 == 5:
+        pm.send("can", oversized("can") if k % 20 == 5 else out_of_bounds("can"))
+      if k % 5 == 0:
+        pm.send("modelV2", model_msg(k // 5, straight() if k < 100 else nan))
+      time.sleep(max(0.0, t0 + (k + 1) * 0.01 - time.monotonic()))
+    t_end = time.monotonic_ns()
+    time.sleep(0.2)
+    assert p.poll() is None  # alive, engaged, on NaN plans and malformed CAN
+  finally:
+    p.terminate()
+    p.wait(10)
+  events = [decode_event(d, "controlsState") for d in _drain(controls)]
+  states = [e.controlsState for e in events]
+  assert any(s.enabled for s in states[50:100])  # engaged on the good plan
+  late = [e.controlsState for e in events if t_end - 0.5e9 < e.logMonoTime < t_end]  # NaN plans still coming
+  assert len(late) > 30 and all(s.alertType == "planInvalid" and not s.active for s in late)
+  assert late[-1].malformedMessages == 30
+  assert np.isfinite([v for s in late for v in (s.desiredCurvature, s.desiredAccel, s.curvature)]).all()
+
+
+# --- frame identity --------------------------------------------------------------------------------
+
+def corrupt_one_picture(src: Path, dst: Path) -> int:
+  """Damage the slice header of a non-reference picture in the middle; returns its frame number."""
+  with av.open(str(src), format="hevc") as c:
+    packets = [(p.pos, bytes(p)) for p in c.demux(c.streams.video[0]) if p.size]
+  from tools.lib.hevc import display_order
+  order = display_order([b for _, b in packets])
+  k = next(i for i in range(len(packets) // 2, len(packets)) if (packets[i][1][4] >> 1) & 0x3F == 0)  # TRAIL_N
+  data = bytearray(src.read_bytes())
+  data[packets[k][0] + 6: packets[k][0] + 10] = b"\x5a\xa5\x5a\xa5"
+  dst.write_bytes(bytes(data))
+  return order[k]
+
+
+def test_a_damaged_picture_is_reported_lost_and_the_others_keep_their_frame_ids(tmp_path, synth_drive_10s):
+  seg = tmp_path / "seg"
+  shutil.copytree(synth_drive_10s, seg)
+  lost = corrupt_one_picture(synth_drive_10s / "video.hevc", seg / "video.hevc")
+  clean = {f.index: f.y for f in decode_nv12(synth_drive_10s / "video.hevc")}
+  got = list(decode_nv12(seg / "video.hevc"))
+  assert [f.index for f in got] == list(range(201))
+  assert [f.index for f in got if f.y is None] == [lost]
+  for f in got:
+    if f.y is not None:  # the same picture under the same number, not its neighbour's
+      assert np.abs(f.y.astype(np.int16) - clean[f.index]).mean() < 0.5, f.index
+  # camerad publishes every other frame under its own id and says which one it lost
+  p = subprocess.Popen([sys.executable, "-m", "runtime.camerad", "--drive", str(seg), "--speed", "4"], cwd=REPO,
+                       stderr=subprocess.PIPE, text=True)
+  frames = sub_sock("roadCameraState")
+  sm = SubMaster(["cameraReplayState"])
+  ids = []
+  deadline = time.monotonic() + 60
+  while time.monotonic() < deadline and not (sm.updated["cameraReplayState"] and sm["cameraReplayState"].done):
+    sm.update(20)
+    ids += [decode_event(dat).roadCameraState.frameId for dat in _drain(frames)]
+  ids += [decode_event(dat).roadCameraState.frameId for dat in _drain(frames)]
+  _, err = p.communicate(timeout=30)
+  assert ids == [i for i in range(201) if i != lost]
+  assert sm["cameraReplayState"].framesSkipped == 1 and f"frame {lost}" in err
+
+
+# --- resources -------------------------------------------------------------------------------------
+
+def test_a_full_dev_shm_is_one_line_and_leaves_no_segment(tmp_path, synth_drive_10s):
+  with tmpfs(tmp_path / "shm", "1m") as shm:
+    r = subprocess.run([sys.executable, "-m", "runtime.camerad", "--drive", str(synth_drive_10s)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60, env={**os.environ, "DUALPILOT_SHM_DIR": str(shm)})
+    assert r.returncode == CONFIG_ERROR
+    assert_one_line_error(r, "No space left on device", str(shm))
+    assert list(shm.iterdir()) == []
+
+
+def test_a_runtime_folder_of_another_user_is_refused(bus_namespace):
+  if os.geteuid() != 0:
+    pytest.skip("making a folder another user owns needs root")
+  d = ipc_dir()
+  d.mkdir(mode=0o777)
+  os.chown(d, 12345, 12345)
+  r = subprocess.run([sys.executable, "-m", "runtime.planmerger"], cwd=REPO, capture_output=True, text=True, timeout=60)
+  assert r.returncode == CONFIG_ERROR
+  assert_one_line_error(r, str(d), "belongs to uid 12345")
+  d.rmdir()
+  d.symlink_to(Path("/tmp"))
+  r = subprocess.run([sys.executable, "-m", "runtime.planmerger"], cwd=REPO, capture_output=True, text=True, timeout=60)
+  assert r.returncode == CONFIG_ERROR and "not a folder" in r.stderr
+  d.unlink()
+
+
+# --- CAN replay onto fewer channels ----------------------------------------------------------------
+
+def test_a_two_bus_log_onto_one_channel_replays_bus_0_and_says_so(capsys):
+  """Socketcan channels cannot be opened here: two python-can virtual buses stand in for them
+  (CanBus with shared=False is exactly what open_bus builds for socketcan:vcan0,vcan1)."""
+  import argparse
+
+  import can
+
+  from car.bus import BusError, CanBus
+  from tools.can_replay import fit_channels
+  frames = [(0.0, 0x100, b"\x01", 0), (0.01, 0x200, b"\x02", 1), (0.02, 0x300, b"\x03", 2), (0.03, 0x101, b"\x04", 0)]
+  one = CanBus("socketcan:vcan0", [can.Bus(interface="virtual", channel="fit0")], shared=False)
+  try:
+    kept = fit_channels(frames, one.channels, argparse.Namespace(can=one.spec, quiet=False))
+    assert kept == [frames[0], frames[3]]
+    assert "2 frames of bus 1, 2 left out" in capsys.readouterr().err
+    with pytest.raises(BusError, match="no channel for bus 1"):
+      one.send(0x200, b"\x02", 1)
+  finally:
+    one.close()
+  assert fit_channels(frames, None, argparse.Namespace(can="udp_multicast:x", quiet=False)) == frames
+
+
+# --- one line for every bad input ------------------------------------------------------------------
+
+def _bad_drive(tmp_path: Path, drive: Path, what: str) -> Path:
+  seg = tmp_path / f"drive_{what}"
+  shutil.copytree(drive, seg)
+  times = np.load(seg / "global_pose/frame_times")
+  if what == "nan_times":
+    times[5] = np.nan
+  elif what == "scalar_times":
+    times = np.float64(1.0)
+  elif what == "garbage_video":
+    (seg / "video.hevc").write_bytes(os.urandom(50000))
+  with open(seg / "global_pose/frame_times", "wb") as f:
+    np.save(f, times)
+  return seg
+
+
+@pytest.mark.parametrize("case", ["garbage.bz2", "garbage.zst", "candump", "asc", "blf", "car", "speed", "nan_times",
+                                  "scalar_times", "garbage_video", "onnx", "report", "threads"])
+def test_every_bad_cli_input_is_one_line(tmp_path, synth_drive_10s, case):
+  junk = tmp_path / case
+  junk.write_bytes(os.urandom(3000))
+  expect = {
+    "garbage.bz2": (["can-replay", str(junk), "--can", "virtual:x"], [str(junk), "not a readable openpilot rlog"]),
+    "garbage.zst": (["can-replay", str(junk), "--can", "virtual:x"], [str(junk), "not a readable openpilot rlog"]),
+    "candump": (None, [":2:", "not a candump -L line"]),
+    "asc": (None, ["not a readable .asc CAN log"]),
+    "blf": (None, ["not a readable .blf CAN log"]),
+    "car": (["can-replay", str(synth_drive_10s), "--car", "NOPE", "--can", "virtual:x"], ["unknown car 'NOPE'"]),
+    "speed": (["run", "--out", str(tmp_path / "o"), "--speed", "0"], ["--speed", "must be greater than 0"]),
+    "threads": (["run", "--out", str(tmp_path / "o"), "--threads", "0"], ["--threads", "greater than 0"]),
+    "onnx": (["models", "check", str(junk)], [str(junk)]),
+    "report": (["report", str(tmp_path / "nowhere")], ["nowhere"]),
+  }
+  if case in ("candump", "asc", "blf"):
+    f = tmp_path / f"bad.{'log' if case == 'candump' else case}"
+    f.write_bytes(b"(1.000000) can0 123#1122\n(1.1) can0 12G#zz\n" if case == "candump" else os.urandom(2000))
+    argv, fragments = ["can-replay", str(f), "--can", "virtual:x"], [str(f), *expect[case][1]]
+  elif case in ("nan_times", "scalar_times", "garbage_video"):
+    seg = _bad_drive(tmp_path, synth_drive_10s, case)
+    argv = ["run", "--drive", str(seg), "--out", str(tmp_path / "o"), "--can", "log"]
+    fragments = {"nan_times": ["frame_times", "frame 5 is not a finite number"],
+                 "scalar_times": ["frame_times", "expected a list"],
+                 "garbage_video": ["video.hevc"]}[case]
+  else:
+    argv, fragments = expect[case]
+  r = cli(*argv)
+  if case in ("speed", "threads"):  # argparse's own error: usage line + one line saying what is wrong
+    assert r.returncode == 2 and "Traceback" not in r.stderr and fragments[1] in r.stderr.strip().splitlines()[-1]
+    return
+  assert_one_line_error(r, *fragments)
