@@ -114,7 +114,7 @@ def _python_can(path: Path) -> Iterator[CanRecord]:
     raise DriveError(f"{path}: not a readable {path.suffix} CAN log ({detail})") from None
 
 
-CANDUMP_LINE = re.compile(r"\(\d+(\.\d+)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}(#[0-9A-Fa-f]*|##[0-9A-Fa-f][0-9A-Fa-f]*|#R\d*)\s*")
+CANDUMP_LINE = re.compile(r"\(\d+(\.\d+)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}(#[0-9A-Fa-f]*|##[0-9A-Fa-f]+|#R\d*)(\s+[RT])?")
 
 
 def _check_candump(path: Path) -> None:
@@ -122,7 +122,7 @@ def _check_candump(path: Path) -> None:
   try:
     with open(path, errors="replace") as f:
       for number, line in enumerate(f, 1):
-        if line.strip() and not CANDUMP_LINE.fullmatch(line.strip() + " "):
+        if line.strip() and not CANDUMP_LINE.fullmatch(line.strip()):
           raise DriveError(f"{path}:{number}: not a candump -L line ({line.strip()[:60]!r}); expected `(1.000000) can0 123#1122`")
   except UnicodeDecodeError:
     raise DriveError(f"{path}: not a text candump -L log") from None
