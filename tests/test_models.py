@@ -4,6 +4,7 @@ import subprocess
 import sys
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -91,6 +92,26 @@ def test_deepdive_input_is_normalised_rgb_of_previous_and_current_frame():
   x = inp.update(gray, red_uv, cam_from_model)
   assert x[0, 3].mean() > x[0, 4].mean() + 1 and x[0, 3].mean() > x[0, 5].mean() + 1
   assert np.allclose(x[0, 0], want[0], atol=0.03)
+
+
+def test_deepdive_input_equals_the_repos_training_pipeline_on_real_content(synth_drive_10s):
+  """The repo's loader: cv2.warpPerspective(..., (512, 256), WARP_INVERSE_MAP), BGR->RGB, PIL image,
+  torchvision Resize((128, 256)) (PIL's antialiased bilinear), ToTensor, Normalize."""
+  from PIL import Image
+
+  from runtime.lib.preprocess import deepdive_frame
+  bgr = cv2.imread(str(synth_drive_10s / "preview.png"))
+  cam_from_model = camera_frame_from_model_frame((0.0, 0.01, -0.02))
+  warped = cv2.warpPerspective(bgr, cam_from_model, (512, 256), flags=cv2.WARP_INVERSE_MAP)
+  rgb = cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
+  repo = np.asarray(Image.fromarray(rgb).resize((256, 128), Image.BILINEAR), np.float32).transpose(2, 0, 1)
+  ours = deepdive_frame(bgr, cam_from_model) * DEEPDIVE_STD[:, None, None] * 255 + DEEPDIVE_MEAN[:, None, None] * 255
+  assert np.abs(ours - repo).mean() <= 0.5 and np.abs(ours - repo).max() <= 1.0
+  linear = cv2.cvtColor(cv2.warpPerspective(bgr, cam_from_model, (512, 256), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP),
+                        cv2.COLOR_BGR2RGB)
+  before = cv2.resize(linear, (256, 128)).astype(np.float32).transpose(2, 0, 1)  # what dualpilot did before
+  err = np.abs(before - repo)
+  assert err.mean() > 0.5 and err.max() > 10  # the old pipeline fails the same bound: the test can tell
 
 
 # --- parsing -------------------------------------------------------------------------------------
@@ -273,13 +294,61 @@ def test_deepdive_daemon_carries_the_gru_state(tmp_path):
 
 # --- the real OP-Deepdive architecture -------------------------------------------------------------
 
+def test_every_checkpoint_layout_the_repo_writes_maps_and_others_say_why(tmp_path):
+  torch = pytest.importorskip("torch", reason="the `models` extra (torch 2.13.0) is installed by .ci/run")
+  from tools.lib.deepdive_torch import CheckpointError, SequencePlanningNetwork, network_state
+  bare = SequencePlanningNetwork().state_dict()
+  for prefix, wrap in (("", None), ("net.", None), ("module.", None), ("module.net.", None), ("net.", "state_dict"),
+                       ("module.", "model")):
+    state = {prefix + k: v for k, v in bare.items()}
+    got = network_state({wrap: state, "epoch": 3} if wrap else state)
+    assert list(got) == list(bare), (prefix, wrap)
+  broken = {("net." + k if i else "head." + k): v for i, (k, v) in enumerate(bare.items())}
+  with pytest.raises(CheckpointError, match="1 missing, first backbone._conv_stem.weight; 1 unexpected, first "
+                                            "head.backbone._conv_stem.weight"):
+    network_state(broken)
+  junk = tmp_path / "junk.pth"
+  torch.save({"net.something": torch.zeros(1)}, junk)
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "models", "export-deepdive", str(tmp_path / "o.onnx"),
+                      "--checkpoint", str(junk)], cwd=REPO, capture_output=True, text=True, timeout=300)
+  lines = r.stderr.strip().splitlines()
+  assert r.returncode == 1 and len(lines) == 1 and "missing, first backbone._conv_stem.weight" in lines[0]
+  assert "unexpected, first something" in lines[0]
+
+
+class _SequenceBaselineV1:
+  """The repo's training wrapper, as far as its checkpoint is concerned: main.py holds the network
+  as `.net`, converts BatchNorm to SyncBatchNorm, wraps the whole in DistributedDataParallel
+  (which holds it as `.module`) and saves `model.module.state_dict()`."""
+
+  @staticmethod
+  def checkpoint(net, path):
+    import torch
+    from torch import nn
+    wrapper = nn.Module()
+    wrapper.net = net
+    wrapper = nn.SyncBatchNorm.convert_sync_batchnorm(wrapper)
+    ddp = nn.Module()
+    ddp.module = wrapper  # DistributedDataParallel's own attribute (DDP itself needs a process group)
+    torch.save(ddp.module.state_dict(), path)
+    return ddp
+
+
 def test_exported_deepdive_equals_torch(tmp_path):
   torch = pytest.importorskip("torch", reason="the `models` extra (torch 2.13.0) is installed by .ci/run")
   from tools.lib.deepdive_torch import load_network
   from tools.lib.onnx_flops import estimate_flops
   net = load_network(seed=5)
-  ckpt = tmp_path / "ckpt.pth"
-  torch.save({"state_dict": {f"module.{k}": v for k, v in net.state_dict().items()}}, ckpt)  # as DDP saves it
+  with torch.no_grad():  # non-trivial BatchNorm statistics, so a mis-mapped key would show
+    for m in net.modules():
+      if isinstance(m, torch.nn.BatchNorm2d):
+        m.running_mean.uniform_(-0.1, 0.1)
+        m.running_var.uniform_(0.5, 1.5)
+  ckpt = tmp_path / "epoch_9.pth"
+  ddp = _SequenceBaselineV1.checkpoint(net, ckpt)
+  keys = list(torch.load(ckpt, weights_only=False))
+  assert len(keys) > 500 and all(k.startswith("net.") for k in keys)  # the layout main.py writes
+  assert any(isinstance(m, torch.nn.SyncBatchNorm) for m in ddp.modules())
   out = tmp_path / "deepdive.onnx"
   r = subprocess.run([sys.executable, "-m", "tools.cli", "models", "export-deepdive", str(out), "--checkpoint", str(ckpt)],
                      cwd=REPO, capture_output=True, text=True, timeout=300)
@@ -288,7 +357,7 @@ def test_exported_deepdive_equals_torch(tmp_path):
   assert not runner.stand_in
   rng = np.random.default_rng(0)
   hidden = np.zeros((2, 1, 512), np.float32)
-  for _ in range(2):  # a second frame checks the carried GRU state too
+  for _ in range(3):  # three recurrent steps: the carried GRU state too
     x = rng.standard_normal((1, 6, 128, 256)).astype(np.float32)
     onnx_out = runner.run({"input_imgs": x, "hidden_state": hidden})
     with torch.no_grad():

@@ -3,6 +3,7 @@ architecture exported from its checkpoint, and what a model file is."""
 from __future__ import annotations
 
 import argparse
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -48,9 +49,9 @@ def export_deepdive(args: argparse.Namespace) -> int:
     return 1
   try:
     net = load_network(args.checkpoint)
-  except (RuntimeError, KeyError, ValueError, OSError) as e:
-    print(f"export-deepdive: {args.checkpoint}: not a SequencePlanningNetwork state_dict "
-          f"({str(e).splitlines()[0][:200]})", file=sys.stderr)
+  except (RuntimeError, KeyError, ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
+    detail = str(e).splitlines()[0][:300] if str(e) else type(e).__name__
+    print(f"export-deepdive: {args.checkpoint}: not an OP-Deepdive checkpoint: {detail}", file=sys.stderr)
     return 1
   args.out.parent.mkdir(parents=True, exist_ok=True)
   export_onnx(net, args.out, stand_in=args.checkpoint is None)

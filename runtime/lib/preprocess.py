@@ -5,19 +5,21 @@ resolution), Y split into 4 phase-shifted 128x256 channels + U + V = 6 channels,
 as float; two consecutive frames make the 12 input channels.
 
 OP-Deepdive (its repo's loader): the BGR camera image warped into the same 512x256 frame with
-the fixed calibration, BGR->RGB, resized to 256x128, scaled to [0, 1] and normalised with its
-mean/std; previous + current frame make the 6 channels.
+the fixed calibration, BGR->RGB, resized to 256x128 as torchvision does (PIL, antialiased),
+scaled to [0, 1] and normalised with its mean/std; previous + current frame make the 6 channels.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from runtime.lib.camera import MODEL_H, MODEL_W
 
 DEEPDIVE_MEAN = np.array([0.3890, 0.3937, 0.3851], np.float32)
 DEEPDIVE_STD = np.array([0.2172, 0.2141, 0.2209], np.float32)
 WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+DEEPDIVE_WARP_FLAGS = cv2.WARP_INVERSE_MAP  # the repo's loader: INTER_NEAREST (0) is implied
 
 _HALF = np.diag([0.5, 0.5, 1.0])
 _DOUBLE = np.diag([2.0, 2.0, 1.0])
@@ -56,10 +58,14 @@ def nv12_to_bgr(y: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def deepdive_frame(bgr: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
-  """(3, 128, 256) normalised RGB of one camera image, as the OP-Deepdive loader makes it."""
-  warped = cv2.warpPerspective(bgr, cam_from_model, (MODEL_W, MODEL_H), flags=WARP_FLAGS, borderMode=cv2.BORDER_REPLICATE)
+  """(3, 128, 256) normalised RGB of one camera image, as the OP-Deepdive loader makes it: its
+  warp (`flags=cv2.WARP_INVERSE_MAP` alone, i.e. nearest-neighbour, black outside the image),
+  then torchvision's Resize((128, 256)) on a PIL image, which is PIL's antialiased bilinear
+  resize (an exact 2x downscale weighs 4 pixels 1,3,3,1 / 8; cv2's linear resize weighs 2). PIL
+  itself does it, ~1 ms: faster than a numpy copy."""
+  warped = cv2.warpPerspective(bgr, cam_from_model, (MODEL_W, MODEL_H), flags=DEEPDIVE_WARP_FLAGS)
   rgb = cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
-  small = cv2.resize(rgb, (MODEL_W // 2, MODEL_H // 2))
+  small = np.asarray(Image.fromarray(rgb).resize((MODEL_W // 2, MODEL_H // 2), Image.BILINEAR))
   norm = (small.astype(np.float32) / 255.0 - DEEPDIVE_MEAN) / DEEPDIVE_STD
   return norm.transpose(2, 0, 1)
 

@@ -62,15 +62,50 @@ class _RawExport(nn.Module):
     return self.net.raw(input_imgs, hidden_state)
 
 
+class CheckpointError(ValueError):
+  """A checkpoint whose keys cannot be mapped onto SequencePlanningNetwork; one line."""
+
+
+# The prefixes the repo's checkpoints carry: main.py saves `model.module.state_dict()` of its
+# SequenceBaselineV1 wrapper (the network is its `.net`), a DDP model's own state_dict adds
+# `module.`, and the bare network has none.
+PREFIXES = ("module.net.", "net.", "module.", "")
+
+
+def network_state(state: object) -> dict:
+  """The SequencePlanningNetwork state_dict inside a checkpoint of any layout the repo writes."""
+  if isinstance(state, dict):
+    for key in ("state_dict", "model", "model_state_dict"):
+      if key in state and isinstance(state[key], dict):
+        state = state[key]
+        break
+  if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
+    raise CheckpointError(f"not a state_dict (a {type(state).__name__})")
+  order = list(SequencePlanningNetwork().state_dict())
+  expected = set(order)
+  best, best_score = {}, (-1, -1)
+  for prefix in PREFIXES:
+    mapped = {k.removeprefix(prefix): v for k, v in state.items()}  # keys without the prefix stay as they are
+    score = (len(expected & set(mapped)), sum(k.startswith(prefix) for k in state))  # the best fit, then the most used
+    if score > best_score:
+      best, best_score = mapped, score
+  missing = [k for k in order if k not in best]  # in the network's order: the first is the first layer's
+  unexpected = [k for k in best if k not in expected]
+  if missing or unexpected:
+    first = state and next(iter(state))
+    raise CheckpointError(f"its keys do not map onto SequencePlanningNetwork ({len(missing)} missing, first "
+                          f"{missing[0] if missing else '-'}; {len(unexpected)} unexpected, first "
+                          f"{unexpected[0] if unexpected else '-'}; its first key is {first!r}; known prefixes: "
+                          f"{', '.join(p or '(none)' for p in PREFIXES)})")
+  return best
+
+
 def load_network(checkpoint: Path | None = None, seed: int = 0) -> SequencePlanningNetwork:
   torch.manual_seed(seed)
   net = SequencePlanningNetwork()
   if checkpoint is not None:
     state = torch.load(str(checkpoint), map_location="cpu", weights_only=False)
-    if isinstance(state, dict) and "state_dict" in state:
-      state = state["state_dict"]
-    state = {k.removeprefix("module."): v for k, v in state.items()}  # saved from DataParallel/DDP
-    net.load_state_dict(state)
+    net.load_state_dict(network_state(state))  # SyncBatchNorm's keys are BatchNorm's
   net.backbone.set_swish(memory_efficient=False)  # the memory-efficient swish cannot be exported
   return net.eval()
 
