@@ -1,7 +1,8 @@
 """controlsd: at 100 Hz, car state from `can`, commands from the merged plan, CAN out on `sendcan`.
 
 Engagement follows the car's cruise (PCM) state, or is forced with --engage for replays. A stale
-or invalid plan and invalid CAN disengage at once with an alert; a lagging model alerts.
+or invalid plan and invalid CAN disengage at once with an alert; a model dropping more than 20%
+of its frames (openpilot 0.8.10's modeldLagging) soft-disables.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from car.interface import DEFAULT_CAR, CarError, CarInterface, Controls, fill_ca
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, sub_sock
 from runtime.lib.controls import (
   ALERTS,
+  MODELD_LAGGING_PERC,
   Engagement,
   LaneChange,
   LatControlTorque,
@@ -34,6 +36,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state (replays)")
   p.add_argument("--plan-timeout", type=float, default=0.12, help="s without a modelV2 before the plan is stale")
   p.add_argument("--lockstep", action="store_true", help="plans come when the replay steps: no staleness by time")
+  p.add_argument("--model-accel", action="store_true",
+                 help="follow the model's acceleration output (0.8.10 never used it: by default the slope of its velocity)")
   return p.parse_args(argv)
 
 
@@ -83,7 +87,7 @@ class Controlsd:
       out.append(ALERTS["planStale"])
     elif not md_valid:
       out.append(ALERTS["planInvalid"])
-    if frame_drop > 1.0:  # openpilot's modeldLagging threshold
+    if frame_drop > MODELD_LAGGING_PERC:
       out.append(ALERTS["modeldLagging"])
     if fcw:
       out.append(ALERTS["fcw"])
@@ -103,7 +107,7 @@ class Controlsd:
     fcw = plan is not None and forward_collision_warning(plan, v_ego)
     alerts = self.alerts(cs, plan is not None or not finite, self.sm.valid["modelV2"] and finite, md.frameDropPerc, fcw)
     state = self.engagement.update(cs.cruiseState.enabled, cs.brakePressed, alerts)
-    enabled = state == "enabled"
+    enabled = state in ("enabled", "softDisabling")  # softDisabling still steers while it warns
     desire = self.lane_change.update(enabled, v_ego, cs.leftBlinker, cs.rightBlinker,
                                      plan.lane_change_prob if plan else 0.0)
 
@@ -114,7 +118,7 @@ class Controlsd:
     accel = 0.0
     if plan is not None:
       self.curvature = desired_curvature(plan, v_ego, self.lat_delay, self.curvature)
-      accel = desired_accel(plan, v_ego, self.long_delay)
+      accel = desired_accel(plan, v_ego, self.long_delay, self.args.model_accel)
     else:
       self.curvature = 0.0
     c.curvature, c.accel = self.curvature, accel

@@ -34,7 +34,9 @@ def main(argv: list[str] | None = None) -> int:
   hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
   mark_ready(DAEMON)
 
-  for frame, imgs, t_pre in loop.inputs(inputs.update):
+  for frame, (imgs, new_sequence), t_pre in loop.inputs(lambda f, y, uv, m: inputs.update(f.frame_id, y, uv, m)):
+    if new_sequence:
+      hidden = np.zeros((2, 1, 512), np.float32)  # as the repo starts every sequence
     t0 = time.perf_counter()
     out = model.run({"input_imgs": imgs, "hidden_state": hidden})
     t_exec = time.perf_counter() - t0

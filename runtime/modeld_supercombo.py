@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
   hard_brake = HardBrakePredictor()
   mark_ready(DAEMON)
 
-  for frame, imgs, t_pre in loop.inputs(inputs.update):
+  for frame, imgs, t_pre in loop.inputs(lambda f, y, uv, m: inputs.update(y, uv, m)):
     controls.update(0)
     t0 = time.perf_counter()
     out = model.run({"input_imgs": imgs, "desire": desire.update(controls["controlsState"].desire),

@@ -1,5 +1,6 @@
 """controlsd's logic without sockets: FCW, lane changes, engagement, curvature and accel limits."""
 import numpy as np
+import pytest
 
 from runtime.lib.constants import T_IDXS
 from runtime.lib.controls import (
@@ -68,4 +69,42 @@ def test_engagement_follows_cruise_and_disengages_on_critical_alerts():
   assert e.update(True, True, []) == "disabled"  # brake
   forced = Engagement(forced=True)
   assert forced.update(False, False, []) == "enabled"
-  assert forced.update(False, False, [ALERTS["modeldLagging"]]) == "enabled"  # an alert, not a disengagement
+  assert forced.update(False, False, [ALERTS["modeldLagging"]]) == "softDisabling"  # a warning first
+
+
+def test_a_lagging_model_soft_disables_after_three_seconds_unless_it_recovers():
+  """openpilot 0.8.10: modeldLagging is ET.SOFT_DISABLE; the soft-disable lasts 3 s at 100 Hz."""
+  lagging = [ALERTS["modeldLagging"]]
+  e = Engagement(forced=True)
+  assert e.update(False, False, []) == "enabled"
+  states = [e.update(False, False, lagging) for _ in range(300)]
+  assert states[:299] == ["softDisabling"] * 299 and states[299] == "disabled"
+  assert e.update(False, False, lagging) == "disabled"  # no entry while it lags
+  e = Engagement(forced=True)
+  e.update(False, False, [])
+  assert [e.update(False, False, lagging) for _ in range(150)][-1] == "softDisabling"
+  assert e.update(False, False, []) == "enabled"  # recovered within 3 s: engaged again
+
+
+def test_controlsd_raises_modeld_lagging_above_20_percent_frame_drop(bus_namespace):
+  import argparse
+
+  from runtime.controlsd import Controlsd
+  c = Controlsd(argparse.Namespace(car="TOYOTA_RAV4", engage=True, lockstep=True, plan_timeout=0.12, model_accel=False))
+  cs = c.car.state
+  names = lambda drop: [a.name for a in c.alerts(cs, True, True, drop, False)]  # noqa: E731
+  assert "modeldLagging" not in names(19.9) and "modeldLagging" not in names(5.0)  # 0.8.10 only warns past 20%
+  assert "modeldLagging" in names(20.1)
+
+
+def test_acceleration_follows_the_plans_velocity_not_the_models_acceleration_output():
+  t = T_IDXS
+  vel = 20.0 - 2.0 * t  # slowing at 2 m/s^2
+  plan = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=vel, acc_x=np.full(33, 1.5))  # an inconsistent output
+  assert desired_accel(plan, 20.0, 0.5) == pytest.approx(-2.0 + 0.3 * (19.0 - 20.0), abs=0.02)
+  assert desired_accel(plan, 20.0, 0.5, model_accel=True) == pytest.approx(1.5 + 0.3 * (19.0 - 20.0), abs=0.02)
+
+
+def test_the_warp_ignores_calibration_roll_as_0_8_10():
+  from runtime.lib.modeld_loop import warp_rpy
+  assert warp_rpy((0.05, 0.02, -0.03)) == (0.0, 0.02, -0.03)

@@ -80,7 +80,9 @@ def test_deepdive_input_is_normalised_rgb_of_previous_and_current_frame():
   inp = DeepdiveInput()
   gray = np.full((FULL_H, FULL_W), 128, np.uint8)
   neutral = np.full((FULL_H // 2, FULL_W), 128, np.uint8)
-  x = inp.update(gray, neutral, cam_from_model).copy()
+  x, new = inp.update(0, gray, neutral, cam_from_model)
+  x = x.copy()
+  assert new  # the first frame starts a sequence
   gray_rgb = 1.164 * (128 - 16)  # NV12 is BT.601 video range: Y 128 with neutral chroma is RGB 130
   want = (gray_rgb / 255.0 - DEEPDIVE_MEAN) / DEEPDIVE_STD
   assert x.shape == (1, 6, 128, 256)
@@ -89,9 +91,20 @@ def test_deepdive_input_is_normalised_rgb_of_previous_and_current_frame():
   # a red frame (V high): R is channel 0 of the current half; the previous half holds the gray one
   red_uv = neutral.copy()
   red_uv[:, 1::2] = 240
-  x = inp.update(gray, red_uv, cam_from_model)
+  x, new = inp.update(1, gray, red_uv, cam_from_model)
+  assert not new
   assert x[0, 3].mean() > x[0, 4].mean() + 1 and x[0, 3].mean() > x[0, 5].mean() + 1
   assert np.allclose(x[0, 0], want[0], atol=0.03)
+
+
+def test_deepdive_sequences_start_at_a_drive_a_long_gap_or_frame_ids_going_back():
+  from runtime.lib.preprocess import SequenceStart
+  seq = SequenceStart()
+  # a drive, a skip of 3 frames (kept), a gap of 11 (new), back to frame 0 (a new drive)
+  assert [seq.update(f) for f in (0, 1, 2, 6, 7, 19, 20, 0, 1)] == [True, False, False, False, False, True, False, True,
+                                                                    False]
+  seq = SequenceStart()
+  assert [seq.update(f) for f in (5, 15, 26)] == [True, False, True]  # 10 frames apart: the same; 11: new
 
 
 def test_deepdive_input_equals_the_repos_training_pipeline_on_real_content(synth_drive_10s):
@@ -238,7 +251,8 @@ def test_wrong_model_is_refused_in_one_line_before_the_bus(tmp_path, bus_namespa
 
 # --- the daemons ---------------------------------------------------------------------------------
 
-def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, chroma=None, valid=None):
+def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, chroma=None, valid=None,
+                  frame_ids=lambda k: k):
   """Be camerad for a model daemon: one frame at a time, each only after the previous output
   (each output's `valid` flag goes into the list `valid` when given)."""
   daemon = subprocess.Popen([sys.executable, "-m", module, "--model", str(model)], cwd=REPO)
@@ -250,17 +264,17 @@ def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, 
     time.sleep(0.3)
     outputs = []
     for k in range(frames):
-      g = gray(k)
+      g, fid = gray(k), frame_ids(k)
       uv = np.full((FULL_H // 2, FULL_W), g if chroma is None else chroma, np.uint8)
-      idx, seq, eof = server.send(np.full((FULL_H, FULL_W), g, np.uint8), uv, k, time.monotonic_ns())
+      idx, seq, eof = server.send(np.full((FULL_H, FULL_W), g, np.uint8), uv, fid, time.monotonic_ns())
       m = new_message("roadCameraState")
       f = m.roadCameraState
-      f.frameId, f.bufferIndex, f.bufferSequence, f.timestampEof = k, idx, seq, eof
+      f.frameId, f.bufferIndex, f.bufferSequence, f.timestampEof = fid, idx, seq, eof
       pm.send("roadCameraState", m)
       deadline = time.monotonic() + 20
       while time.monotonic() < deadline:
         sm.update(50)
-        if sm.updated[service] and sm[service].frameId == k:
+        if sm.updated[service] and sm[service].frameId == fid:
           outputs.append(sm[service])
           if valid is not None:
             valid.append(sm.valid[service])
@@ -283,9 +297,28 @@ def test_supercombo_daemon_carries_state_and_stacks_two_frames(tmp_path):
   assert all(o.timestampEof > 0 and o.modelExecutionTime > 0 and not o.standIn for o in outs)
 
 
+def test_frame_drops_are_counted_and_as_in_0_8_10_do_not_invalidate_the_model(tmp_path):
+  """Every third frame reaches the model (2 of 3 dropped): frameDropPerc rises past 5% once
+  openpilot's 10-frame warm-up is over, and the outputs stay valid (0.8.10's modeld; controlsd
+  judges the drops: modeldLagging above 20%)."""
+  valid: list[bool] = []
+  outs = _drive_daemon("runtime.modeld_supercombo", supercombo_echo(tmp_path / "echo.onnx"), "modelV2Supercombo",
+                       frames=16, frame_ids=lambda k: 3 * k, valid=valid)
+  drops = [o.frameDropPerc for o in outs]
+  assert drops[:10] == [0.0] * 10  # the warm-up
+  assert all(b > a for a, b in zip(drops[10:], drops[11:], strict=False)) and drops[-1] > 5.0
+  assert drops[-1] == pytest.approx(100 * (x := 2 * (1 - (1 - 0.05 / 10.05) ** 6)) / (1 + x), rel=1e-3)
+  assert valid == [True] * 16
+
+
 def test_deepdive_daemon_carries_the_gru_state(tmp_path):
   outs = _drive_daemon("runtime.modeld_deepdive", deepdive_echo(tmp_path / "echo.onnx"), "deepdivePlan", chroma=128)
   assert [round(o.trajectories[0].x[0], 4) for o in outs] == [1.0, 2.0, 3.0, 4.0, 5.0]
+  # frame ids 0, 1, 2, then 20 (a gap of 17 > 10: a new sequence), 21
+  ids = iter([0, 1, 2, 20, 21])
+  outs = _drive_daemon("runtime.modeld_deepdive", deepdive_echo(tmp_path / "echo.onnx"), "deepdivePlan", chroma=128,
+                       frame_ids=lambda k: next(ids))
+  assert [round(o.trajectories[0].x[0], 4) for o in outs] == [1.0, 2.0, 3.0, 1.0, 2.0]  # the GRU state was reset
   assert all(len(o.trajectories) == 5 and len(o.t) == 33 for o in outs)
   # frame 0 is paired with itself; the normalised gray level shows in the mean input
   g = 1.164 * (20 - 16) / 255.0  # Y 20 with neutral chroma, BT.601 video range

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.lib.comma2k19 import DriveError, Segment
+from tools.lib.comma2k19 import DriveError, Segment, paper_future_trajectory
 from tools.lib.logreader import read_log
-from tools.lib.metrics import AP_THRESHOLDS, RANGES, comfort, imitation, plan_distance, range_name
+from tools.lib.metrics import AP_THRESHOLDS, RANGES, comfort, imitation, imitation_paper, plan_distance, range_name
 
 SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merged": "modelV2"}
 
@@ -21,6 +21,8 @@ SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merge
 def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("dir", type=Path, help="a run's output folder")
   p.add_argument("--drive", type=Path, required=True, help="the segment the run replayed")
+  p.add_argument("--paper", action="store_true", help="also compute imitation as the OP-Deepdive repo does (per-frame "
+                 "means, then over frames; its label times; AP strictly below d), next to the exact default")
   p.add_argument("--json", action="store_true")
 
 
@@ -54,24 +56,39 @@ def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], bool]:
   return plans, stand_in
 
 
-def evaluate(run_dir: Path, drive: Path) -> dict:
+METHODS = {
+  "imitation": "exact: points pooled over every frame; labels at the drive's true timestamps; AP within d",
+  "imitation_paper": "the OP-Deepdive repo's: per-frame means, then the mean over frames; labels on its "
+                     "linspace(0, 10, 200) time axis (200 frames ahead); AP strictly below d",
+}
+
+
+def evaluate(run_dir: Path, drive: Path, paper: bool = False) -> dict:
   seg = Segment(drive)
   plans, stand_in = collect(run_dir)
+  frame_ids = {fid for fids in plans.values() for fid in fids if fid < seg.num_pose_frames}
   truth = {}
-  for fids in plans.values():
-    for fid in fids:
-      if fid not in truth and fid < seg.num_pose_frames:
-        gt, valid = seg.ground_truth(fid)
-        if valid:
-          truth[fid] = gt
+  for fid in frame_ids:
+    gt, valid = seg.ground_truth(fid)
+    if valid:
+      truth[fid] = gt
+  paper_truth = {}
+  if paper:
+    for fid in frame_ids:
+      if (gt := paper_future_trajectory(seg.positions, seg.orientations, fid)) is not None:
+        paper_truth[fid] = gt
   out = {"run": str(run_dir), "drive": str(drive), "frames_with_truth": len(truth), "stand_in_weights": stand_in,
-         "sources": {}}
+         "methods": {k: v for k, v in METHODS.items() if paper or k == "imitation"}, "sources": {}}
   for name in SOURCES:
     fids = sorted(f for f in plans.get(name, {}) if f in truth)
     p = np.array([plans[name][f] for f in fids]).reshape(-1, 33, 3)
     t = np.array([truth[f] for f in fids]).reshape(-1, 33, 3)
     out["sources"][name] = {"frames": len(fids), "imitation": imitation(p, t) if len(fids) else None,
                             "comfort": comfort(p)}
+    if paper:
+      pf = sorted(f for f in plans.get(name, {}) if f in paper_truth)
+      out["sources"][name]["imitation_paper"] = imitation_paper(
+        np.array([plans[name][f] for f in pf]), np.array([paper_truth[f] for f in pf])) if pf else None
   out["human_comfort"] = comfort(np.array(list(truth.values())).reshape(-1, 33, 3))
   common = sorted(set(plans.get("supercombo", {})) & set(plans.get("deepdive", {})))
   out["supercombo_vs_deepdive"] = {"frames": len(common), **plan_distance(
@@ -90,13 +107,15 @@ def tables(r: dict) -> str:
   if r["stand_in_weights"]:
     lines.append("NOTE: stand-in weights: these plans come from untrained models; the metrics show the pipeline works")
   lines.append("")
-  for metric, label in [("de", "D.E. (m)"), ("de_x", "D.E.x (m)"), ("de_y", "D.E.y (m)"),
-                        *[(f"ap@{d:g}", f"AP@{d:g}m") for d in AP_THRESHOLDS]]:
-    lines.append(f"{label:<12}" + "".join(f"{rg + ' m':>10}" for rg in ranges))
-    for name, s in r["sources"].items():
-      im = s["imitation"] or {}
-      lines.append(f"  {name:<10}" + "".join(f"{_f(im.get(rg, {}).get(metric)):>10}" for rg in ranges))
-    lines.append("")
+  for method, about in r["methods"].items():
+    lines.append(f"{method}: {about}")
+    for metric, label in [("de", "D.E. (m)"), ("de_x", "D.E.x (m)"), ("de_y", "D.E.y (m)"),
+                          *[(f"ap@{d:g}", f"AP@{d:g}m") for d in AP_THRESHOLDS]]:
+      lines.append(f"{label:<12}" + "".join(f"{rg + ' m':>10}" for rg in ranges))
+      for name, s in r["sources"].items():
+        im = s.get(method) or {}
+        lines.append(f"  {name:<10}" + "".join(f"{_f(im.get(rg, {}).get(metric)):>10}" for rg in ranges))
+      lines.append("")
   lines.append(f"{'comfort':<12}{'jerk mean':>11}{'jerk max':>10}{'lat.acc mean':>14}{'lat.acc max':>13}   (m/s^3, m/s^2)")
   rows = [(n, s["comfort"]) for n, s in r["sources"].items()] + [("human", r["human_comfort"])]
   for name, c in rows:
@@ -110,7 +129,7 @@ def tables(r: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
   try:
-    r = evaluate(args.dir, args.drive)
+    r = evaluate(args.dir, args.drive, args.paper)
   except (DriveError, FileNotFoundError) as e:
     print(f"eval: {e}", file=sys.stderr)
     return 1

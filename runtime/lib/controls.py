@@ -98,10 +98,13 @@ class LatControlTorque:
     return float(np.clip(torque, -1.0, 1.0))
 
 
-def desired_accel(plan: Plan, v_ego: float, delay: float) -> float:
+def desired_accel(plan: Plan, v_ego: float, delay: float, model_accel: bool = False) -> float:
   """The plan's acceleration at the actuator delay, corrected toward its speed there; then
-  keeping a time gap to the lead when there is one."""
-  a = float(np.interp(delay, T_IDXS, plan.acc_x) + 0.3 * (np.interp(delay, T_IDXS, plan.vel_x) - v_ego))
+  keeping a time gap to the lead when there is one. As in openpilot 0.8.10, the model's
+  acceleration output is not used (0.8.10 never published it): the acceleration is the slope of
+  the plan's velocity; `model_accel` uses the model's own instead."""
+  acc = plan.acc_x if model_accel else np.gradient(plan.vel_x, T_IDXS)
+  a = float(np.interp(delay, T_IDXS, acc) + 0.3 * (np.interp(delay, T_IDXS, plan.vel_x) - v_ego))
   if plan.lead_prob > LEAD_PROB:
     gap_error = plan.lead_x - (STOP_DISTANCE + FOLLOW_TIME * v_ego)
     a = min(a, 0.2 * gap_error + 0.6 * (plan.lead_v - v_ego))
@@ -145,6 +148,10 @@ class LaneChange:
     return self.direction if self.state == "laneChangeStarting" else DESIRE_NONE
 
 
+MODELD_LAGGING_PERC = 20.0  # openpilot 0.8.10's controlsd: frameDropPerc above it is modeldLagging
+SOFT_DISABLE_TIME = 3.0    # s, openpilot's: a soft-disable alert disengages after it
+
+
 @dataclass
 class Alert:
   name: str
@@ -152,33 +159,48 @@ class Alert:
   text2: str
   status: str            # normal | userPrompt | critical
   disengage: bool        # immediate disengage
+  soft_disable: bool = False  # disengage after SOFT_DISABLE_TIME unless it clears
 
 
 ALERTS = {
   "planStale": Alert("planStale", "TAKE CONTROL IMMEDIATELY", "Driving plan is stale", "critical", True),
   "planInvalid": Alert("planInvalid", "TAKE CONTROL IMMEDIATELY", "Driving plan is invalid", "critical", True),
   "canError": Alert("canError", "TAKE CONTROL IMMEDIATELY", "CAN Error: Check Connections", "critical", True),
-  "modeldLagging": Alert("modeldLagging", "TAKE CONTROL", "Driving Model Lagging", "userPrompt", False),
+  "modeldLagging": Alert("modeldLagging", "TAKE CONTROL IMMEDIATELY", "Driving model lagging", "userPrompt", False,
+                         soft_disable=True),
   "fcw": Alert("fcw", "BRAKE!", "Risk of Collision", "critical", False),
 }
 
 
 @dataclass
 class Engagement:
-  """disabled / enabled, following the car's cruise (PCM) state unless forced engaged."""
+  """disabled / enabled / softDisabling, following the car's cruise (PCM) state unless forced
+  engaged. Called every DT_CTRL. A soft-disable alert (openpilot's ET.SOFT_DISABLE) moves an
+  engaged car to softDisabling, back to enabled if it clears within SOFT_DISABLE_TIME, else to
+  disabled; a soft-disable alert also keeps a disengaged car from engaging (ET.NO_ENTRY)."""
   forced: bool = False
   state: str = "disabled"
   prev_cruise: bool = False
   blocked: bool = field(default=False)
+  soft_steps: int = 0  # control steps left before a soft disable disengages
 
   def update(self, cruise_enabled: bool, brake_pressed: bool, alerts: list[Alert]) -> str:
     disengage = any(a.disengage for a in alerts)
+    soft = any(a.soft_disable for a in alerts)
     want = self.forced or (cruise_enabled and not brake_pressed)
-    if self.state == "enabled":
+    if self.state in ("enabled", "softDisabling"):
       if disengage or not want:
         self.state = "disabled"
         self.blocked = disengage  # after a fault, wait for a fresh engagement
-    elif want and not disengage:
+      elif soft:
+        if self.state == "enabled":
+          self.state, self.soft_steps = "softDisabling", round(SOFT_DISABLE_TIME / DT_CTRL)
+        self.soft_steps -= 1
+        if self.soft_steps <= 0:
+          self.state, self.blocked = "disabled", True
+      else:
+        self.state = "enabled"
+    elif want and not disengage and not soft:
       rising = cruise_enabled and not self.prev_cruise
       if self.forced or rising or not self.blocked:
         self.state, self.blocked = "enabled", False

@@ -7,6 +7,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -19,7 +20,12 @@ from runtime.lib.model_contract import Contract, ContractError
 from runtime.lib.model_runner import ModelRunner
 from runtime.lib.paths import stand_in_model_path
 
-MAX_FRAME_DROP = 0.05  # outputs are valid while the filtered drop ratio stays below this
+
+def warp_rpy(rpy: tuple[float, float, float]) -> tuple[float, float, float]:
+  """The calibration the warp uses: openpilot 0.8.10's calibrationd publishes its extrinsic matrix
+  with roll 0 (`get_view_frame_from_road_frame(0, pitch, yaw, height)`) and modeld warps with it,
+  so the roll in rpyCalib never reaches the model."""
+  return 0.0, rpy[1], rpy[2]
 
 
 class FirstOrderFilter:
@@ -82,7 +88,7 @@ class FrameLoop:
       rpy = tuple(self.sm["liveCalibration"].rpyCalib)
       if len(rpy) == 3 and rpy != self._calib:
         self._calib = rpy
-        self.cam_from_model = camera_frame_from_model_frame(rpy)
+        self.cam_from_model = camera_frame_from_model_frame(warp_rpy(rpy))
 
   def next_frame(self, timeout_ms: int = 100) -> Frame | None:
     self.sm.update(timeout_ms)
@@ -103,20 +109,20 @@ class FrameLoop:
 
   def _count_drops(self, dropped: int) -> None:
     filtered = self.drop_filter.update(min(dropped, 10))
-    self.run_count += 1
-    if self.run_count < 10:  # openpilot ignores drops while the stack starts
+    if self.run_count < 10:  # openpilot ignores drops while the stack starts: its first 10 runs
       self.drop_filter.x = filtered = 0.0
+    self.run_count += 1
     self.frame_drop_ratio = filtered / (1 + filtered)
 
-  def inputs(self, build: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> Iterator[tuple[Frame, np.ndarray, float]]:
-    """Forever: each new frame with its model input, built by `build(y, uv, cam_from_model)`, and
-    the preprocessing time. A frame overwritten while it was read is skipped (and counted)."""
+  def inputs(self, build: Callable[[Frame, np.ndarray, np.ndarray, np.ndarray], Any]) -> Iterator[tuple[Frame, Any, float]]:
+    """Forever: each new frame with its model input, built by `build(frame, y, uv, cam_from_model)`,
+    and the preprocessing time. A frame overwritten while it was read is skipped (and counted)."""
     while True:
       frame = self.next_frame()
       if frame is None:
         continue
       t0 = time.perf_counter()
-      imgs = build(frame.buf.y, frame.buf.uv, self.cam_from_model)
+      imgs = build(frame, frame.buf.y, frame.buf.uv, self.cam_from_model)
       if not self.lost_while_reading(frame):
         yield frame, imgs, time.perf_counter() - t0
 
@@ -142,4 +148,8 @@ class FrameLoop:
     return max(0, newest - frame.frame_id)
 
   def valid(self, frame: Frame) -> bool:
-    return frame.camera_valid and self.frame_drop_ratio < MAX_FRAME_DROP
+    """As openpilot 0.8.10's modeld: frame drops do not invalidate the outputs (frameDropPerc
+    reports them and controlsd raises modeldLagging); only the camera's own validity does. (0.8.10
+    also waits for a liveCalibration; dualpilot runs no calibrationd, so the default calibration
+    counts as seen.)"""
+    return frame.camera_valid

@@ -70,16 +70,40 @@ def deepdive_frame(bgr: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
   return norm.transpose(2, 0, 1)
 
 
+MAX_PAIR_GAP = 10  # frames (0.5 s): a longer gap starts a new sequence
+
+
+class SequenceStart:
+  """When OP-Deepdive's input starts a new sequence, as its repo's sequences do (zero GRU state,
+  a frame paired with its predecessor):
+  - the first frame of a drive, frame ids going back (a new drive), or a gap of more than
+    MAX_PAIR_GAP frames: a new sequence: the GRU state is reset and the frame is paired with
+    itself (the repo pairs it with the frame before, which we do not have; a frame withheld
+    instead would leave the merger without a plan for it);
+  - a gap of up to MAX_PAIR_GAP frames (the model skipped frames under load): the sequence goes
+    on, and the frame is paired with the last one the model took (the repo always pairs
+    consecutive frames; keeping every skipped frame's pixels would cost the preprocessing the
+    skip saved)."""
+
+  def __init__(self):
+    self.last: int | None = None
+
+  def update(self, frame_id: int) -> bool:
+    new = self.last is None or frame_id <= self.last or frame_id - self.last > MAX_PAIR_GAP
+    self.last = frame_id
+    return new
+
+
 class DeepdiveInput:
   def __init__(self):
     self.frames = np.zeros((1, 6, 128, 256), np.float32)
-    self.started = False
+    self.sequence = SequenceStart()
 
-  def update(self, y: np.ndarray, uv: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
+  def update(self, frame_id: int, y: np.ndarray, uv: np.ndarray, cam_from_model: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The 6-channel input of this frame, and whether it starts a new sequence (reset the GRU)."""
     cur = deepdive_frame(nv12_to_bgr(y, uv), cam_from_model)
-    # the repo's sequences always pair a frame with its predecessor; the first frame pairs with itself
-    self.frames[0, :3] = self.frames[0, 3:] if self.started else cur
+    new = self.sequence.update(frame_id)
+    self.frames[0, :3] = cur if new else self.frames[0, 3:]
     self.frames[0, 3:] = cur
-    self.started = True
-    return self.frames
+    return self.frames, new
 

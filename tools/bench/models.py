@@ -45,7 +45,9 @@ def main() -> None:
   m = camera_frame_from_model_frame()
   sc_in, dd_in = SupercomboInput(), DeepdiveInput()
   print(f"preprocess supercombo (warp Y/U/V, 6-channel split, 2 frames): {fmt(timed(lambda: sc_in.update(y, uv, m), args.runs))}")
-  print(f"preprocess deepdive (NV12->BGR, warp, RGB, resize, normalise): {fmt(timed(lambda: dd_in.update(y, uv, m), args.runs))}")
+  frame_ids = iter(range(10**9))
+  print(f"preprocess deepdive (NV12->BGR, warp, RGB, PIL resize, normalise): "
+        f"{fmt(timed(lambda: dd_in.update(next(frame_ids), y, uv, m), args.runs))}")
   with tempfile.TemporaryDirectory() as tmp:
     paths = build_all(Path(tmp), "full")
     models = [("supercombo stand-in (full)", paths["supercombo"], SUPERCOMBO),

@@ -153,6 +153,22 @@ class VideoFrame:
   error: str = ""
 
 
+PAPER_FUTURE_FRAMES = 200  # the repo's labels: 10 s * 20 Hz
+
+
+def paper_future_trajectory(positions: np.ndarray, orientations: np.ndarray, i: int,
+                            t_idxs: np.ndarray = T_IDXS) -> np.ndarray | None:
+  """The OP-Deepdive repo's label of frame i (data.py, Comma2k19SequenceDataset): the positions of
+  frames i .. i+199 in frame i's device frame, taken to lie at linspace(0, 10, 200) s and
+  interpolated at t_idxs. Frame k is really at k/20 s, so its label at t is the position at
+  0.995 t. None when fewer than 200 frames remain."""
+  if i + PAPER_FUTURE_FRAMES > len(positions):
+    return None
+  local = (positions[i:i + PAPER_FUTURE_FRAMES] - positions[i]) @ rot_from_quat(orientations[i])[0]
+  t = np.linspace(0, 10, num=PAPER_FUTURE_FRAMES)
+  return np.stack([np.interp(t_idxs, t, local[:, k]) for k in range(3)], axis=1)
+
+
 def future_trajectory(times: np.ndarray, positions: np.ndarray, orientations: np.ndarray, i: int,
                       t_idxs: np.ndarray = T_IDXS) -> tuple[np.ndarray, bool]:
   """Positions after frame i, in frame i's device frame, interpolated at t_idxs by the real

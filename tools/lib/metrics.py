@@ -5,6 +5,12 @@ Imitation, per range of the human trajectory's x (0-10, 10-20, 20-30, 30-50, 50+
 point that falls in it: D.E. = mean 3D distance to the human point of the same time; D.E.x,
 D.E.y = mean |dx|, |dy|; AP@d = fraction of points within d metres (3D).
 
+`imitation_paper` computes them as the OP-Deepdive repo does (utils.get_val_metric, averaged in
+main.py): per frame, the mean over that frame's points in the range, then the mean over the frames
+that have any; AP counts distances strictly below d. Its labels come from
+`comma2k19.paper_future_trajectory` (the repo's time axis). The default is physically exact:
+points pooled over all frames, true timestamps, AP within d inclusive.
+
 Comfort, with derivatives taken over the plan's own time points (np.gradient, second order):
 velocity v = dp/dt, acceleration a = dv/dt, jerk j = da/dt; jerk = |j|; lateral acceleration =
 |v_x a_y - v_y a_x| / |v| (the acceleration across the direction of travel, in the road plane).
@@ -37,6 +43,28 @@ def imitation(plans: np.ndarray, truths: np.ndarray) -> dict[str, dict[str, floa
     out[range_name(lo, hi)] = {"n": int(m.sum()), "de": float(dist[m].mean()), "de_x": float(np.abs(err[m, 0]).mean()),
                                "de_y": float(np.abs(err[m, 1]).mean()),
                                **{f"ap@{d:g}": float((dist[m] <= d).mean()) for d in AP_THRESHOLDS}}
+  return out
+
+
+def imitation_paper(plans: np.ndarray, truths: np.ndarray) -> dict[str, dict[str, float | None]]:
+  """As the repo: per-frame means, then the mean over frames with points in the range."""
+  plans, truths = np.asarray(plans, np.float64).reshape(-1, 33, 3), np.asarray(truths, np.float64).reshape(-1, 33, 3)
+  err = plans - truths
+  dist = np.linalg.norm(err, axis=2)  # (N, 33)
+  out = {}
+  for lo, hi in RANGES:
+    per_frame: dict[str, list[float]] = {"de": [], "de_x": [], "de_y": [], **{f"ap@{d:g}": [] for d in AP_THRESHOLDS}}
+    for f in range(len(truths)):
+      m = (truths[f, :, 0] >= lo) & (truths[f, :, 0] < hi)
+      if not m.any():
+        continue  # the repo skips a frame with no ground-truth point in the range
+      per_frame["de"].append(dist[f, m].mean())
+      per_frame["de_x"].append(np.abs(err[f, m, 0]).mean())
+      per_frame["de_y"].append(np.abs(err[f, m, 1]).mean())
+      for d in AP_THRESHOLDS:
+        per_frame[f"ap@{d:g}"].append((dist[f, m] < d).mean())
+    frames = len(per_frame["de"])
+    out[range_name(lo, hi)] = {"frames": frames, **{k: float(np.mean(v)) if frames else None for k, v in per_frame.items()}}
   return out
 
 
