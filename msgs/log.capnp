@@ -307,7 +307,7 @@ struct ControlsState {
 
 struct PandaState {
   controlsAllowed @0 :Bool;
-  safetyModel @1 :Text;
+  safetyModel @1 :SafetyModel;    # the mode the panda runs now (SILENT after a lost heartbeat)
   safetyTxBlocked @2 :UInt32;
   safetyRxInvalid @3 :UInt32;
   rxCount @4 :UInt64;
@@ -319,6 +319,49 @@ struct PandaState {
   busChannel @10 :Text;
   blockedAddresses @11 :List(UInt32);
   malformedMessages @12 :UInt32;  # sendcan / carControl frames that were not whole, in-bounds Events
+  safetyParam @13 :UInt16;
+  relayMalfunction @14 :Bool;      # a stock ECU's message seen where the harness should have cut it off
+  safetyRxChecksInvalid @15 :Bool; # a checked message lags, or fails its checksum / counter / quality flag
+  heartbeatEngagedMismatches @16 :UInt32;
+
+  # cereal's CarParams.SafetyModel: the firmware's SAFETY_* numbers
+  enum SafetyModel {
+    silent @0;
+    hondaNidec @1;
+    toyota @2;
+    elm327 @3;
+    gm @4;
+    hondaBoschGiraffe @5;
+    ford @6;
+    cadillac @7;
+    hyundai @8;
+    chrysler @9;
+    tesla @10;
+    subaru @11;
+    gmPassive @12;
+    mazda @13;
+    nissan @14;
+    volkswagen @15;
+    toyotaIpas @16;
+    allOutput @17;
+    gmAscm @18;
+    noOutput @19;
+    hondaBosch @20;
+    volkswagenPq @21;
+    subaruPreglobal @22;
+    hyundaiLegacy @23;
+    hyundaiCommunity @24;
+    volkswagenMlb @25;
+    hongqi @26;
+    body @27;
+    hyundaiCanfd @28;
+    volkswagenMqbEvo @29;
+    chryslerCusw @30;
+    psa @31;
+    fcaGiorgio @32;
+    rivian @33;
+    volkswagenMeb @34;
+  }
 }
 
 # --- manager ------------------------------------------------------------------------------------

@@ -1,7 +1,10 @@
-"""pandad: the panda emulation. Bus RX -> `can` (100 Hz batches, bus numbers as src; frames it
-sent come back as 128 + bus, as the panda echoes them); `sendcan` -> the safety model -> bus TX;
-`pandaStates` at 10 Hz. Only frames the safety model allows ever reach the bus; a heartbeat
-(controlsd's carControl) is required, and sendcan older than 1 s is dropped.
+"""pandad: the panda emulation. Bus RX -> the panda's safety RX hook -> `can` (100 Hz batches,
+bus numbers as src; frames it sent come back as 128 + bus, as the panda echoes them); `sendcan`
+-> the safety TX hook -> bus TX; `pandaStates` at 10 Hz. The safety is the panda firmware's own
+code for the car's safety mode (car/panda_safety.py), with its heartbeat rules: controlsd's
+carControl is the host's heartbeat (its `enabled` the engaged state), controls are dropped after
+3 s of engaged-mismatch, and the panda goes SILENT after 5 s without one. As openpilot's pandad,
+sendcan older than 1 s is dropped.
 """
 from __future__ import annotations
 
@@ -15,11 +18,13 @@ import zmq
 
 from car.bus import DEFAULT_CAN, BusError, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
-from car.safety import SENDCAN_MAX_AGE, safety_for
+from car.panda_safety import SENDCAN_MAX_AGE, PandaSafety, SafetyBuildError
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
+from msgs.schema import log
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 
 DAEMON = "pandad"
+SAFETY_MODELS = {v: k for k, v in log.PandaState.SafetyModel.schema.enumerants.items()}  # number -> the schema's name
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -34,9 +39,10 @@ class Pandad:
     try:
       car = CarInterface(args.car)
       cfg = car.CP.safetyConfigs[0]
-      self.safety = safety_for(str(cfg.safetyModel), int(cfg.safetyParam))
-    except (CarError, ValueError) as e:
+      self.safety = PandaSafety(cfg.safetyModel.raw, cfg.safetyParam)
+    except (CarError, ValueError, SafetyBuildError) as e:
       fatal(DAEMON, str(e))
+    self.safety.set_timer(time.monotonic())
     try:
       self.bus = open_bus(args.can)
     except BusError as e:
@@ -67,19 +73,20 @@ class Pandad:
         self.rx.append((address, dat, bus, time.monotonic_ns()))
 
   def handle_sendcan(self) -> None:
-    now = time.monotonic()
     beats, bad_beats = drain_sock(self.heartbeat, "carControl")
     sends, bad_sends = drain_sock(self.sendcan, "sendcan")
     self.malformed += bad_beats + bad_sends  # counted, dropped: never raised into this loop
-    for _ in beats:
-      self.safety.heartbeat(now)
+    self.safety.set_timer(time.monotonic())
+    if beats:
+      self.safety.heartbeat(beats[-1].carControl.enabled)
+      self.safety.restore_mode()  # the host sets the car's mode again after a lost heartbeat
     for ev in sends:
       if time.monotonic_ns() - ev.logMonoTime > SENDCAN_MAX_AGE * 1e9:
         self.stale += 1
         continue
       for f in ev.sendcan:
         dat = bytes(f.dat)
-        if not self.safety.tx(f.address, dat, f.src, time.monotonic()):
+        if not self.safety.tx(f.address, dat, f.src):
           continue
         try:
           self.bus.send(f.address, dat, f.src)
@@ -91,8 +98,9 @@ class Pandad:
 
   def publish_can(self) -> None:
     frames = [self.rx.popleft() for _ in range(len(self.rx))]
-    for address, dat, bus, _ in frames:
+    for address, dat, bus, t in frames:
       if bus < 128:
+        self.safety.set_timer(t / 1e9)  # as the panda, on the frame's arrival
         self.safety.rx(address, dat, bus)
     self.rx_count += sum(1 for f in frames if f[2] < 128)
     msg = new_message("can", len(frames))
@@ -104,10 +112,12 @@ class Pandad:
     msg = new_message("pandaStates", 1)
     ps = msg.pandaStates[0]
     s = self.safety
-    ps.controlsAllowed, ps.safetyModel = s.controls_allowed, s.name
+    ps.controlsAllowed, ps.safetyModel, ps.safetyParam = s.controls_allowed, SAFETY_MODELS[s.safety_mode], s.param
+    ps.relayMalfunction, ps.safetyRxChecksInvalid = s.relay_malfunction, s.rx_checks_invalid
     ps.safetyTxBlocked, ps.safetyRxInvalid = sum(s.blocked.values()), s.rx_invalid
     ps.rxCount, ps.txCount, ps.canSendErrs, ps.canRxErrs = self.rx_count, self.tx_count, self.send_errors, self.rx_errors
-    ps.heartbeatLost, ps.sendcanStale, ps.busChannel = not s.heartbeat_ok(time.monotonic()), self.stale, self.spec
+    ps.heartbeatLost, ps.sendcanStale, ps.busChannel = s.heartbeat_lost, self.stale, self.spec
+    ps.heartbeatEngagedMismatches = s.lib.dp_heartbeat_engaged_mismatches()
     ps.blockedAddresses = sorted(s.blocked)
     ps.malformedMessages = self.malformed
     self.pm.send("pandaStates", msg)
@@ -117,6 +127,7 @@ class Pandad:
     mark_ready(DAEMON)
     tick, interval = 0, 0.01
     next_tick = time.monotonic() + interval
+    next_safety_tick = time.monotonic() + 1.0
     try:
       while True:
         # sendcan goes out as soon as it comes; RX is batched at 100 Hz
@@ -128,6 +139,10 @@ class Pandad:
           if tick % 10 == 0:
             self.publish_state()
           next_tick = max(next_tick + interval, time.monotonic() - interval)
+        if time.monotonic() >= next_safety_tick:  # the firmware's 1 Hz tick, on a fixed schedule
+          self.safety.set_timer(time.monotonic())
+          self.safety.tick_1hz()
+          next_safety_tick += 1.0
     finally:
       self.stop.set()
       self.reader.join(1.0)

@@ -3,15 +3,17 @@ network namespace the test creates; SocketCAN where the kernel has vcan0)."""
 import json
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from opendbc.can.packer import CANPacker
 
 from car.bus import socketcan_supported, vcan0_exists
-from car.safety import COMMON_TX, MAX_TORQUE, ToyotaSafety
+from car.interface import CarInterface
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
 from tests.conftest import REPO, in_netns
 from tools.lib.can_logs import read_can_log
@@ -67,120 +69,206 @@ def sendcan_msg(frames, age_s=0.0):
   return m
 
 
-def pcm_cruise(engaged: bool) -> bytes:
-  dat = bytearray(8)
-  dat[0] = (0x20 if engaged else 0) | 0x10  # CRUISE_ACTIVE bit 5, GAS_RELEASED bit 4
-  return bytes(dat)
+PACKER = CANPacker(CarInterface("TOYOTA_RAV4").dbc_names[0])
 
 
-def lka(torque: int, req: bool = True) -> bytes:
-  t = torque & 0xFFFF
-  return bytes([0x01 if req else 0, t >> 8, t & 0xFF, 0, 0])
+def lka(torque: int, req: bool = True, counter: int = 0) -> bytes:
+  """STEERING_LKA as openpilot packs it (opendbc's DBC, real checksum)."""
+  return PACKER.make_can_msg("STEERING_LKA", 0, {"STEER_TORQUE_CMD": torque, "STEER_REQUEST": int(req),
+                                                 "COUNTER": counter % 64, "SET_ME_1": 1})[1]
 
 
-def test_sendcan_reaches_an_independent_listener_and_heartbeat_loss_stops_tx(netns, tmp_path):
+def latest_state(sock):
+  events = drain_sock(sock, "pandaStates")[0]
+  return events[-1].pandaStates[0] if events else None
+
+
+def wait_state(sock, pred, timeout: float):
+  """The first pandaStates that satisfies pred within timeout, else the last seen."""
+  deadline, last = time.monotonic() + timeout, None
+  while time.monotonic() < deadline:
+    st = latest_state(sock)
+    last = st or last
+    if st is not None and pred(st):
+      return st
+    time.sleep(0.05)
+  return last
+
+
+def test_pandad_runs_the_firmwares_safety_on_the_real_drive(netns, tmp_path):
+  """The bundled drive's real CAN through pandad: every RX check passes and the driver's cruise
+  engages controls (9.02 s in); commands go out while engaged, never a disallowed address; when
+  the car's CAN stops, PCM_CRUISE times out and controls drop; without a heartbeat for 5 s the
+  panda goes SILENT."""
+  from tools.synth_drive import DEFAULT_DRIVE
   out = tmp_path / "bus.jsonl"
-  lis = listener(netns, 8, out)
+  lis = listener(netns, 20, out)
   p = pandad(netns)
   pm = PubMaster(["sendcan", "carControl"])
+  states = sub_sock("pandaStates")
+  heartbeat = threading.Event()
+  heartbeat.set()
+
+  def host() -> None:  # openpilot engaged: heartbeats, and a torque ramp once the panda allows controls
+    k = 0
+    while heartbeat.is_set():
+      cc = new_message("carControl")
+      cc.carControl.enabled = True
+      pm.send("carControl", cc)
+      pm.send("sendcan", sendcan_msg([(0x2E4, lka(min(k, 300) if k > 0 else 0, k > 0, k), 0), (0x123, b"\0" * 8, 0)]))
+      k = k + 1 if engaged.is_set() else 0
+      time.sleep(0.01)
+
+  engaged = threading.Event()
+  thread = threading.Thread(target=host, daemon=True)
   try:
     assert pm.wait_for_subscriber("sendcan", 30) and pm.wait_for_subscriber("carControl", 30)
-    time.sleep(1.0)
-    # the car's cruise engages (seen on the bus, as the panda sees it)
-    cruise = subprocess.run(in_netns(netns, sys.executable, "-c", f"""
-import can
-b = can.Bus(interface="udp_multicast", channel="239.74.163.2")
-b.send(can.Message(arbitration_id=0x1D2, data=bytes.fromhex("{pcm_cruise(True).hex()}"), is_extended_id=False, channel=0))
-b.shutdown()
-"""), cwd=REPO, timeout=30)
-    assert cruise.returncode == 0
-    time.sleep(0.3)
-    t_sent = []
-    for k in range(100):  # 1 s of controls: heartbeat + a torque ramp + a disallowed address
-      pm.send("carControl", new_message("carControl"))
-      pm.send("sendcan", sendcan_msg([(0x2E4, lka(min(10 * k, 300)), 0), (0x123, b"\x00" * 8, 0)]))
-      t_sent.append(time.monotonic_ns())
-      time.sleep(0.01)
-    pm.send("sendcan", sendcan_msg([(0x2E4, lka(300), 0)], age_s=1.5))  # stale: dropped
-    hb_lost = time.monotonic_ns()
-    for _ in range(50):  # sendcan keeps coming but the heartbeat stopped
-      pm.send("sendcan", sendcan_msg([(0x2E4, lka(0, req=False), 0)]))
-      time.sleep(0.01)
-    lis.wait(20)
+    thread.start()
+    replay = subprocess.Popen(in_netns(netns, sys.executable, "-m", "tools.cli", "can-replay", str(DEFAULT_DRIVE),
+                                       "--can", GROUP, "--start", "8", "--seconds", "5", "--quiet"), cwd=REPO)
+    st = wait_state(states, lambda s: s.controlsAllowed, 15)
+    assert st.controlsAllowed and str(st.safetyModel) == "toyota" and st.safetyParam == 841
+    engaged.set()
+    assert replay.wait(30) == 0
+    during = latest_state(states) or st
+    assert during.safetyRxInvalid == 0 and not during.safetyRxChecksInvalid and not during.relayMalfunction
+    t_can_end = time.monotonic_ns()
+    st = wait_state(states, lambda s: not s.controlsAllowed and s.safetyRxChecksInvalid, 4)
+    assert not st.controlsAllowed and st.safetyRxChecksInvalid  # PCM_CRUISE lagging: controls dropped
+    heartbeat.clear()
+    t_hb_end = time.monotonic()
+    st = wait_state(states, lambda s: str(s.safetyModel) == "silent", 8)
+    assert str(st.safetyModel) == "silent" and st.heartbeatLost and 4.0 < time.monotonic() - t_hb_end < 7.5
   finally:
+    heartbeat.clear()
     p.terminate()
     p.wait(10)
     lis.kill()
-  frames = [json.loads(line) for line in out.read_text().splitlines()]
-  lka_frames = [f for f in frames if f[0] == 0x2E4]
-  assert not any(f[0] == 0x123 for f in frames)  # never a disallowed address
-  assert len(lka_frames) >= 95
-  torques = [int.from_bytes(bytes.fromhex(f[1])[1:3], "big", signed=True) for f in lka_frames]
-  assert max(torques) == 300
-  assert all(f[3] - hb_lost < 0.1e9 for f in lka_frames)  # TX stopped within 0.1 s of the last heartbeat
-  assert sum(1 for f in lka_frames if f[3] > hb_lost) <= 10
+  # what pandad sent (the drive's own frames share the bus: they carry other payloads and buses)
+  frames = [f for f in map(json.loads, out.read_text().splitlines()) if f[2] == 0]
+  assert not any(f[0] == 0x123 and f[1] == "00" * 8 for f in frames)  # never an address the Toyota mode does not list
+  frames = [f for f in frames if f[0] == 0x2E4]
+  torques = [int.from_bytes(bytes.fromhex(f[1])[1:3], "big", signed=True) for f in frames]
+  assert max(torques) > 100 and all(abs(t) <= 1500 for t in torques)  # commands went out while engaged
+  assert all(t == 0 for f, t in zip(frames, torques, strict=True) if f[3] > t_can_end + 2e9)  # none once dropped
 
 
-@settings(max_examples=300, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from(sorted({a for a, _, _ in COMMON_TX} | {0x123, 0x2E5, 0x750})),
-                          st.integers(-3000, 3000), st.booleans(), st.booleans()), min_size=1, max_size=60),
-       st.integers(-1500, 1500))
-def test_fuzzed_sendcan_never_puts_a_disallowed_or_over_limit_frame_out(cmds, eps_torque):
-  s = ToyotaSafety(param=0x200 | 100)  # stock longitudinal, EPS factor 100 %, as TOYOTA_RAV4
-  s.rx(0x1D2, pcm_cruise(True), 0)
-  eps = bytearray(8)
-  eps[5:7] = (eps_torque & 0xFFFF).to_bytes(2, "big")
-  s.rx(0x260, bytes(eps), 0)
-  allowed = {(a, b, n) for a, b, n in COMMON_TX}
-  last_out = 0
-  t = 0.0
-  for address, torque, req, engaged in cmds:
-    t += 0.01
-    s.heartbeat(t)
-    if not engaged:
-      s.rx(0x1D2, pcm_cruise(False), 0)
-    dat = lka(torque, req) if address == 0x2E4 else bytes([abs(torque) % 256]) * (8 if address != 0x2E5 else 5)
-    if s.tx(address, dat, 0, t):
-      assert (address, 0, len(dat)) in allowed
-      if address == 0x2E4:
-        assert abs(torque) <= MAX_TORQUE
-        assert s.controls_allowed or torque == 0
-        assert torque - max(last_out, 0) <= 15 or torque <= max(eps_torque, 0) + 351  # ramp-up limit
-        assert torque <= max(eps_torque, 0) + 351 and torque >= min(eps_torque, 0) - 351
-        last_out = torque
-    elif address == 0x2E4:
-      last_out = 0  # the firmware forgets the last torque after a violation
+def test_damaged_pcm_cruise_through_pandad_never_engages(netns, tmp_path):
+  """The same drive with its PCM_CRUISE frames given a bad checksum (or cut to one byte): pandad
+  counts them invalid and controls never come."""
+  from tools.lib.can_logs import read_can_log
+  from tools.synth_drive import DEFAULT_DRIVE
+  car = CarInterface("TOYOTA_RAV4")
+  for damage in ("checksum", "length"):
+    log = tmp_path / f"{damage}.log"
+    lines = []
+    t0 = None
+    for r in read_can_log(DEFAULT_DRIVE, pad=car.pad):
+      t0 = r.t if t0 is None else t0
+      if r.bus >= 128 or not 8.0 <= r.t - t0 < 12.0:
+        continue
+      d = r.data
+      if r.address == 0x1D2:
+        d = d[:-1] + bytes([d[-1] ^ 0x5A]) if damage == "checksum" else d[:1]
+      lines.append(f"({r.t:.6f}) can{r.bus} {r.address:03X}#{d.hex().upper()}")
+    log.write_text("\n".join(lines) + "\n")
+    p = pandad(netns)
+    states = sub_sock("pandaStates")
+    pm = PubMaster(["carControl"])
+    try:
+      assert wait_state(states, lambda s: True, 30) is not None
+      replay = subprocess.Popen(in_netns(netns, sys.executable, "-m", "tools.cli", "can-replay", str(log), "--can", GROUP,
+                                         "--quiet"), cwd=REPO)
+      seen = []
+      while replay.poll() is None:
+        cc = new_message("carControl")
+        cc.carControl.enabled = True
+        pm.send("carControl", cc)
+        if (st := latest_state(states)) is not None:
+          seen.append(st.controlsAllowed)
+        time.sleep(0.05)
+      assert replay.returncode == 0
+      last = wait_state(states, lambda s: True, 2)
+    finally:
+      p.terminate()
+      p.wait(10)
+      pm.close()
+      states.close()
+    assert seen and not any(seen), damage  # the cruise went on 9.02 s in: a whole PCM_CRUISE would have engaged
+    if damage == "checksum":
+      assert last.safetyRxInvalid > 30  # counted (33 Hz)
 
 
-def test_fuzzed_sendcan_through_pandad_to_the_bus(netns, tmp_path):
-  """The same property across processes: random sendcan in, only allowed frames out."""
-  rng = np.random.default_rng(7)
+INJECTOR = """
+import sys, can
+bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+for line in sys.stdin:
+  words = line.split()
+  if words[0] == "sync":
+    print("ok", flush=True)
+    continue
+  bus.send(can.Message(arbitration_id=int(words[0]), data=bytes.fromhex(words[1]), is_extended_id=False, channel=0))
+bus.shutdown()
+"""
+TX_DOMAIN = [0x2E4, 0x343, 0x191, 0x412, 0x1D2, 0x123, 0x750]
+RX_DOMAIN = [0xAA, 0x260, 0x224, 0x2C1, 0x3BC, 0x1D3, 0x7FF]  # none the mode sends: no relay check in play
+
+
+def test_fuzzed_rx_and_tx_through_pandad_match_the_firmware_called_directly(netns, tmp_path):
+  """Random RX batches (onto the bus) and TX batches (sendcan) through pandad, and the same frames
+  in the same order through an independent copy of the firmware library in this process: pandad
+  puts exactly the frames the library allows on the bus, frame for frame, and counts the same RX
+  frames invalid."""
+  from car.panda_safety import PandaSafety, private_copy
+  ref = PandaSafety(2, 841, lib=private_copy(tmp_path))  # TOYOTA_RAV4's mode and parameter
   out = tmp_path / "bus.jsonl"
-  lis = listener(netns, 6, out)
+  lis = listener(netns, 120, out)
   p = pandad(netns)
   pm = PubMaster(["sendcan", "carControl"])
+  states = sub_sock("pandaStates")
+  inject = subprocess.Popen(in_netns(netns, sys.executable, "-c", INJECTOR), cwd=REPO, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+  expected: list[tuple[int, str]] = []
+  sent_rx = 0
+
+  @settings(max_examples=12, deadline=None, derandomize=True, database=None)
+  @given(st.lists(st.tuples(st.sampled_from(RX_DOMAIN), st.binary(min_size=8, max_size=8)), max_size=12),
+         st.lists(st.tuples(st.sampled_from(TX_DOMAIN), st.integers(-2000, 2000), st.booleans(),
+                            st.binary(min_size=8, max_size=8)), min_size=1, max_size=12))
+  def batch(rx, tx):
+    nonlocal sent_rx
+    cc = new_message("carControl")  # the heartbeat (not engaged)
+    pm.send("carControl", cc)
+    for a, d in rx:
+      inject.stdin.write(f"{a} {d.hex()}\n")
+      ref.rx(a, d, 0)
+    inject.stdin.write("sync\n")
+    inject.stdin.flush()
+    assert inject.stdout.readline().strip() == "ok"
+    sent_rx += len(rx)
+    assert wait_state(states, lambda s: s.rxCount >= sent_rx, 5).rxCount == sent_rx  # pandad saw them all
+    frames = [(a, lka(torque, req) if a == 0x2E4 else d[: 7 if a == 0x750 else 8], 0) for a, torque, req, d in tx]
+    for a, d, b in frames:
+      if ref.tx(a, d, b):
+        expected.append((a, d.hex()))
+    pm.send("sendcan", sendcan_msg(frames))
+
   try:
-    assert pm.wait_for_subscriber("sendcan", 30)
-    time.sleep(1.0)
-    for _ in range(200):
-      frames = [(int(rng.choice([0x2E4, 0x343, 0x191, 0x123, 0x7FF, 0x412])), bytes(rng.integers(0, 256, 8, dtype=np.uint8)), 0)
-                for _ in range(3)]
-      frames = [(a, d[:5] if a == 0x2E4 else d, b) for a, d, b in frames]
-      pm.send("carControl", new_message("carControl"))
-      pm.send("sendcan", sendcan_msg(frames))
-      time.sleep(0.005)
-    lis.wait(20)
+    assert pm.wait_for_subscriber("sendcan", 30) and pm.wait_for_subscriber("carControl", 30)
+    assert wait_state(states, lambda s: True, 30) is not None
+    time.sleep(0.5)  # the listener has joined the bus
+    batch()
+    time.sleep(0.5)
+    last = wait_state(states, lambda s: True, 2)
   finally:
+    inject.stdin.close()
+    inject.wait(10)
     p.terminate()
     p.wait(10)
     lis.kill()
-  sent = [json.loads(line) for line in out.read_text().splitlines()]
-  allowed = {a for a, _, _ in COMMON_TX}
-  assert all(f[0] in allowed for f in sent)
-  # controls are not allowed (no cruise seen): no torque, no steering request, ever
-  for f in sent:
-    if f[0] == 0x2E4:
-      assert bytes.fromhex(f[1])[1:3] == b"\x00\x00"
+  got = [(f[0], f[1]) for f in map(json.loads, out.read_text().splitlines()) if f[0] in TX_DOMAIN]
+  assert got == expected and len(expected) > 10
+  assert last.safetyRxInvalid == ref.rx_invalid
 
 
 def test_missing_socketcan_is_one_clear_line(netns):
