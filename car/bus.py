@@ -67,7 +67,7 @@ class CanBus:
         self.own.setdefault((address, bytes(dat), bus), deque()).append(now)
         self.sends += 1
         if self.sends % 1000 == 0:  # forget echoes that never came
-          for key in [k for k, times in self.own.items() if now - times[-1] > OWN_ECHO_S]:
+          for key in [k for k, times in self.own.items() if not times or now - times[-1] > OWN_ECHO_S]:
             del self.own[key]
     if not self.shared and bus >= len(self.buses):
       raise BusError(f"{self.spec}: no channel for bus {bus} (it has {len(self.buses)}); name one per bus, "

@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   timing.add_argument("--lockstep", action="store_true", help="no frame lost: each frame waits for the last one's plan")
   timing.add_argument("--speed", type=positive_float, default=1.0, help="realtime replay speed")
   p.add_argument("--can", default="auto", help="auto | log | socketcan:vcan0 | udp_multicast:GROUP")
-  p.add_argument("--car", default="auto", help=f"opendbc platform; auto: the drive's CAR file, else {DEFAULT_CAR}")
+  p.add_argument("--car", default="auto", help="opendbc platform; auto: the drive's CAR file, else what its CAN "
+                 "fingerprints as (opendbc's CAN fingerprints)")
   p.add_argument("--supercombo", type=Path, default=None, help="supercombo.onnx (default: full stand-in)")
   p.add_argument("--deepdive", type=Path, default=None, help="deepdive.onnx (default: full stand-in)")
   p.add_argument("--seconds", type=positive_float, default=None)
@@ -44,7 +45,7 @@ def resolve(args: argparse.Namespace) -> RunConfig:
     raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {drive}`")
   probe_video(seg.video_path)
   models = stand_in_models("full") if args.supercombo is None or args.deepdive is None else {}
-  car = (seg.car or DEFAULT_CAR) if args.car == "auto" else args.car
+  car = auto_car(seg, drive) if args.car == "auto" else args.car
   CarInterface(car)  # an unknown car fails here, in one line
   cfg = RunConfig(drive=drive, out=args.out, mode=args.mode, lockstep=args.lockstep, speed=args.speed, car=car,
                   supercombo=args.supercombo or models["supercombo"], deepdive=args.deepdive or models["deepdive"],
@@ -54,6 +55,18 @@ def resolve(args: argparse.Namespace) -> RunConfig:
   cfg.drive_seconds = float(times[-1] - times[0]) if args.seconds is None else min(args.seconds, float(times[-1] - times[0]))
   cfg.deadline = args.deadline
   return cfg
+
+
+def auto_car(seg: Segment, drive: Path) -> str:
+  """The drive's CAR file, else the platform its CAN fingerprints as (one line asking for --car
+  when it cannot be told); a drive without CAN drives no car, and controlsd runs as DEFAULT_CAR."""
+  if seg.car:
+    return seg.car
+  if not seg.has_can():
+    return DEFAULT_CAR
+  from car.fingerprint import identify
+  from tools.lib.can_logs import read_can_log
+  return identify(((r.t, r.address, r.data, r.bus) for r in read_can_log(drive)), str(drive))
 
 
 def choose_can(cfg: RunConfig, spec: str, seg_has_can: bool) -> tuple[str | None, str]:

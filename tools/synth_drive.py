@@ -3,6 +3,7 @@ whose video is rendered from the drive's poses (see tools/lib/synth.py)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing as mp
 import shutil
 import sys
@@ -68,6 +69,12 @@ def trim_segment(src: Path, out: Path, seconds: float | None) -> Segment:
   for extra in ("LICENSE", "SOURCE.md", "CAR"):
     if (src / extra).exists():
       shutil.copy(src / extra, out / extra)
+  if not (out / "CAR").exists() and Segment(src).has_can():  # the car its CAN fingerprints as, when it can be told
+    from car.fingerprint import identify
+    from car.interface import CarError
+    from tools.lib.can_logs import read_can_log
+    with contextlib.suppress(CarError):
+      (out / "CAR").write_text(identify((r.t, r.address, r.data, r.bus) for r in read_can_log(src)) + "\n")
   return Segment(out)
 
 

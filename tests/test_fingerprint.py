@@ -1,0 +1,43 @@
+"""Car identification from a drive's CAN with opendbc's own CAN fingerprints, and its one-line
+answer when the CAN cannot tell."""
+import shutil
+import subprocess
+import sys
+
+import pytest
+from opendbc.car.gm.fingerprints import FINGERPRINTS
+from opendbc.car.gm.values import CAR
+
+from car.fingerprint import identify
+from car.interface import CarError
+from tests.conftest import REPO
+
+
+def traffic(fingerprint: dict[int, int], seconds: float = 1.5) -> list[tuple[float, int, bytes, int]]:
+  """Every message of a fingerprint at 100 Hz on bus 0, as a car would send it."""
+  return [(k * 0.01, a, b"\0" * n, 0) for k in range(int(seconds * 100)) for a, n in sorted(fingerprint.items())]
+
+
+def test_can_built_from_a_platforms_fingerprint_is_that_platform():
+  assert identify(traffic(FINGERPRINTS[CAR.CHEVROLET_VOLT][0])) == "CHEVROLET_VOLT"
+  assert identify(traffic(FINGERPRINTS[CAR.CADILLAC_ATS][0])) == "CADILLAC_ATS"
+
+
+def test_can_that_fits_several_platforms_asks_for_the_car_in_one_line():
+  volt, volt19 = FINGERPRINTS[CAR.CHEVROLET_VOLT][0], FINGERPRINTS[CAR.CHEVROLET_VOLT_2019][0]
+  shared = {a: n for a, n in volt.items() if volt19.get(a) == n}
+  assert len(shared) > 50  # what both Volts send, with the same lengths: either could be it
+  with pytest.raises(CarError, match="name the car with --car"):
+    identify(traffic(shared))
+
+
+def test_a_drive_without_a_car_file_is_never_run_as_a_default_car(tmp_path, synth_drive_10s):
+  """The example's RAV4 CAN: opendbc has no CAN fingerprint for Toyotas (they are told by
+  firmware versions), so `--car auto` asks for --car instead of running it as another car."""
+  seg = tmp_path / "nocar"
+  shutil.copytree(synth_drive_10s, seg)
+  (seg / "CAR").unlink()
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--drive", str(seg), "--out", str(tmp_path / "o")],
+                     cwd=REPO, capture_output=True, text=True, timeout=120)
+  lines = r.stderr.strip().splitlines()
+  assert r.returncode == 1 and len(lines) == 1 and "name the car with --car" in lines[0] and "Traceback" not in r.stderr
