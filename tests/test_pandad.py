@@ -199,6 +199,100 @@ def test_damaged_pcm_cruise_through_pandad_never_engages(netns, tmp_path):
       assert last.safetyRxInvalid > 30  # counted (33 Hz)
 
 
+def test_a_steer_request_cut_and_a_relay_malfunction_through_pandad(netns, tmp_path):
+  """On the real drive, once the cruise engaged: a steer-request cut two frames into steering is
+  held back (the firmware needs 18 valid frames first); then the stock camera's LKA frame seen on
+  bus 0 is a relay malfunction, and nothing goes out after it."""
+  from tools.synth_drive import DEFAULT_DRIVE
+  out = tmp_path / "bus.jsonl"
+  lis = listener(netns, 25, out)
+  p = pandad(netns)
+  pm = PubMaster(["sendcan", "carControl"])
+  states = sub_sock("pandaStates")
+  inject = subprocess.Popen(in_netns(netns, sys.executable, "-c", INJECTOR), cwd=REPO, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+  beating = threading.Event()
+  beating.set()
+
+  def beat() -> None:
+    while beating.is_set():
+      cc = new_message("carControl")
+      cc.carControl.enabled = True
+      pm.send("carControl", cc)
+      time.sleep(0.05)
+
+  def steer(frames) -> None:
+    for torque, req, counter in frames:
+      pm.send("sendcan", sendcan_msg([(0x2E4, lka(torque, req, counter), 0)]))
+      time.sleep(0.01)
+
+  threading.Thread(target=beat, daemon=True).start()
+  try:
+    assert pm.wait_for_subscriber("sendcan", 30) and pm.wait_for_subscriber("carControl", 30)
+    replay = subprocess.Popen(in_netns(netns, sys.executable, "-m", "tools.cli", "can-replay", str(DEFAULT_DRIVE),
+                                       "--can", GROUP, "--start", "8", "--seconds", "8", "--quiet"), cwd=REPO)
+    assert wait_state(states, lambda s: s.controlsAllowed, 15).controlsAllowed
+    steer([(5, True, 0), (5, True, 1), (5, False, 2)])  # the cut, two frames in
+    time.sleep(0.3)
+    steer([(5, True, k) for k in range(3, 33)] + [(5, False, 33)])  # 30 valid frames, then one cut: tolerated
+    time.sleep(0.3)
+    assert not wait_state(states, lambda s: True, 2).relayMalfunction
+    t_relay = time.monotonic_ns()
+    inject.stdin.write(f"{0x2E4} {lka(0, False).hex()}\nsync\n")  # the stock LKA on the car's bus
+    inject.stdin.flush()
+    assert inject.stdout.readline().strip() == "ok"
+    assert wait_state(states, lambda s: s.relayMalfunction, 3).relayMalfunction
+    steer([(0, False, k) for k in range(40, 60)])  # even zero-torque frames stay in
+    time.sleep(0.5)
+    replay.wait(30)
+  finally:
+    beating.clear()
+    inject.stdin.close()
+    inject.wait(10)
+    p.terminate()
+    p.wait(10)
+    lis.kill()
+  sent = [(int(d[2:6], 16), d) for a, d, b, t in map(json.loads, out.read_text().splitlines()) if a == 0x2E4 and b == 0]
+  cmds = [(bytes.fromhex(d)[0] & 1, bytes.fromhex(d)[1:3]) for _, d in sent]
+  assert cmds[:2] == [(1, b"\x00\x05")] * 2  # the first two requests went out
+  assert (0, b"\x00\x05") in cmds[2:] and cmds.index((0, b"\x00\x05")) == 2 + 30  # only the tolerated cut did
+  after = [f for f in map(json.loads, out.read_text().splitlines()) if f[0] == 0x2E4 and f[2] == 0 and f[3] > t_relay]
+  assert len(after) == 1  # the injected stock frame itself; nothing from pandad after it
+
+
+@pytest.mark.parametrize("car, message, zero, torque", [
+  ("HONDA_CIVIC", "STEERING_CONTROL", {"STEER_TORQUE": 0, "STEER_TORQUE_REQUEST": 0},
+   {"STEER_TORQUE": 1000, "STEER_TORQUE_REQUEST": 1}),
+  ("HYUNDAI_SONATA", "LKAS11", {"CR_Lkas_StrToqReq": 0, "CF_Lkas_ActToi": 0}, {"CR_Lkas_StrToqReq": 200, "CF_Lkas_ActToi": 1}),
+])
+def test_pandad_runs_other_brands_in_their_own_modes(netns, tmp_path, car, message, zero, torque):
+  ci = CarInterface(car)
+  packer = CANPacker(ci.dbc_names[0])
+  a0, d0, _ = packer.make_can_msg(message, 0, zero)
+  a1, d1, _ = packer.make_can_msg(message, 0, torque)
+  out = tmp_path / "bus.jsonl"
+  lis = listener(netns, 8, out)
+  p = pandad(netns, car=car)
+  pm = PubMaster(["sendcan", "carControl"])
+  states = sub_sock("pandaStates")
+  try:
+    assert pm.wait_for_subscriber("sendcan", 30)
+    st = wait_state(states, lambda s: True, 30)
+    assert str(st.safetyModel) == str(ci.CP.safetyConfigs[0].safetyModel) and not st.controlsAllowed
+    time.sleep(0.3)
+    for _ in range(20):
+      pm.send("carControl", new_message("carControl"))
+      pm.send("sendcan", sendcan_msg([(a0, d0, 0), (a1, d1, 0), (0x123, b"\0" * 8, 0)]))
+      time.sleep(0.01)
+    lis.wait(20)
+  finally:
+    p.terminate()
+    p.wait(10)
+    lis.kill()
+  got = [(f[0], f[1]) for f in map(json.loads, out.read_text().splitlines())]
+  assert got == [(a0, d0.hex())] * 20  # the zero command, every time; the torque and the unknown address never
+
+
 INJECTOR = """
 import sys, can
 bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
