@@ -9,7 +9,6 @@ and the safety tick. One PandaSafety per process: the library holds the panda's 
 """
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import hashlib
 import os
@@ -171,6 +170,7 @@ def private_copy(tmp_dir: Path) -> ctypes.CDLL:
   """A second, independent panda in the same process (its own copy of the globals)."""
   path = Path(tmp_dir) / f"panda_safety_{os.getpid()}_{id(tmp_dir)}.so"
   shutil.copy(build(), path)
-  with contextlib.suppress(OSError):
+  try:
     return load(path)
-  raise SafetyBuildError(f"cannot load a copy of the safety library at {path}")
+  except OSError as e:
+    raise SafetyBuildError(f"cannot load a copy of the safety library at {path} ({e})") from None

@@ -174,3 +174,11 @@ def test_other_brands_run_their_own_firmware_modes(car, message, zero, torque, m
   a, d, _ = packer.make_can_msg(message, 0, torque)
   assert not p.s.tx(a, d, 0)  # torque without engagement does not
   assert not p.s.tx(0x123, b"\0" * 8, 0)  # nor an address the mode does not list
+
+
+def test_without_a_c_compiler_the_build_fails_in_one_line(tmp_path, monkeypatch):
+  from car.panda_safety import SafetyBuildError, build
+  monkeypatch.setenv("DUALPILOT_CACHE", str(tmp_path))  # nothing cached: it must build
+  monkeypatch.setenv("CC", "no-such-cc")
+  with pytest.raises(SafetyBuildError, match=r"no C compiler \(cc\).*apt-get install gcc"):
+    build()
