@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Install dualpilot with its test and model extras, then run the whole test suite.
+# Install dualpilot with its test, model and batch extras, then run the whole test suite.
 # This is the README's test command; .ci/run calls exactly this.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python3 -m pip install -q --disable-pip-version-check -e ".[test,models]"
+python3 -m pip install -q --disable-pip-version-check -e ".[test,models,batch]"
 python3 -m ruff check .
 set +e
 python3 -m pytest -q "$@"
