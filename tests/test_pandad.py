@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from opendbc.can.packer import CANPacker
 
-from car.bus import socketcan_supported, vcan0_exists
+from car.bus import socketcan_supported
 from car.interface import CarInterface
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
 from tests.conftest import REPO, in_netns
@@ -374,23 +374,6 @@ def test_missing_socketcan_is_one_clear_line(netns):
   lines = r.stderr.strip().splitlines()
   assert len(lines) == 1 and "no SocketCAN" in lines[0] and "ip link add dev vcan0 type vcan" in lines[0]
   assert "--can udp_multicast" in lines[0]
-
-
-@pytest.mark.skipif(not vcan0_exists(), reason="no SocketCAN vcan0 in this kernel (no vcan module, no AF_CAN): "
-                                                 "the same tests run over udp_multicast above")
-def test_pandad_on_vcan0_passes_real_can(example_segment):
-  can_sock = sub_sock("can")
-  p = subprocess.Popen([sys.executable, "-m", "runtime.pandad", "--can", "socketcan:vcan0", "--car", "TOYOTA_RAV4"], cwd=REPO)
-  try:
-    time.sleep(2.0)
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "can-replay", str(example_segment), "--can", "socketcan:vcan0",
-                        "--seconds", "2", "--quiet"], cwd=REPO, timeout=60)
-    assert r.returncode == 0
-    time.sleep(0.5)
-    assert sum(len(ev.can) for ev in drain_sock(can_sock, "can")[0]) > 2000
-  finally:
-    p.terminate()
-    p.wait(10)
 
 
 def test_shared_bus_drops_a_senders_own_frames_only(netns, tmp_path):

@@ -3,6 +3,12 @@
 # This is the README's test command; .ci/run calls exactly this.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# the SocketCAN suite runs in a small VM (tools/vm.py): QEMU, Debian's kernel, busybox, can-utils
+VM_PACKAGES="qemu-system-x86 linux-image-amd64 busybox-static can-utils"
+if ! dpkg -s $VM_PACKAGES >/dev/null 2>&1; then
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $VM_PACKAGES >/dev/null
+fi
 python3 -m pip install -q --disable-pip-version-check -e ".[test,models,batch]"
 python3 -m ruff check .
 set +e
