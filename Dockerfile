@@ -3,7 +3,8 @@
 # (docker run --cap-add NET_ADMIN, or --privileged); else camerad delivers the logged CAN itself.
 FROM python:3.11-slim
 
-RUN apt-get update && apt-get install -y --no-install-recommends iproute2 && rm -rf /var/lib/apt/lists/*
+# gcc and libc6-dev: pandad compiles the panda's safety code (opendbc's C sources) on first use
+RUN apt-get update && apt-get install -y --no-install-recommends iproute2 gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/dualpilot
 COPY pyproject.toml README.md ./
