@@ -199,18 +199,24 @@ def test_damaged_pcm_cruise_through_pandad_never_engages(netns, tmp_path):
       assert last.safetyRxInvalid > 30  # counted (33 Hz)
 
 
-def test_a_steer_request_cut_and_a_relay_malfunction_through_pandad(netns, tmp_path):
-  """On the real drive, once the cruise engaged: a steer-request cut two frames into steering is
-  held back (the firmware needs 18 valid frames first); then the stock camera's LKA frame seen on
-  bus 0 is a relay malfunction, and nothing goes out after it."""
-  from tools.synth_drive import DEFAULT_DRIVE
+def bus_rig(netns, tmp_path, seconds: float):
+  """A bus listener, pandad, the host's sockets and a frame injector onto the bus (a car)."""
   out = tmp_path / "bus.jsonl"
-  lis = listener(netns, 25, out)
+  lis = listener(netns, seconds, out)
   p = pandad(netns)
   pm = PubMaster(["sendcan", "carControl"])
   states = sub_sock("pandaStates")
   inject = subprocess.Popen(in_netns(netns, sys.executable, "-c", INJECTOR), cwd=REPO, stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)
+  return out, lis, p, pm, states, inject
+
+
+def test_a_steer_request_cut_and_a_relay_malfunction_through_pandad(netns, tmp_path):
+  """On the real drive, once the cruise engaged: a steer-request cut two frames into steering is
+  held back (the firmware needs 18 valid frames first); then the stock camera's LKA frame seen on
+  bus 0 is a relay malfunction, and nothing goes out after it."""
+  from tools.synth_drive import DEFAULT_DRIVE
+  out, lis, p, pm, states, inject = bus_rig(netns, tmp_path, 25)
   beating = threading.Event()
   beating.set()
 
@@ -315,13 +321,7 @@ def test_fuzzed_rx_and_tx_through_pandad_match_the_firmware_called_directly(netn
   frames invalid."""
   from car.panda_safety import PandaSafety, private_copy
   ref = PandaSafety(2, 841, lib=private_copy(tmp_path))  # TOYOTA_RAV4's mode and parameter
-  out = tmp_path / "bus.jsonl"
-  lis = listener(netns, 120, out)
-  p = pandad(netns)
-  pm = PubMaster(["sendcan", "carControl"])
-  states = sub_sock("pandaStates")
-  inject = subprocess.Popen(in_netns(netns, sys.executable, "-c", INJECTOR), cwd=REPO, stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
+  out, lis, p, pm, states, inject = bus_rig(netns, tmp_path, 120)
   expected: list[tuple[int, str]] = []
   sent_rx = 0
 
