@@ -8,6 +8,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends iproute2 gcc li
 
 WORKDIR /opt/dualpilot
 COPY pyproject.toml README.md ./
+COPY common common
 COPY msgs msgs
 COPY runtime runtime
 COPY car car

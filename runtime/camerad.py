@@ -13,13 +13,13 @@ import sys
 import threading
 import time
 
+from common.comma2k19 import DriveError, Segment
+from common.constants import MODEL_FREQ
 from msgs.messaging import PubMaster, SubMaster, new_message
 from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
-from runtime.lib.constants import MODEL_FREQ
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
 from runtime.lib.log_can import LogCan
-from tools.lib.comma2k19 import DriveError, Segment
 
 DAEMON = "camerad"
 STREAM = "road"

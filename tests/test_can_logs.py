@@ -9,8 +9,8 @@ import pytest
 import zstandard
 from opendbc.car.common.basedir import BASEDIR
 
+from common.comma2k19 import DriveError
 from tools.lib.can_logs import read_can_log
-from tools.lib.comma2k19 import DriveError
 
 FRAMES = [(0.00, 0x2E4, b"\x01\x02\x03\x04\x05", 0), (0.01, 0x1D2, bytes(8), 0), (0.01, 0x25, b"\xff" * 8, 1),
           (0.02, 0x2E4, b"\x05\x04\x03\x02\x01", 128)]

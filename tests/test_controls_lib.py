@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from runtime.lib.constants import T_IDXS
+from common.constants import T_IDXS
 from runtime.lib.controls import (
   ALERTS,
   MAX_LAT_ACCEL,

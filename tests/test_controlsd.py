@@ -10,12 +10,12 @@ import pytest
 from opendbc.can.parser import CANParser
 
 from car.interface import CarInterface
+from common.comma2k19 import Segment
+from common.constants import T_IDXS
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-from runtime.lib.constants import T_IDXS
 from runtime.lib.merge import plan_from_points
 from runtime.lib.parse_supercombo import fill_plan
 from tests.conftest import REPO
-from tools.lib.comma2k19 import Segment
 
 
 def can_batches(seg, car, start_s=5.0):

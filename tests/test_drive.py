@@ -6,11 +6,11 @@ import sys
 import numpy as np
 import pytest
 
+from common.comma2k19 import DriveError, Segment, future_trajectory, rot_from_quat
+from common.constants import T_IDXS
+from common.video import decode_nv12
 from runtime.lib.camera import project_device_points
-from runtime.lib.constants import T_IDXS
-from tools.lib.comma2k19 import DriveError, Segment, future_trajectory, rot_from_quat
 from tools.lib.synth import LANE_LINES, ROAD_EDGES, path_ahead
-from tools.lib.video import decode_nv12
 
 
 def _quat_from_rot(r):

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
+from common.comma2k19 import paper_future_trajectory
+from common.constants import T_IDXS_F64 as T_IDXS
 from msgs.messaging import new_message
 from runtime.lib.camera import CAMERA_HEIGHT, EON_INTRINSICS
-from runtime.lib.constants import T_IDXS_F64 as T_IDXS
 from runtime.loggerd import Logger
-from tools.lib.comma2k19 import paper_future_trajectory
 from tools.lib.metrics import RANGES, comfort, comfort_of, imitation, imitation_paper, range_name
 from tools.render import COLORS, render
 
@@ -114,8 +114,8 @@ def test_eval_command_gives_both_methods_by_name(tmp_path):
   import subprocess
   import sys
 
+  from common.comma2k19 import Segment
   from tests.conftest import REPO
-  from tools.lib.comma2k19 import Segment
   from tools.synth_drive import DEFAULT_DRIVE  # the bundled 30 s of poses: eval needs no video
   gt, valid = Segment(DEFAULT_DRIVE).ground_truth(0)
   assert valid

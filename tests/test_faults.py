@@ -21,6 +21,7 @@ import av
 import numpy as np
 import pytest
 
+from common.video import decode_nv12
 from msgs.messaging import PubMaster, SubMaster, decode_event, ipc_dir, new_message, sub_sock
 from msgs.visionipc import SHM_DIR
 from runtime.loggerd import Logger
@@ -32,7 +33,6 @@ from tests.test_pandad import listener, lka, pandad, sendcan_msg
 from tests.test_run import make_config
 from tools.lib import netns as netns_lib
 from tools.lib.logreader import read_log
-from tools.lib.video import decode_nv12
 from tools.run import choose_can
 
 CONFIG_ERROR = 78  # sysexits' EX_CONFIG: what a daemon exits with when its inputs are wrong
@@ -403,8 +403,8 @@ def test_a_model_that_outputs_nan_publishes_invalid_finite_plans(tmp_path):
 
 def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive(synth_drive_10s):
   from car.interface import CarInterface
+  from common.comma2k19 import Segment
   from tests.test_controlsd import can_batches, model_msg, straight
-  from tools.lib.comma2k19 import Segment
   controls = sub_sock("controlsState")
   p = subprocess.Popen([sys.executable, "-m", "runtime.controlsd", "--car", "TOYOTA_RAV4", "--engage"], cwd=REPO)
   pm = PubMaster(["can", "modelV2"])
@@ -445,7 +445,7 @@ def corrupt_one_picture(src: Path, dst: Path) -> int:
   """Damage the slice header of a non-reference picture in the middle; returns its frame number."""
   with av.open(str(src), format="hevc") as c:
     packets = [(p.pos, bytes(p)) for p in c.demux(c.streams.video[0]) if p.size]
-  from tools.lib.hevc import display_order
+  from common.hevc import display_order
   order = display_order([b for _, b in packets])
   k = next(i for i in range(len(packets) // 2, len(packets)) if (packets[i][1][4] >> 1) & 0x3F == 0)  # TRAIL_N
   data = bytearray(src.read_bytes())

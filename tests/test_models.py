@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from common.constants import T_IDXS, X_IDXS
 from msgs.messaging import PubMaster, SubMaster, ipc_dir, new_message
 from msgs.visionipc import VisionIpcServer
 from runtime.lib import parse_deepdive, parse_supercombo
 from runtime.lib.camera import EON_INTRINSICS, FULL_H, FULL_W, MODEL_INTRINSICS, camera_frame_from_model_frame, view_frame_from_road_frame
-from runtime.lib.constants import T_IDXS, X_IDXS
 from runtime.lib.model_contract import DEEPDIVE, SUPERCOMBO, ContractError
 from runtime.lib.model_runner import ModelRunner
 from runtime.lib.preprocess import DEEPDIVE_MEAN, DEEPDIVE_STD, DeepdiveInput, warp_nv12, yuv_6ch

@@ -11,7 +11,7 @@ from opendbc.can.packer import CANPacker
 
 from car.interface import CarInterface
 from car.panda_safety import PandaSafety
-from tools.lib.comma2k19 import Segment
+from common.comma2k19 import Segment
 from tools.synth_drive import DEFAULT_DRIVE
 
 RAV4 = CarInterface("TOYOTA_RAV4")

@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
+from common.constants import T_IDXS
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-from runtime.lib.constants import T_IDXS
 from runtime.lib.merge import plan_from_points
 from tests.conftest import REPO
 

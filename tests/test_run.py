@@ -9,12 +9,12 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from common.comma2k19 import Segment
 from msgs.messaging import PubMaster, new_message
 from msgs.services import SERVICES
 from runtime.manager import Manager
 from runtime.process_config import RunConfig
 from tests.conftest import REPO
-from tools.lib.comma2k19 import Segment
 from tools.lib.logreader import read_log
 from tools.report import analyse, write_report
 from tools.run import choose_can

@@ -16,9 +16,9 @@ import sys
 import time
 from pathlib import Path
 
+from common.comma2k19 import DriveError, Segment
 from tools.lib.argtypes import positive_float, positive_int
 from tools.lib.batch_summary import summarise, summary_text
-from tools.lib.comma2k19 import DriveError, Segment
 
 RESULT = "result.json"
 CANCEL_WAIT_S = 30.0  # for cancelled tasks to stop their stacks

@@ -9,9 +9,9 @@ import time
 from pathlib import Path
 
 from car.bus import DEFAULT_CAN, BusError, open_bus
+from common.comma2k19 import DriveError
 from runtime.lib.daemon import wait_for_start
 from tools.lib.can_logs import read_can_log
-from tools.lib.comma2k19 import DriveError
 
 LATE_S = 0.05  # --skip-late: a frame this far behind its time is dropped
 

@@ -53,9 +53,9 @@ def user_errors() -> tuple[type[Exception], ...]:
   """The errors that mean bad input (each message one line saying what is wrong and what to do)."""
   from car.bus import BusError
   from car.interface import CarError
+  from common.comma2k19 import DriveError
   from msgs.messaging import UnsafeRuntimeDir
   from runtime.lib.model_contract import ContractError
-  from tools.lib.comma2k19 import DriveError
   return (BusError, CarError, ContractError, DriveError, UnsafeRuntimeDir, OSError)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.lib.comma2k19 import DriveError, Segment, paper_future_trajectory
+from common.comma2k19 import DriveError, Segment, paper_future_trajectory
 from tools.lib.logreader import read_log
 from tools.lib.metrics import AP_THRESHOLDS, RANGES, comfort, imitation, imitation_paper, plan_distance, range_name
 

@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from common.comma2k19 import DriveError, Segment
 from runtime.lib.camera import CAMERA_HEIGHT, FULL_H, FULL_W, project_device_points
 from runtime.lib.preprocess import nv12_to_bgr
 from tools.eval import plan_points
-from tools.lib.comma2k19 import DriveError, Segment
 from tools.lib.logreader import read_log
 
 PANEL_W = 400

@@ -7,11 +7,11 @@ from pathlib import Path
 
 from car.bus import vcan0_exists
 from car.interface import DEFAULT_CAR, CarError, CarInterface
+from common.comma2k19 import DriveError, Segment
+from common.video import probe_video
 from runtime.lib.merge import MODES
 from runtime.process_config import RunConfig
 from tools.lib.argtypes import non_negative_float, positive_float, positive_int
-from tools.lib.comma2k19 import DriveError, Segment
-from tools.lib.video import probe_video
 
 UDP_GROUP = "udp_multicast:239.74.163.2"
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from common.comma2k19 import DriveError, Segment
+from common.video import HevcWriter
 from runtime.lib.camera import FULL_H, FULL_W
-from tools.lib.comma2k19 import DriveError, Segment
 from tools.lib.synth import RoadRenderer, path_ahead
-from tools.lib.video import HevcWriter
 
 DEFAULT_DRIVE = Path(__file__).resolve().parent / "data" / "default_drive"
 POSE_FILES = ("frame_times", "frame_positions", "frame_orientations", "frame_velocities", "frame_gps_times")

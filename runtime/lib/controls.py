@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.lib.constants import T_IDXS
+from common.constants import T_IDXS
 
 MIN_SPEED = 1.0          # m/s, below it curvature is computed as if at this speed
 MAX_LAT_ACCEL = 3.0      # m/s^2, ISO 11270's limit, as openpilot

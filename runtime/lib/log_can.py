@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from car.interface import CarInterface
-from tools.lib.comma2k19 import Segment
+from common.comma2k19 import Segment
 
 BATCH_S = 0.01
 

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.lib.constants import T_IDXS
+from common.constants import T_IDXS
 from runtime.lib.parse_supercombo import fill_plan
 
 MODES = ("dual", "supercombo", "deepdive")

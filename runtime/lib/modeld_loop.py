@@ -11,10 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from common.constants import MODEL_FREQ
 from msgs.messaging import SubMaster
 from msgs.visionipc import VisionBuf, VisionIpcClient
 from runtime.lib.camera import camera_frame_from_model_frame
-from runtime.lib.constants import MODEL_FREQ
 from runtime.lib.daemon import fatal
 from runtime.lib.model_contract import Contract, ContractError
 from runtime.lib.model_runner import ModelRunner

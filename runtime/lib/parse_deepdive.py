@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.lib.constants import T_IDXS, TRAJECTORY_SIZE
+from common.constants import T_IDXS, TRAJECTORY_SIZE
 from runtime.lib.parse_supercombo import softmax
 
 M = 5

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.lib.constants import T_IDXS, TRAJECTORY_SIZE, X_IDXS
+from common.constants import T_IDXS, TRAJECTORY_SIZE, X_IDXS
 from runtime.lib.supercombo_layout import (
   DESIRE_LEN,
   DESIRE_STATE_IDX,

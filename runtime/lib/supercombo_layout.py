@@ -1,5 +1,5 @@
 """Where each block sits in Supercombo's 6472-float output (openpilot 0.8.x driving.cc)."""
-from runtime.lib.constants import TRAJECTORY_SIZE
+from common.constants import TRAJECTORY_SIZE
 
 DESIRE_LEN = 8
 DESIRE_PRED_SIZE = 32

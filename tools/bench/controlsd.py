@@ -28,11 +28,11 @@ def main() -> None:
   args = ap.parse_args()
   os.environ["DUALPILOT_NAMESPACE"] = f"bench{uuid.uuid4().hex[:8]}"
   from car.interface import CarInterface
+  from common.comma2k19 import Segment
+  from common.constants import T_IDXS
   from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-  from runtime.lib.constants import T_IDXS
   from runtime.lib.merge import plan_from_points
   from runtime.lib.parse_supercombo import fill_plan
-  from tools.lib.comma2k19 import Segment
 
   seg, car = Segment(args.segment), CarInterface("TOYOTA_RAV4")
   can = seg.raw_can()

@@ -11,8 +11,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from common.comma2k19 import Segment
 from tools.bench.common import machine
-from tools.lib.comma2k19 import Segment
 from tools.synth_drive import DEFAULT_DRIVE, synth_drive
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.lib.comma2k19 import DriveError, Segment
+from common.comma2k19 import DriveError, Segment
 
 
 @dataclass(frozen=True)

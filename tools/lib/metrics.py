@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.lib.constants import T_IDXS_F64 as T_IDXS
+from common.constants import T_IDXS_F64 as T_IDXS
 
 RANGES = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, 50.0), (50.0, np.inf))
 AP_THRESHOLDS = (0.5, 1.0, 2.0)

@@ -16,7 +16,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from runtime.lib.constants import T_IDXS
+from common.constants import T_IDXS
 from runtime.lib.model_contract import CONTRACT_KEY, DEEPDIVE, STAND_IN_KEY, SUPERCOMBO, Contract
 from runtime.lib.supercombo_layout import (
   DESIRE_STATE_IDX,

@@ -8,8 +8,8 @@ from pathlib import Path
 import av
 import numpy as np
 
-from tools.lib.comma2k19 import DriveError, VideoFrame
-from tools.lib.hevc import display_order
+from common.comma2k19 import DriveError, VideoFrame
+from common.hevc import display_order
 
 
 def yuv420p_to_nv12(frame: av.VideoFrame) -> tuple[np.ndarray, np.ndarray]:

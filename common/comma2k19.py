@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.lib.constants import T_IDXS
+from common.constants import T_IDXS
 
 
 class DriveError(Exception):
@@ -139,7 +139,7 @@ class Segment:
   # --- video ---
 
   def frames(self, start: int = 0) -> Iterator[VideoFrame]:
-    from tools.lib.video import decode_nv12
+    from common.video import decode_nv12
     if not self.has_video():
       raise DriveError(f"{self.video_path}: missing; render one with `dualpilot synth-drive`")
     yield from decode_nv12(self.video_path, start)
