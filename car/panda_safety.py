@@ -21,26 +21,23 @@ from pathlib import Path
 
 import opendbc
 
+from common.paths import cache_dir
+
 SHIM = Path(__file__).with_name("panda_safety.c")
 SAFETY_SILENT, SAFETY_NOOUTPUT = 0, 19
 HEARTBEAT_IGNITION_CNT_ON = 5  # s without a heartbeat before SILENT, ignition on (board/main.c)
 HEARTBEAT_ENGAGED_MISMATCHES = 3  # 1 Hz ticks with controls allowed but the host not engaged
 SENDCAN_MAX_AGE = 1.0  # s: openpilot's pandad drops older sendcan (host side)
-CACHE_ENV = "DUALPILOT_CACHE"
 
 
 class SafetyBuildError(Exception):
   """The safety library cannot be built; one line saying what to install."""
 
 
-def _cache_dir() -> Path:
-  return Path(os.environ.get(CACHE_ENV, Path.home() / ".cache" / "dualpilot")) / "panda_safety"
-
-
 def library_path() -> Path:
   version = metadata.version("opendbc")
   digest = hashlib.sha256(SHIM.read_bytes()).hexdigest()[:12]
-  return _cache_dir() / f"opendbc-{version}-{digest}.so"
+  return cache_dir() / "panda_safety" / f"opendbc-{version}-{digest}.so"
 
 
 def build() -> Path:

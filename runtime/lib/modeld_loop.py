@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 
 from common.constants import MODEL_FREQ
+from common.paths import stand_in_model_path
 from msgs.messaging import SubMaster
 from msgs.visionipc import VisionBuf, VisionIpcClient
 from runtime.lib.camera import camera_frame_from_model_frame
 from runtime.lib.daemon import fatal
 from runtime.lib.model_contract import Contract, ContractError
 from runtime.lib.model_runner import ModelRunner
-from runtime.lib.paths import stand_in_model_path
 
 
 def warp_rpy(rpy: tuple[float, float, float]) -> tuple[float, float, float]:

@@ -1,4 +1,4 @@
-"""Things built from code and kept between runs, outside the repository (runtime/lib/paths.py):
+"""Things built from code and kept between runs, outside the repository (common/paths.py):
 stand-in models and the rendered default drive."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from runtime.lib.paths import cache_dir, stand_in_model_path
+from common.paths import cache_dir, stand_in_model_path
 
 
 def stand_in_models(size: str = "full") -> dict[str, Path]:
