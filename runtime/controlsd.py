@@ -22,6 +22,8 @@ from runtime.lib.controls import (
   desired_accel,
   desired_curvature,
   forward_collision_warning,
+  lateral_delay,
+  longitudinal_delay,
 )
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.ratekeeper import Ratekeeper
@@ -51,8 +53,8 @@ class Controlsd:
     cp = self.car.CP
     tune = cp.lateralTuning.torque if cp.lateralTuning.which() == "torque" else None
     self.lat = LatControlTorque(tune.latAccelFactor if tune else 2.5, cp.steerRatio, cp.wheelbase)
-    self.lat_delay = cp.steerActuatorDelay + 0.2
-    self.long_delay = max(cp.longitudinalActuatorDelay, 0.15)
+    self.lat_delay = lateral_delay(cp.steerActuatorDelay)
+    self.long_delay = longitudinal_delay(cp.longitudinalActuatorDelay)
     self.engagement = Engagement(forced=args.engage)
     self.lane_change = LaneChange()
     self.can_sock = sub_sock("can")

@@ -18,7 +18,7 @@ import zmq
 
 from car.bus import DEFAULT_CAN, BusError, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
-from car.panda_safety import SENDCAN_MAX_AGE, PandaSafety, SafetyBuildError
+from car.panda_safety import PandaSafety, SafetyBuildError, sendcan_fresh
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
 from msgs.schema import log
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
@@ -81,7 +81,7 @@ class Pandad:
       self.safety.heartbeat(beats[-1].carControl.enabled)
       self.safety.restore_mode()  # the host sets the car's mode again after a lost heartbeat
     for ev in sends:
-      if time.monotonic_ns() - ev.logMonoTime > SENDCAN_MAX_AGE * 1e9:
+      if not sendcan_fresh(ev.logMonoTime, time.monotonic_ns()):
         self.stale += 1
         continue
       for f in ev.sendcan:

@@ -319,7 +319,8 @@ def test_fuzzed_rx_and_tx_through_pandad_match_the_firmware_called_directly(netn
   in the same order through an independent copy of the firmware library in this process: pandad
   puts exactly the frames the library allows on the bus, frame for frame, and counts the same RX
   frames invalid."""
-  from car.panda_safety import PandaSafety, private_copy
+  from car.panda_safety import PandaSafety
+  from car.safety_library import private_copy
   ref = PandaSafety(2, 841, lib=private_copy(tmp_path))  # TOYOTA_RAV4's mode and parameter
   out, lis, p, pm, states, inject = bus_rig(netns, tmp_path, 120)
   expected: list[tuple[int, str]] = []

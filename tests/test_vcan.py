@@ -118,7 +118,8 @@ def test_a_two_bus_log_onto_one_channel_replays_bus_0_and_says_so(tmp_path):
 
 
 def test_pandad_on_vcan0_gives_the_firmwares_verdicts_and_reads_the_bus(tmp_path):
-  from car.panda_safety import PandaSafety, private_copy
+  from car.panda_safety import PandaSafety
+  from car.safety_library import private_copy
   ref = PandaSafety(2, 841, lib=private_copy(tmp_path))
   p = subprocess.Popen([sys.executable, "-m", "runtime.pandad", "--can", "socketcan:vcan0", "--car", "TOYOTA_RAV4"],
                        cwd=REPO)

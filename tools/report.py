@@ -9,7 +9,6 @@ message, and the echo's recvMonoTime.
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import sys
 from collections import Counter, defaultdict
@@ -19,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from msgs.services import SERVICES
+from tools.lib.latency import HOPS, hop_latencies, pct
 from tools.lib.logreader import read_log
 
-HOPS = ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "canBus")
 HOP_LABELS = {"modelV2Supercombo": "EOF -> modelV2Supercombo", "deepdivePlan": "EOF -> deepdivePlan",
               "modelV2": "EOF -> merged modelV2", "carControl": "EOF -> carControl", "sendcan": "EOF -> sendcan",
               "canBus": "EOF -> on the CAN bus"}
@@ -36,14 +35,6 @@ def add_compare_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("a", type=Path)
   p.add_argument("b", type=Path)
   p.add_argument("--json", action="store_true")
-
-
-def pct(values) -> dict[str, float] | None:
-  a = np.asarray(list(values), dtype=np.float64)
-  if a.size == 0:
-    return None
-  return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-          "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
 def analyse(run_dir: Path) -> dict[str, Any]:
@@ -103,36 +94,6 @@ def analyse(run_dir: Path) -> dict[str, Any]:
                   "deepdive": sorted({e.deepdivePlan.frameId for e in events["deepdivePlan"]}),
                   "merged": [(m.frameId, str(m.provenance.source)) for m in merged], "latency": latency},
   }
-
-
-def hop_latencies(events: dict[str, list], eof: dict[int, int]) -> dict[str, list[float]]:
-  lat: dict[str, list[float]] = {h: [] for h in HOPS}
-  for field in ("modelV2Supercombo", "deepdivePlan", "modelV2"):
-    for e in events[field]:
-      f = getattr(e, field)
-      if f.frameId in eof:
-        lat[field].append((e.logMonoTime - eof[f.frameId]) / 1e6)
-  # controlsd acts on a modelV2 at its next 100 Hz step: the first carControl naming that modelV2
-  merged_frame = {e.logMonoTime: e.modelV2.frameId for e in events["modelV2"]}
-  first_cc: dict[int, Any] = {}
-  for e in events["carControl"]:
-    m = e.carControl.modelMonoTime
-    if m in merged_frame and m not in first_cc:
-      first_cc[m] = e
-  sendcan_t = [e.logMonoTime for e in events["sendcan"]]
-  echo_t = sorted(f.recvMonoTime for e in events["can"] for f in e.can if f.src >= 128)
-  for m, cc in first_cc.items():
-    fid = merged_frame[m]
-    if fid not in eof:
-      continue
-    lat["carControl"].append((cc.logMonoTime - eof[fid]) / 1e6)
-    i = bisect.bisect_left(sendcan_t, cc.logMonoTime)  # published right after carControl, same step
-    if i < len(sendcan_t) and sendcan_t[i] - cc.logMonoTime < 5e6:
-      lat["sendcan"].append((sendcan_t[i] - eof[fid]) / 1e6)
-      j = bisect.bisect_left(echo_t, sendcan_t[i])
-      if j < len(echo_t) and echo_t[j] - sendcan_t[i] < 20e6:
-        lat["canBus"].append((echo_t[j] - eof[fid]) / 1e6)
-  return lat
 
 
 def public(report: dict) -> dict:

@@ -23,6 +23,16 @@ FCW_TTC = 2.5            # s
 LANE_CHANGE_MIN_SPEED = 50 / 3.6
 LANE_CHANGE_TIME = 5.0   # s a lane change is given before it is called finished
 DT_CTRL = 0.01
+LAT_SMOOTH_TIME = 0.2    # s, openpilot 0.8.10 adds it to steerActuatorDelay for the lag-adjusted curvature
+MIN_LONG_DELAY = 0.15    # s
+
+
+def lateral_delay(steer_actuator_delay: float) -> float:
+  return steer_actuator_delay + LAT_SMOOTH_TIME
+
+
+def longitudinal_delay(longitudinal_actuator_delay: float) -> float:
+  return max(longitudinal_actuator_delay, MIN_LONG_DELAY)
 
 
 @dataclass

@@ -11,12 +11,12 @@ from typing import Any
 
 import numpy as np
 
-from common.constants import MODEL_FREQ
 from common.paths import stand_in_model_path
 from msgs.messaging import SubMaster
 from msgs.visionipc import VisionBuf, VisionIpcClient
 from runtime.lib.camera import camera_frame_from_model_frame
 from runtime.lib.daemon import fatal
+from runtime.lib.frame_drops import FrameDrops
 from runtime.lib.model_contract import Contract, ContractError
 from runtime.lib.model_runner import ModelRunner
 
@@ -26,15 +26,6 @@ def warp_rpy(rpy: tuple[float, float, float]) -> tuple[float, float, float]:
   with roll 0 (`get_view_frame_from_road_frame(0, pitch, yaw, height)`) and modeld warps with it,
   so the roll in rpyCalib never reaches the model."""
   return 0.0, rpy[1], rpy[2]
-
-
-class FirstOrderFilter:
-  def __init__(self, x0: float, rc: float, dt: float):
-    self.x, self.alpha = x0, dt / (rc + dt)
-
-  def update(self, x: float) -> float:
-    self.x = (1.0 - self.alpha) * self.x + self.alpha * x
-    return self.x
 
 
 def add_model_arguments(p: argparse.ArgumentParser, name: str) -> None:
@@ -75,10 +66,7 @@ class FrameLoop:
     self.daemon = daemon
     self.sm = SubMaster(["roadCameraState", "liveCalibration"], conflate=True)
     self.vipc = VisionIpcClient("road")
-    self.last_frame_id = -1
-    self.run_count = 0
-    self.drop_filter = FirstOrderFilter(0.0, 10.0, 1.0 / MODEL_FREQ)
-    self.frame_drop_ratio = 0.0
+    self.drops = FrameDrops()
     self.overwritten = 0
     self._calib: tuple[float, ...] | None = None
     self.cam_from_model = camera_frame_from_model_frame()
@@ -97,22 +85,13 @@ class FrameLoop:
       return None
     f = self.sm["roadCameraState"]
     buf = self.vipc.get(f.bufferIndex, f.frameId, f.bufferSequence)
-    dropped = max(0, f.frameId - self.last_frame_id - 1) if self.last_frame_id >= 0 else 0
+    dropped = self.drops.skipped(f.frameId)
     if buf is None:  # overwritten before we could look: this frame is lost too
       self.overwritten += 1
-      self.last_frame_id = f.frameId
-      self._count_drops(dropped + 1)
+      self.drops.count(dropped + 1)
       return None
-    self.last_frame_id = f.frameId
-    self._count_drops(dropped)
+    self.drops.count(dropped)
     return Frame(buf, f.frameId, f.timestampEof, dropped, self.sm.valid["roadCameraState"])
-
-  def _count_drops(self, dropped: int) -> None:
-    filtered = self.drop_filter.update(min(dropped, 10))
-    if self.run_count < 10:  # openpilot ignores drops while the stack starts: its first 10 runs
-      self.drop_filter.x = filtered = 0.0
-    self.run_count += 1
-    self.frame_drop_ratio = filtered / (1 + filtered)
 
   def inputs(self, build: Callable[[Frame, np.ndarray, np.ndarray, np.ndarray], Any]) -> Iterator[tuple[Frame, Any, float]]:
     """Forever: each new frame with its model input, built by `build(frame, y, uv, cam_from_model)`,
@@ -128,7 +107,7 @@ class FrameLoop:
 
   def fill_header(self, out, frame: Frame, execution_s: float, preprocess_s: float, stand_in: bool) -> None:
     """The header fields modelV2 and deepdivePlan share, filled as openpilot's modeld does."""
-    out.frameId, out.frameAge, out.frameDropPerc = frame.frame_id, self.frame_age(frame), self.frame_drop_ratio * 100
+    out.frameId, out.frameAge, out.frameDropPerc = frame.frame_id, self.frame_age(frame), self.drops.percent
     out.timestampEof, out.modelExecutionTime, out.preprocessTime = frame.timestamp_eof, execution_s, preprocess_s
     out.standIn = stand_in
 
@@ -137,7 +116,7 @@ class FrameLoop:
     if frame.buf.intact():
       return False
     self.overwritten += 1
-    self._count_drops(1)
+    self.drops.count(1)
     print(f"{self.daemon}: frame {frame.frame_id} overwritten while reading it (model slower than the ring)",
           file=sys.stderr)
     return True
