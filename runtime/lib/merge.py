@@ -19,14 +19,30 @@ MODES = ("dual", "supercombo", "deepdive")
 SOURCES = ("deepdiveSameFrame", "deepdiveNewest", "supercomboFallback", "supercombo", "noPlan")
 
 
+STILL_SPEED = 0.1  # m/s: slower than this the velocity's direction is noise; the heading is held
+
+
+def heading(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
+  """The direction of travel at each point (any angle: a plan may turn past 90 degrees), held
+  from the last moving point while (nearly) stopped, 0 before the first."""
+  out = np.arctan2(vy, vx)
+  still = np.hypot(vx, vy) < STILL_SPEED
+  last = 0.0
+  for k in range(len(out)):
+    if still[k]:
+      out[k] = last
+    last = out[k]
+  return out
+
+
 def plan_from_points(xyz: np.ndarray, t: np.ndarray = T_IDXS) -> np.ndarray:
   """A (33, 15) modelV2 plan from trajectory points alone: velocity and acceleration are the
-  derivatives of the points over t; yaw is the heading of the velocity, yaw rate its derivative
-  (device frame: x forward, y right, z down, so positive yaw turns right)."""
+  derivatives of the points over t; yaw is the heading of the velocity (held while stopped), yaw
+  rate its derivative (device frame: x forward, y right, z down, so positive yaw turns right)."""
   xyz = np.asarray(xyz, np.float64)
   vel = np.gradient(xyz, t, axis=0, edge_order=2)
   acc = np.gradient(vel, t, axis=0, edge_order=2)
-  yaw = np.unwrap(np.arctan2(vel[:, 1], np.maximum(vel[:, 0], 1e-3)))
+  yaw = np.unwrap(heading(vel[:, 0], vel[:, 1]))
   yaw_rate = np.gradient(yaw, t, edge_order=2)
   plan = np.zeros((len(t), 15), np.float32)
   plan[:, 0:3], plan[:, 3:6], plan[:, 6:9] = xyz, vel, acc
