@@ -140,19 +140,24 @@ def main(argv: list[str] | None = None) -> int:
   logger = Logger(args.out, args.segment_seconds)
   time.sleep(0.3)  # let the subscriptions connect before saying we are ready
   mark_ready(DAEMON)
+  def record(sock: zmq.Socket) -> None:
+    service = socks[sock]
+    for dat in drain_sock_raw(sock):
+      try:
+        decode_event(dat, service)
+      except MalformedMessage:
+        logger.malformed += 1  # never logged: one bad frame would desync the whole segment
+        continue
+      logger.write(service, dat)  # the bytes as received
+
   try:
     while True:
       for sock, _ in poller.poll(100):
-        service = socks[sock]
-        for dat in drain_sock_raw(sock):
-          try:
-            decode_event(dat, service)
-          except MalformedMessage:
-            logger.malformed += 1  # never logged: one bad frame would desync the whole segment
-            continue
-          logger.write(service, dat)  # the bytes as received
+        record(sock)
       logger.tick()
   finally:
+    for sock in socks:  # stopped: what already reached us is kept
+      record(sock)
     logger.close()
 
 
