@@ -108,3 +108,143 @@ def test_acceleration_follows_the_plans_velocity_not_the_models_acceleration_out
 def test_the_warp_ignores_calibration_roll_as_0_8_10():
   from runtime.lib.modeld_loop import warp_rpy
   assert warp_rpy((0.05, 0.02, -0.03)) == (0.0, 0.02, -0.03)
+
+
+def _turn(c0: float, growth: float, v: float) -> Plan:
+  """A left turn whose curvature grows: kappa(t) = c0 + growth t (openpilot's sign, positive left);
+  in the device frame (y right) yaw = -v (c0 t + growth t^2 / 2)."""
+  t = T_IDXS
+  return Plan(yaw=-v * (c0 * t + growth * t**2 / 2), yaw_rate=-v * (c0 + growth * t), vel_x=np.full(33, v),
+              acc_x=np.zeros(33))
+
+
+def test_lag_adjusted_curvature_is_the_plans_curvature_at_the_actuator_delay_plus_0_2_s():
+  """openpilot 0.8.10: delay = steerActuatorDelay + 0.2; the average curvature over the delay,
+  extrapolated from the current one, equals kappa(delay) on a linearly growing turn."""
+  from runtime.lib.controls import lateral_delay, longitudinal_delay
+  assert lateral_delay(0.12) == pytest.approx(0.32) and longitudinal_delay(0.1) == 0.15 and longitudinal_delay(0.4) == 0.4
+  plan, c = _turn(0.001, 0.002, 20.0), 0.0
+  for _ in range(100):  # the jerk limit lets it reach the target over a few steps
+    c = desired_curvature(plan, 20.0, 0.32, c)
+  assert c == pytest.approx(0.001 + 0.002 * 0.32, rel=0.01)  # 1%: the yaw is interpolated between plan points
+  c = 0.0
+  for _ in range(100):
+    c = desired_curvature(_turn(-0.001, 0.0, 20.0), 20.0, 0.32, c)
+  assert c == pytest.approx(-0.001, rel=1e-3)  # a right turn is negative
+
+
+def test_curvature_steps_at_most_the_jerk_limit_and_is_judged_at_1_m_s_below_it():
+  plan = _turn(0.002, 0.0, 20.0)
+  assert desired_curvature(plan, 20.0, 0.32, 0.0) == pytest.approx(5.0 / 400 * 0.01)  # 5 m/s^3 / v^2 x 10 ms
+  assert desired_curvature(plan, 20.0, 0.32, 0.01) == pytest.approx(0.0075)  # 3 m/s^2 / v^2
+  standing = _turn(0.5, 0.0, 0.0)  # yaw is zero at v 0: current and heading both 0
+  assert desired_curvature(standing, 0.0, 0.32, 0.0) == 0.0
+  creeping = Plan(yaw=-0.5 * T_IDXS, yaw_rate=np.full(33, -0.5), vel_x=np.full(33, 0.5), acc_x=np.zeros(33))
+  assert desired_curvature(creeping, 0.5, 0.32, 0.5) == pytest.approx(0.5, rel=1e-3)  # at 1 m/s, not 0.5
+
+
+def test_torque_is_feedforward_plus_pi_over_the_lat_accel_factor():
+  from runtime.lib.controls import LatControlTorque
+  lat = LatControlTorque(lat_accel_factor=2.5, steer_ratio=15.0, wheelbase=2.7)
+  # actual curvature: radians(5) / (15 * 2.7) = 0.0021547; error (0.002 - 0.0021547) * 400 = -0.061889
+  assert lat.update(True, 20.0, 5.0, 0.002) == pytest.approx((0.8 - 0.061889 - 0.1 * 0.00061889) / 2.5, abs=1e-5)
+  assert lat.integral == pytest.approx(-0.00061889, abs=1e-7)
+  assert lat.update(False, 20.0, 5.0, 0.002) == 0.0 and lat.integral == 0.0
+  for _ in range(1000):
+    torque = lat.update(True, 30.0, 0.0, 0.01)
+  assert torque == 1.0 and lat.integral == 2.0  # both clipped
+  for _ in range(2000):
+    torque = lat.update(True, 30.0, 0.0, -0.01)
+  assert torque == -1.0 and lat.integral == -2.0
+
+
+def test_accel_keeps_the_time_gap_to_a_believed_lead_and_its_limits():
+  steady = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=np.full(33, 20.0), acc_x=np.zeros(33))
+  assert desired_accel(steady, 20.0, 0.15) == pytest.approx(0.0, abs=1e-5)
+  steady.lead_prob, steady.lead_x, steady.lead_v = 0.9, 30.0, 18.0
+  # gap 30 - (4 + 1.45 x 20) = -3 m: 0.2 x -3 + 0.6 x (18 - 20) = -1.8
+  assert desired_accel(steady, 20.0, 0.15) == pytest.approx(-1.8)
+  steady.lead_prob = 0.5  # not believed: only above 0.5
+  assert desired_accel(steady, 20.0, 0.15) == pytest.approx(0.0, abs=1e-5)
+  fast = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=20.0 + 5.0 * T_IDXS, acc_x=np.zeros(33))
+  assert desired_accel(fast, 10.0, 0.15) == 2.0  # 5 + 0.3 x 10.75: clipped to openpilot's +2
+
+
+def test_fcw_thresholds_are_strict():
+  lead = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=np.full(33, 20.0), acc_x=np.zeros(33), lead_prob=0.9,
+              lead_x=25.0, lead_v=10.0)
+  assert not forward_collision_warning(lead, 20.0)  # time to collision exactly 2.5 s
+  lead.lead_x = 24.9
+  assert forward_collision_warning(lead, 20.0)
+  lead.lead_x, lead.lead_v = 1.0, 19.5
+  assert not forward_collision_warning(lead, 20.0)  # closing at exactly 0.5 m/s
+  lead.lead_v = 19.0
+  assert forward_collision_warning(lead, 20.0)  # 1 m at 1 m/s closing
+  lead.lead_prob, lead.lead_v = 0.5, 10.0
+  assert not forward_collision_warning(lead, 20.0)
+
+
+def test_lane_change_goes_through_every_state_with_its_timers():
+  lc = LaneChange()
+  assert lc.update(True, 20.0, False, True, 0.0) == 0 and lc.state == "preLaneChange" and lc.direction == 4
+  assert lc.update(True, 20.0, False, True, 0.5) == 4 and lc.state == "laneChangeStarting"  # right
+  outs = [lc.update(True, 20.0, False, True, 0.5) for _ in range(499)]
+  assert set(outs) == {4} and lc.state == "laneChangeStarting"  # 4.99 s with the model still changing lanes
+  lc.update(True, 20.0, False, True, 0.5)
+  lc.update(True, 20.0, False, True, 0.5)
+  assert lc.state == "laneChangeFinishing"  # after 5 s whatever the model says
+  assert lc.update(True, 20.0, False, True, 0.5) == 0
+  for _ in range(200):
+    lc.update(True, 20.0, False, True, 0.5)
+  assert lc.state == "laneChangeFinishing"  # the blinker is still on
+  lc.update(True, 20.0, False, False, 0.5)
+  assert lc.state == "off" and lc.direction == 0
+  # finishing lasts 1 s even when the blinker is released at once
+  lc = LaneChange(state="laneChangeStarting", direction=3, timer=5.0)
+  lc.update(True, 20.0, True, False, 0.5)
+  assert lc.state == "laneChangeFinishing"
+  steps = next(k for k in range(1, 500) if lc.update(True, 20.0, False, False, 0.5) == 0 and lc.state == "off")
+  assert 100 <= steps <= 102
+  # the model done with the change (prob < 0.02) after more than 1 s ends it early
+  lc = LaneChange()
+  lc.update(True, 20.0, True, False, 0.0)
+  lc.update(True, 20.0, True, False, 0.0)
+  states = [(lc.update(True, 20.0, True, False, 0.01), lc.state)[1] for _ in range(102)]
+  assert states[98] == "laneChangeStarting" and states[101] == "laneChangeFinishing"
+  # releasing the blinker before the change starts cancels it; both blinkers are no blinker
+  lc = LaneChange()
+  lc.update(True, 20.0, True, False, 0.0)
+  assert lc.update(True, 20.0, False, False, 0.0) == 0 and lc.state == "off"
+  assert LaneChange().update(True, 20.0, True, True, 0.0) == 0
+  slow = LaneChange()
+  slow.update(True, 13.8, True, False, 0.0)
+  assert slow.state == "off"  # below 50 km/h
+  at = LaneChange()
+  at.update(True, 50 / 3.6, True, False, 0.0)
+  assert at.state == "preLaneChange"  # 50 km/h itself is enough
+
+
+def test_a_soft_disable_that_runs_out_needs_a_fresh_engagement():
+  e = Engagement()
+  e.update(True, False, [])
+  for _ in range(300):
+    e.update(True, False, [ALERTS["modeldLagging"]])
+  assert e.state == "disabled" and e.blocked
+  assert e.update(True, False, []) == "disabled"  # the cruise is still on, but it has not risen again
+  e.update(False, False, [])
+  assert e.update(True, False, []) == "enabled"
+
+
+def test_engagement_blocked_after_a_fault_until_the_cruise_rises_again():
+  e = Engagement()
+  e.update(True, False, [])
+  assert e.update(True, False, [ALERTS["canError"]]) == "disabled" and e.blocked
+  assert e.update(True, False, []) == "disabled"
+  assert e.update(True, False, [ALERTS["fcw"]]) == "disabled"  # fcw does not disengage, nor engage
+  e.update(False, False, [])
+  assert e.update(True, False, [ALERTS["modeldLagging"]]) == "disabled"  # no entry while lagging
+  e.update(False, False, [])
+  assert e.update(True, False, []) == "enabled" and not e.blocked
+  assert e.update(True, False, [ALERTS["fcw"]]) == "enabled"
+  assert e.update(False, False, []) == "disabled" and not e.blocked  # cruise off is no fault
+  assert e.update(True, False, []) == "enabled"

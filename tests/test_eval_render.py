@@ -50,6 +50,7 @@ def test_constant_radius_has_lateral_acceleration_v2_over_r():
   assert comfort(np.stack([pts]))["lat_accel_mean"] == pytest.approx(v**2 / radius, rel=0.02)
 
 
+@pytest.mark.process
 def test_render_puts_a_straight_plan_on_the_centre_column(tmp_path, synth_drive_10s):
   run = tmp_path / "run"
   logger = Logger(run / "log", segment_seconds=60)
@@ -109,6 +110,7 @@ def test_paper_labels_sit_on_the_repos_time_axis():
   assert paper_future_trajectory(positions, orientations, n - 199) is None  # fewer than 200 frames left
 
 
+@pytest.mark.process
 def test_eval_command_gives_both_methods_by_name(tmp_path):
   import json
   import subprocess

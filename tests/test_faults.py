@@ -23,6 +23,7 @@ import pytest
 
 from common.video import decode_nv12
 from msgs.messaging import PubMaster, SubMaster, decode_event, ipc_dir, new_message, sub_sock
+from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR
 from runtime.loggerd import Logger
 from runtime.manager import Manager
@@ -259,6 +260,32 @@ def test_loggerd_on_a_full_disk_keeps_running_and_loses_nothing(tmp_path):
     assert "No space left on device" in err and "nothing lost" in err, err
     got = [e.can[0].address for e in read_log(disk / "log")]
     assert got == list(range(300))  # every event, in order, once
+
+
+LOGGED = ("roadCameraState", "cameraReplayState", "liveCalibration", "modelV2Supercombo", "deepdivePlan",
+          "cameraOdometry", "modelV2", "carState", "carControl", "controlsState", "sendcan", "can", "pandaStates",
+          "managerState")  # written out: a service loggerd forgot to subscribe to must fail here
+
+
+def test_loggerd_records_one_message_of_every_logged_service(tmp_path):
+  assert set(LOGGED) == {s for s, svc in SERVICES.items() if svc.logged}  # a new service: add it above
+  p = subprocess.Popen([sys.executable, "-m", "runtime.loggerd", "--out", str(tmp_path / "log")], cwd=REPO)
+  try:
+    pm = PubMaster(list(LOGGED))
+    for service in LOGGED:
+      assert pm.wait_for_subscriber(service, 30), service
+    for k, service in enumerate(LOGGED):
+      msg = new_message(service, 0) if service in ("sendcan", "can", "pandaStates") else new_message(service)
+      msg.logMonoTime = k + 1
+      pm.send(service, msg)
+    deadline = time.monotonic() + 10  # loggerd flushes every second
+    while len(got := list(read_log(tmp_path / "log"))) < len(LOGGED) and time.monotonic() < deadline:
+      time.sleep(0.1)
+  finally:
+    p.send_signal(signal.SIGTERM)
+    p.wait(10)
+  got = [(e.which(), e.logMonoTime) for e in read_log(tmp_path / "log")]
+  assert sorted(got, key=lambda x: x[1]) == [(s, k + 1) for k, s in enumerate(LOGGED)]
 
 
 def _car_states(logger: Logger, values) -> None:

@@ -107,6 +107,7 @@ def test_deepdive_sequences_start_at_a_drive_a_long_gap_or_frame_ids_going_back(
   assert [seq.update(f) for f in (5, 15, 26)] == [True, False, True]  # 10 frames apart: the same; 11: new
 
 
+@pytest.mark.process
 def test_deepdive_input_equals_the_repos_training_pipeline_on_real_content(synth_drive_10s):
   """The repo's loader: cv2.warpPerspective(..., (512, 256), WARP_INVERSE_MAP), BGR->RGB, PIL image,
   torchvision Resize((128, 256)) (PIL's antialiased bilinear), ToTensor, Normalize."""
@@ -144,14 +145,14 @@ def test_supercombo_output_blocks_are_where_the_contract_puts_them():
   leads = np.zeros((2, 51), np.float32)
   leads[0, :24] = np.arange(24)
   leads[1, :24] = 100 + np.arange(24)
-  leads[:, 24:48] = np.log(2.0)
+  leads[0, 24:48], leads[1, 24:48] = np.log(2.0), np.log(3.0)
   leads[1, 48], leads[0, 49], leads[0, 50] = 1.0, 1.0, 1.0  # hypothesis 1 best at t=0, hypothesis 0 at 2 s, 4 s
   out[LEAD_IDX:LEAD_PROB_IDX] = leads.reshape(-1)
   out[LEAD_PROB_IDX:DESIRE_STATE_IDX] = [0.0, 2.0, -2.0]
   out[DESIRE_STATE_IDX:META_IDX] = np.log(np.arange(1, 9))
   other = np.zeros(48, np.float32)
   other[0] = 3.0  # engaged
-  other[:35].reshape(5, 7)[:, 6] = np.arange(5) - 2.0  # brake 5 m/s^2 column
+  other[:35].reshape(5, 7)[:, 1:] = np.arange(6) - 2.0 + 0.1 * np.arange(5)[:, None]  # gas .. brake 5 m/s^2 columns
   out[META_IDX:META_IDX + 48] = other
   out[META_IDX + 48:POSE_IDX] = np.tile(np.log(np.arange(1, 9)), 4)
   out[POSE_IDX:POSE_IDX + 12] = np.concatenate([np.arange(6) * 0.1, np.log(np.full(6, 0.5))])
@@ -169,11 +170,15 @@ def test_supercombo_output_blocks_are_where_the_contract_puts_them():
   assert o.road_edges[1, 0, 0] == re[66] and o.road_edges[0, 5, 1] == re[11]
   assert np.allclose(o.road_edge_stds, np.exp(re[[132, 198]]))
   assert np.allclose(o.leads[0, :, 0], 100 + np.arange(0, 24, 4)) and np.allclose(o.leads[1, :, 0], np.arange(0, 24, 4))
-  assert np.allclose(o.leads[2, 1], [4, 5, 6, 7]) and np.allclose(o.lead_stds, 2.0)
+  assert np.allclose(o.leads[2, 1], [4, 5, 6, 7])
+  assert np.allclose(o.lead_stds[0], 3.0) and np.allclose(o.lead_stds[1:], 2.0)
   assert np.allclose(o.lead_probs, 1 / (1 + np.exp(-np.array([0, 2, -2.0]))))
   assert np.allclose(o.desire_state, np.arange(1, 9) / 36) and np.allclose(o.desire_pred[2], np.arange(1, 9) / 36)
   assert o.engaged_prob == pytest.approx(1 / (1 + np.exp(-3)))
-  assert np.allclose(o.disengage["brake5MetersPerSecondSquaredProbs"], 1 / (1 + np.exp(-(np.arange(5) - 2.0))))
+  for col, key in enumerate(("gasDisengageProbs", "brakeDisengageProbs", "steerOverrideProbs",
+                              "brake3MetersPerSecondSquaredProbs", "brake4MetersPerSecondSquaredProbs",
+                              "brake5MetersPerSecondSquaredProbs")):
+    assert np.allclose(o.disengage[key], 1 / (1 + np.exp(-(col - 2.0 + 0.1 * np.arange(5))))), key
   assert np.allclose(o.pose, np.arange(6) * 0.1) and np.allclose(o.pose_std, 0.5)
   assert np.allclose(o.state, np.arange(512) * 0.001)
 
@@ -184,6 +189,32 @@ def test_supercombo_output_blocks_are_where_the_contract_puts_them():
   assert np.allclose(md.acceleration.z, o.plan[:, 8]) and np.allclose(md.orientationRate.x, o.plan[:, 12])
   assert np.allclose(md.position.t, T_IDXS) and np.allclose(md.laneLines[2].x, X_IDXS)
   assert len(md.leadsV3) == 3 and md.leadsV3[1].probTime == 2.0
+  assert np.allclose(md.position.xStd, o.plan_std[:, 0]) and np.allclose(md.velocity.yStd, o.plan_std[:, 4])
+  assert np.allclose(md.orientation.zStd, o.plan_std[:, 11]) and np.allclose(md.orientationRate.xStd, o.plan_std[:, 12])
+  assert len(md.laneLines) == 4 and len(md.roadEdges) == 2
+  assert np.allclose(md.laneLines[3].y, o.lane_lines[3, :, 0]) and np.allclose(md.laneLines[3].z, o.lane_lines[3, :, 1])
+  assert np.allclose(md.roadEdges[1].y, o.road_edges[1, :, 0]) and np.allclose(md.roadEdges[1].z, o.road_edges[1, :, 1])
+  assert list(md.meta.disengagePredictions.t) == [2.0, 4.0, 6.0, 8.0, 10.0]
+  assert np.allclose(md.meta.disengagePredictions.steerOverrideProbs, o.disengage["steerOverrideProbs"])
+  assert np.allclose(md.meta.desirePrediction, np.tile(np.arange(1, 9) / 36, 4))
+  assert np.allclose(md.meta.desireState, np.arange(1, 9) / 36) and md.meta.engagedProb == pytest.approx(o.engaged_prob)
+  assert np.allclose(md.leadsV3[0].xStd, 3.0) and np.allclose(md.leadsV3[2].v, o.leads[2, :, 2])
+  assert np.allclose(md.laneLineProbs, o.lane_line_probs) and np.allclose(md.roadEdgeStds, o.road_edge_stds)
+  assert md.confidence == pytest.approx(o.plan_prob) and not md.meta.hardBrakePredicted
+
+
+def test_lane_lines_take_their_times_from_the_plans_x():
+  """A plan that covers ground fast, then slowly: x = 100 sqrt(t / 10). X_IDXS[1] = 0.1875 m is
+  reached between the plan's first two points (3.125 m at T_IDXS[1] = 0.0098 s): 0.06 of the way."""
+  out = np.zeros(6472, np.float32)
+  out[:495].reshape(33, 15)[:, 0] = 100 * np.sqrt(T_IDXS / 10)
+  out[:495].reshape(33, 15)[:, 1] = 500.0  # far to the side: the lane line times are from x alone
+  o = parse_supercombo.parse(out)
+  assert o.lane_line_t[1] == pytest.approx(0.06 * 10 / 32**2, rel=1e-4)
+  md = new_message("modelV2Supercombo").modelV2Supercombo
+  parse_supercombo.fill_model(md, o, hard_brake=True)
+  assert np.allclose(md.laneLines[0].t, o.lane_line_t, equal_nan=True) and np.allclose(md.roadEdges[1].t, o.lane_line_t, equal_nan=True)
+  assert md.meta.hardBrakePredicted
 
 
 def test_lane_line_times_follow_the_plan():
@@ -213,6 +244,7 @@ def test_deepdive_parse_applies_exp_sinh_and_argmax():
 
 # --- contracts and stand-ins ----------------------------------------------------------------------
 
+@pytest.mark.process
 def test_stand_ins_match_contracts_and_say_so(tmp_path):
   r = subprocess.run([sys.executable, "-m", "tools.cli", "models", "build", str(tmp_path), "--size", "tiny"], cwd=REPO,
                      capture_output=True, text=True, timeout=120)
@@ -227,6 +259,7 @@ def test_stand_ins_match_contracts_and_say_so(tmp_path):
   assert r.returncode == 0 and "contract:  deepdive" in r.stdout and "stand-in weights" in r.stdout
 
 
+@pytest.mark.process
 def test_wrong_model_is_refused_in_one_line_before_the_bus(tmp_path, bus_namespace):
   bad = supercombo_echo(tmp_path / "bad.onnx", shape_override={"input_imgs": (1, 12, 128, 128)})
   with pytest.raises(ContractError):
@@ -288,6 +321,7 @@ def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, 
     server.close()
 
 
+@pytest.mark.process
 def test_supercombo_daemon_carries_state_and_stacks_two_frames(tmp_path):
   outs = _drive_daemon("runtime.modeld_supercombo", supercombo_echo(tmp_path / "echo.onnx"), "modelV2Supercombo")
   # the state fed at frame N is the one the model returned at frame N-1: zeros, then +1 per frame
@@ -297,6 +331,7 @@ def test_supercombo_daemon_carries_state_and_stacks_two_frames(tmp_path):
   assert all(o.timestampEof > 0 and o.modelExecutionTime > 0 and not o.standIn for o in outs)
 
 
+@pytest.mark.process
 def test_frame_drops_are_counted_and_as_in_0_8_10_do_not_invalidate_the_model(tmp_path):
   """Every third frame reaches the model (2 of 3 dropped): frameDropPerc rises past 5% once
   openpilot's 10-frame warm-up is over, and the outputs stay valid (0.8.10's modeld; controlsd
@@ -311,6 +346,7 @@ def test_frame_drops_are_counted_and_as_in_0_8_10_do_not_invalidate_the_model(tm
   assert valid == [True] * 16
 
 
+@pytest.mark.process
 def test_deepdive_daemon_carries_the_gru_state(tmp_path):
   outs = _drive_daemon("runtime.modeld_deepdive", deepdive_echo(tmp_path / "echo.onnx"), "deepdivePlan", chroma=128)
   assert [round(o.trajectories[0].x[0], 4) for o in outs] == [1.0, 2.0, 3.0, 4.0, 5.0]
@@ -327,6 +363,7 @@ def test_deepdive_daemon_carries_the_gru_state(tmp_path):
 
 # --- the real OP-Deepdive architecture -------------------------------------------------------------
 
+@pytest.mark.process
 def test_every_checkpoint_layout_the_repo_writes_maps_and_others_say_why(tmp_path):
   torch = pytest.importorskip("torch", reason="the `models` extra (torch 2.13.0) is installed by .ci/run")
   from tools.lib.deepdive_torch import CheckpointError, SequencePlanningNetwork, network_state
@@ -367,6 +404,7 @@ class _SequenceBaselineV1:
     return ddp
 
 
+@pytest.mark.process
 def test_exported_deepdive_equals_torch(tmp_path):
   torch = pytest.importorskip("torch", reason="the `models` extra (torch 2.13.0) is installed by .ci/run")
   from tools.lib.deepdive_torch import load_network

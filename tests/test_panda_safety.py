@@ -126,6 +126,54 @@ def test_torque_above_1500_or_ramping_faster_than_15_a_frame_is_blocked():
   assert not p.lka(1600, True, 2)
 
 
+def _eps(torque: int) -> tuple[int, bytes]:
+  """STEER_TORQUE_SENSOR measuring `torque` in the firmware's units: the RAV4's EPS factor is 73%
+  (safetyParam 841 & 0xFF), and the firmware allows at most 350 above the measurement."""
+  a, d, _ = PACKER.make_can_msg("STEER_TORQUE_SENSOR", 0, {"STEER_TORQUE_EPS": round(torque * 100 / 73)})
+  return a, d
+
+
+def _ramp(commands: list[int], dt: float = 0.01) -> list[bool]:
+  """Engaged on the real drive (whose CAN keeps playing), the EPS following each command: the
+  firmware's verdict on each STEERING_LKA."""
+  frames = real_can(13.0)
+  p = Panda()
+  p.play([f for f in frames if f[0] < 10.0])
+  rest = [f for f in frames if f[0] >= 10.0 and f[1] != 0x260]  # our EPS measurement replaces the car's
+  t, applied, verdicts = 10.0, 0, []
+  for k, cmd in enumerate(commands):
+    t += dt
+    while rest and rest[0][0] < t:
+      p.play([rest.pop(0)])
+    p.at(t)
+    p.s.rx(*_eps(applied), 0)
+    verdicts.append(p.lka(cmd, True, k))
+    applied = cmd if verdicts[-1] else applied
+  return verdicts
+
+
+def test_torque_ramps_at_15_a_frame_up_to_exactly_1500():
+  """toyota.h: max_torque 1500, max_rate_up 15, max_torque_error 350, max_rt_delta 450 per 250 ms."""
+  up = list(range(15, 1500, 15)) + [1500]
+  assert all(_ramp(up))  # 100 frames, 1 s
+  assert _ramp(list(range(15, 1500, 15)) + [1501])[-1] is False  # +1 past the maximum
+  assert _ramp([15, 30, 46]) == [True, True, False]  # +16 in a frame
+  assert _ramp([15, 30, 45, 370]) == [True, True, True, False]  # 325 above the EPS is fine, the rate is not
+
+
+def test_torque_may_change_at_most_450_in_250_ms():
+  """At 200 Hz, +15 a frame: the first command (15) starts the real-time window, so 465 is its
+  +450 (31 frames, 155 ms) and 480 is past max_rt_delta."""
+  verdicts = _ramp(list(range(15, 481, 15)), dt=0.005)
+  assert verdicts[:31] == [True] * 31 and verdicts[31] is False
+
+
+def test_sendcan_older_than_one_second_is_not_sent():
+  from car.panda_safety import sendcan_fresh
+  assert sendcan_fresh(0, 1_000_000_000) and sendcan_fresh(5, 5) and sendcan_fresh(2_000_000_000, 2_500_000_000)
+  assert not sendcan_fresh(0, 1_000_000_001)
+
+
 def test_the_stock_lka_message_on_the_car_bus_is_a_relay_malfunction_that_blocks_all_tx():
   p = Panda()
   p.play(real_can(10.5))  # past two ticks: the firmware waits 1 s after a mode change before judging the relay
@@ -157,6 +205,33 @@ def test_heartbeat_engaged_mismatch_for_3_s_drops_controls_and_no_heartbeat_for_
   assert p.s.safety_mode == TOYOTA and p.lka(0, False)
 
 
+def test_refused_frames_are_counted_by_address_and_restoring_a_running_mode_changes_nothing():
+  fresh = Panda().s
+  assert (fresh.heartbeat_lost, fresh.heartbeat_engaged, fresh.heartbeat_counter, fresh.rx_invalid) == (False, False, 0, 0)
+  p = Panda()
+  p.play(real_can(10.0))
+  assert not p.s.heartbeat_lost and p.s.heartbeat_counter == 1 and not p.s.blocked  # one tick after a heartbeat
+  assert p.lka(0, False) and not p.s.blocked
+  assert not p.s.tx(0x123, b"\0" * 8, 0) and not p.s.tx(0x123, b"\0" * 8, 0) and not p.lka(100, True)
+  assert p.s.blocked == {0x123: 2, 0x2E4: 1}
+  p.s.restore_mode()  # not SILENT: the mode and its state stay
+  assert p.s.controls_allowed and p.s.safety_mode == TOYOTA
+
+
+def test_an_engaged_heartbeat_resets_the_mismatch_count():
+  p = Panda()
+  p.play(real_can(10.0))
+  for engaged in (False, False, True, False, False):  # never 3 mismatches in a row
+    p.s.heartbeat(engaged)
+    p.s.tick_1hz()
+    assert p.s.controls_allowed
+  assert p.s.lib.dp_heartbeat_engaged_mismatches() == 2
+  p.s.heartbeat(True)
+  for _ in range(5):
+    p.s.tick_1hz()  # no heartbeat at all while engaged: 5 s to SILENT, which forgets the engagement
+  assert p.s.heartbeat_lost and not p.s.heartbeat_engaged and p.s.safety_mode == SILENT
+
+
 @pytest.mark.parametrize("car, message, zero, torque, mode", [
   ("HONDA_CIVIC", "STEERING_CONTROL", {"STEER_TORQUE": 0, "STEER_TORQUE_REQUEST": 0},
    {"STEER_TORQUE": 1000, "STEER_TORQUE_REQUEST": 1}, 1),  # SAFETY_HONDA_NIDEC
@@ -177,7 +252,7 @@ def test_other_brands_run_their_own_firmware_modes(car, message, zero, torque, m
 
 
 def test_without_a_c_compiler_the_build_fails_in_one_line(tmp_path, monkeypatch):
-  from car.panda_safety import SafetyBuildError, build
+  from car.safety_library import SafetyBuildError, build
   monkeypatch.setenv("DUALPILOT_CACHE", str(tmp_path))  # nothing cached: it must build
   monkeypatch.setenv("CC", "no-such-cc")
   with pytest.raises(SafetyBuildError, match=r"no C compiler \(cc\).*apt-get install gcc"):

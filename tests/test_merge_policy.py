@@ -1,0 +1,142 @@
+"""The merge policy without a process: which plan goes into modelV2, and what provenance says.
+Times are literal nanoseconds; the expected values are written out, not read from the module."""
+import numpy as np
+import pytest
+
+from common.constants import T_IDXS
+from msgs.messaging import new_message
+from runtime.lib.merge import MergePolicy, build_merged, plan_from_points
+
+
+def dd_event(frame_id: int, eof_ns: int, best: int = 2, lateral: float = 0.0, stand_in: bool = False, mono: int = 0):
+  ev = new_message("deepdivePlan")
+  ev.logMonoTime = mono
+  dp = ev.deepdivePlan
+  dp.frameId, dp.timestampEof, dp.bestIndex, dp.standIn = frame_id, eof_ns, best, stand_in
+  trajs = dp.init("trajectories", 5)
+  for i in range(5):
+    trajs[i].prob = 0.1 * (i + 1)
+    trajs[i].x = (10.0 * T_IDXS).tolist()
+    trajs[i].y = [lateral * (i + 1)] * 33
+    trajs[i].z = [0.0] * 33
+  return ev
+
+
+def sc_event(frame_id: int, eof_ns: int, mono: int = 7, stand_in: bool = False):
+  ev = new_message("modelV2Supercombo")
+  ev.logMonoTime = mono
+  md = ev.modelV2Supercombo
+  md.frameId, md.timestampEof, md.frameAge, md.frameDropPerc = frame_id, eof_ns, 2, 12.5
+  md.modelExecutionTime, md.preprocessTime, md.standIn, md.confidence = 0.011, 0.003, stand_in, 0.75
+  for name, value in (("position", 20.0), ("velocity", 21.0), ("acceleration", 22.0), ("orientation", 23.0),
+                      ("orientationRate", 24.0)):
+    f = md.init(name)
+    f.x, f.y, f.z, f.t = [value] * 33, [value + 0.5] * 33, [0.0] * 33, T_IDXS.tolist()
+  md.init("laneLines", 4)[1].y = [1.75] * 33
+  md.laneLineProbs = [0.1, 0.9, 0.8, 0.2]
+  md.init("leadsV3", 3)[0].prob = 0.6
+  md.init("meta").engagedProb = 0.4
+  return ev
+
+
+def test_same_frame_wins_over_a_newer_plan():
+  p = MergePolicy()
+  p.add_deepdive(dd_event(5, 1_000))
+  p.add_deepdive(dd_event(6, 2_000))
+  d = p.decide(5, 10_000)
+  assert d.source == "deepdiveSameFrame" and d.plan.frameId == 5
+
+
+def test_newest_is_used_up_to_the_max_age_inclusive_then_the_fallback():
+  p = MergePolicy(max_age_ns=200_000_000)
+  p.add_deepdive(dd_event(3, 1_000_000_000))
+  p.add_deepdive(dd_event(4, 1_050_000_000))
+  p.add_deepdive(dd_event(2, 900_000_000))  # arrived last, but older: "newest" is the last added
+  d = p.decide(9, 1_100_000_000)
+  assert d.source == "deepdiveNewest" and d.plan.frameId == 2
+  assert p.decide(9, 1_100_000_000).plan.frameId == 2
+  assert p.decide(10, 1_100_000_001).source == "supercomboFallback"  # 200 ms + 1 ns after its EOF
+  assert p.counts == {"deepdiveSameFrame": 0, "deepdiveNewest": 2, "supercomboFallback": 1, "supercombo": 0, "noPlan": 0}
+
+
+def test_nothing_remembered_falls_back_in_dual_and_has_no_plan_in_deepdive_mode():
+  assert MergePolicy("dual").decide(1, 0).source == "supercomboFallback"
+  d = MergePolicy("deepdive").decide(1, 0)
+  assert d.source == "noPlan" and d.plan is None and d.deepdive is None
+
+
+def test_supercombo_mode_never_merges_even_with_the_same_frame_at_hand():
+  p = MergePolicy("supercombo")
+  p.add_deepdive(dd_event(1, 0))
+  assert p.decide(1, 0).source == "supercombo"
+  assert p.counts["supercombo"] == 1 and p.counts["deepdiveSameFrame"] == 0
+
+
+def test_only_the_last_keep_plans_are_remembered_by_arrival():
+  p = MergePolicy(keep=3)
+  for fid in (1, 2, 3, 4):
+    p.add_deepdive(dd_event(fid, 0))
+  p.add_deepdive(dd_event(2, 0))  # a repeat moves to the newest end
+  assert list(p.plans) == [3, 4, 2]
+  assert p.same_frame(1) is None and p.same_frame(3) is not None
+
+
+def test_merged_message_carries_the_deepdive_plan_and_supercombos_scene():
+  p = MergePolicy()
+  p.add_deepdive(dd_event(8, 1_000, best=3, lateral=0.5, stand_in=True, mono=4_000))
+  d = p.decide(8, 5_000)
+  out = new_message("modelV2").modelV2
+  build_merged(out, sc_event(8, 2_000, mono=3_000), d, p, now_ns=5_000, wait_ns=1_234)
+  assert out.frameId == 8 and out.frameAge == 2 and out.frameDropPerc == 12.5 and out.timestampEof == 2_000
+  assert out.modelExecutionTime == pytest.approx(0.011) and out.preprocessTime == pytest.approx(0.003)
+  assert list(out.laneLines[1].y) == [1.75] * 33 and list(out.laneLineProbs) == pytest.approx([0.1, 0.9, 0.8, 0.2])
+  assert out.leadsV3[0].prob == pytest.approx(0.6) and out.meta.engagedProb == pytest.approx(0.4)
+  # the plan is the best trajectory's points (10 t forward, 2.0 m lateral for index 3), differentiated
+  assert list(out.position.x) == pytest.approx((10.0 * T_IDXS).tolist(), abs=1e-5)
+  assert list(out.position.y) == pytest.approx([2.0] * 33)
+  assert list(out.velocity.x) == pytest.approx([10.0] * 33, abs=1e-3)
+  assert out.confidence == pytest.approx(0.4) and out.standIn  # the best trajectory's prob; either stand-in
+  prov = out.provenance
+  assert str(prov.source) == "deepdiveSameFrame" and prov.mode == "dual"
+  assert (prov.supercomboFrameId, prov.deepdiveFrameId, prov.planAgeNs, prov.waitNs) == (8, 8, 4_000, 1_234)
+  assert (prov.supercomboLogMonoTime, prov.deepdiveLogMonoTime) == (3_000, 4_000)
+  assert (prov.countSameFrame, prov.countNewest, prov.countFallback, prov.countSupercomboOnly, prov.countNoPlan) == (1, 0, 0, 0, 0)
+
+
+def test_fallback_copies_supercombos_plan_and_no_plan_leaves_it_empty():
+  p = MergePolicy()
+  out = new_message("modelV2").modelV2
+  build_merged(out, sc_event(3, 9_000), p.decide(3, 10_000), p, now_ns=10_000, wait_ns=0)
+  assert list(out.position.x) == [20.0] * 33 and list(out.velocity.y) == [21.5] * 33
+  assert list(out.acceleration.x) == [22.0] * 33 and list(out.orientation.x) == [23.0] * 33
+  assert list(out.orientationRate.y) == [24.5] * 33 and out.confidence == pytest.approx(0.75)
+  assert not out.standIn
+  prov = out.provenance
+  assert str(prov.source) == "supercomboFallback" and prov.deepdiveFrameId == 0 and prov.deepdiveLogMonoTime == 0
+  assert prov.planAgeNs == 1_000 and prov.countFallback == 1  # age from Supercombo's own frame
+  p = MergePolicy("deepdive")
+  out = new_message("modelV2").modelV2
+  build_merged(out, sc_event(3, 20_000), p.decide(3, 10_000), p, now_ns=10_000, wait_ns=0)
+  assert len(out.position.x) == 0 and str(out.provenance.source) == "noPlan"
+  assert out.provenance.planAgeNs == 0 and out.provenance.countNoPlan == 1 and out.provenance.mode == "deepdive"
+
+
+def test_plan_from_points_of_a_right_turning_circle():
+  """A 50 m radius right turn at 10 m/s (device frame: y right): yaw = v t / r, yaw rate = v / r."""
+  r, v = 50.0, 10.0
+  a = v * T_IDXS / r
+  plan = plan_from_points(np.stack([r * np.sin(a), r * (1 - np.cos(a)), 0 * a], 1))
+  assert plan.shape == (33, 15) and plan.dtype == np.float32
+  assert plan[:, 11] == pytest.approx(a, abs=2e-3)
+  assert plan[5:28, 14] == pytest.approx(np.full(23, 0.2), abs=5e-3)
+  assert np.hypot(plan[5:28, 3], plan[5:28, 4]) == pytest.approx(np.full(23, 10.0), abs=0.05)
+  assert np.hypot(plan[5:28, 6], plan[5:28, 7]) == pytest.approx(np.full(23, 2.0), abs=0.05)  # v^2 / r
+  assert not plan[:, [2, 5, 8, 9, 10, 12, 13]].any()
+
+
+def test_a_stopped_plan_keeps_its_heading():
+  """Noise in a standing plan's velocity must not swing the heading (arctan2 of ~0 is anything)."""
+  x = np.where(T_IDXS < 2.0, 5.0 * T_IDXS, 10.0)  # 5 m/s straight ahead, then stopped at 10 m
+  y = np.where(T_IDXS < 2.0, 0.0, 1e-4 * np.sin(40 * T_IDXS))
+  plan = plan_from_points(np.stack([x, y, 0 * x], 1))
+  assert np.abs(plan[:, 11]).max() < 0.05

@@ -1,0 +1,136 @@
+"""The report's statistics and the paper's metrics on hand-built cases whose answers are written out:
+percentiles of a known sequence, each latency hop through the log's own links, range buckets and
+AP thresholds with points exactly on the bounds."""
+import numpy as np
+import pytest
+
+from common.constants import T_IDXS_F64 as T_IDXS
+from msgs.messaging import new_message
+from tools.lib.latency import hop_latencies, pct
+from tools.lib.metrics import comfort, imitation, imitation_paper, plan_distance
+
+MS = 1_000_000
+
+
+def test_pct_of_one_to_a_hundred():
+  assert pct(range(1, 101)) == {"n": 100, "p50": 50.5, "p90": pytest.approx(90.1), "p99": pytest.approx(99.01),
+                                "max": 100.0}
+  assert pct([]) is None
+  assert pct(iter([3.0])) == {"n": 1, "p50": 3.0, "p90": 3.0, "p99": 3.0, "max": 3.0}
+
+
+def _event(service: str, mono: int, size: int | None = None):
+  ev = new_message(service, size)
+  ev.logMonoTime = mono
+  return ev
+
+
+def _log() -> dict[str, list]:
+  """Frame 1 (EOF at 1000 ms) through every hop; frame 2's carControl has no sendcan in its step."""
+  ev: dict[str, list] = {k: [] for k in ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "can")}
+  for service, frame, t in (("modelV2Supercombo", 1, 1010), ("deepdivePlan", 1, 1015), ("modelV2Supercombo", 2, 1061),
+                            ("modelV2Supercombo", 9, 1070)):  # frame 9 was never announced: not counted
+    e = _event(service, t * MS)
+    getattr(e, service).frameId = frame
+    ev[service].append(e)
+  for frame, t in ((1, 1020), (2, 1070)):
+    e = _event("modelV2", t * MS)
+    e.modelV2.frameId = frame
+    ev["modelV2"].append(e)
+  for model_t, t in ((1020, 1025), (1020, 1035), (1070, 1080)):  # the second acts on the same plan again
+    e = _event("carControl", t * MS)
+    e.carControl.modelMonoTime = model_t * MS
+    ev["carControl"].append(e)
+  ev["sendcan"] += [_event("sendcan", 1026 * MS, 0), _event("sendcan", 1086 * MS, 0)]  # 6 ms after frame 2's step: another step
+  can = _event("can", 1030 * MS, 3)
+  for f, (src, t) in zip(can.can, ((128, 1025.5), (0, 1026.5), (128, 1027.0)), strict=True):
+    f.src, f.recvMonoTime = src, int(t * MS)
+  ev["can"].append(can)
+  return ev
+
+
+def test_each_hop_is_matched_through_the_logs_links():
+  lat = hop_latencies(_log(), {1: 1000 * MS, 2: 1050 * MS})
+  assert lat["modelV2Supercombo"] == [10.0, 11.0] and lat["deepdivePlan"] == [15.0]
+  assert lat["modelV2"] == [20.0, 20.0]
+  assert lat["carControl"] == [25.0, 30.0]  # the first carControl naming each modelV2
+  assert lat["sendcan"] == [26.0]           # frame 2's step published none within 5 ms
+  assert lat["canBus"] == [27.0]            # the first echo (src >= 128) after the sendcan, not the one before
+
+
+def test_an_echo_more_than_20_ms_after_the_sendcan_is_not_its_frame():
+  ev = _log()
+  ev["can"][0].can[2].recvMonoTime = 1046 * MS + 1
+  assert hop_latencies(ev, {1: 1000 * MS, 2: 1050 * MS})["canBus"] == []
+
+
+def _truth() -> np.ndarray:
+  """One frame, 33 points at x = 0, 5, ..., 160 m: on every bucket bound."""
+  x = 5.0 * np.arange(33)
+  return np.stack([x, 0 * x, 0 * x], 1)[None]
+
+
+def test_points_on_a_bound_fall_in_the_upper_bucket():
+  r = imitation(_truth(), _truth())
+  assert {k: v["n"] for k, v in r.items()} == {"0-10": 2, "10-20": 2, "20-30": 2, "30-50": 4, "50+": 23}
+  paper = imitation_paper(_truth(), _truth())
+  assert list(paper) == ["0-10", "10-20", "20-30", "30-50", "50+"] and all(v["frames"] == 1 for v in paper.values())
+
+
+def test_errors_exactly_on_an_ap_threshold_count_within_it():
+  """Lateral errors of 0.5, 1, 2 and 2.5 m in turn: AP@d counts those <= d (the repo's: < d)."""
+  truth = _truth()
+  plan = truth.copy()
+  plan[0, :, 1] = np.resize([0.5, 1.0, 2.0, 2.5], 33)
+  r = imitation(plan, truth)["30-50"]  # x = 30, 35, 40, 45: errors 0.5, 1, 2, 2.5
+  assert (r["ap@0.5"], r["ap@1"], r["ap@2"]) == (0.25, 0.5, 0.75)
+  assert r["de"] == pytest.approx(1.5) and r["de_y"] == pytest.approx(1.5) and r["de_x"] == 0.0
+  paper = imitation_paper(plan, truth)["30-50"]
+  assert (paper["ap@0.5"], paper["ap@1"], paper["ap@2"]) == (0.0, 0.25, 0.5)
+  assert paper["de"] == pytest.approx(1.5) and paper["de_y"] == pytest.approx(1.5) and paper["de_x"] == 0.0
+
+
+def test_longitudinal_and_lateral_errors_are_kept_apart():
+  truth = _truth()
+  r = imitation(truth + np.array([3.0, 4.0, 0.0]), truth)["0-10"]
+  assert (r["de"], r["de_x"], r["de_y"]) == pytest.approx((5.0, 3.0, 4.0))
+  p = imitation_paper(truth + np.array([3.0, 4.0, 0.0]), truth)["0-10"]
+  assert (p["de"], p["de_x"], p["de_y"]) == pytest.approx((5.0, 3.0, 4.0))
+
+
+def test_a_range_without_points_is_none_not_zero():
+  slow = np.stack([1.0 * T_IDXS, 0 * T_IDXS, 0 * T_IDXS], 1)[None]  # reaches 10 m at 10 s exactly
+  r = imitation(slow, slow)
+  assert r["10-20"]["n"] == 1 and r["20-30"] == {"n": 0, "de": None, "de_x": None, "de_y": None, "ap@0.5": None,
+                                                 "ap@1": None, "ap@2": None}
+  assert imitation_paper(slow, slow)["50+"] == {"frames": 0, "de": None, "de_x": None, "de_y": None, "ap@0.5": None,
+                                                "ap@1": None, "ap@2": None}
+
+
+def test_ranges_after_an_empty_one_are_still_measured():
+  x = np.array([1.0] * 3 + [60.0] * 30)  # points at 1 m and 60 m only
+  truth = np.stack([x, 0 * x, 0 * x], 1)[None]
+  r = imitation(truth, truth)
+  assert (r["0-10"]["n"], r["10-20"]["n"], r["50+"]["n"]) == (3, 0, 30) and r["50+"]["de"] == 0.0
+  assert imitation_paper(truth, truth)["50+"]["frames"] == 1
+
+
+def test_comfort_of_a_cubic_has_the_jerk_it_was_built_with():
+  """Jerk 3 m/s^3 throughout; second-order differences on the plan's uneven time points are exact
+  up to quadratics, so a cubic's jerk comes out within 10%."""
+  pts = np.stack([10 * T_IDXS + 0.5 * T_IDXS**3, 0 * T_IDXS, 0 * T_IDXS], 1)
+  c = comfort(np.stack([pts, pts]))
+  assert c["jerk_mean"] == pytest.approx(3.0, rel=0.1) and c["jerk_max"] == pytest.approx(3.0, rel=0.1)
+  assert c["lat_accel_max"] == pytest.approx(0.0, abs=1e-9)
+  assert comfort(np.zeros((0, 33, 3))) == {"jerk_mean": None, "jerk_max": None, "lat_accel_mean": None,
+                                           "lat_accel_max": None}
+
+
+def test_plan_distance_at_the_plan_points_nearest_each_horizon():
+  """The distance grows as the plan index (k metres at T_IDXS[k]): 1 s is index 10, 2 s 14,
+  5 s 23 and 10 s 32."""
+  a = np.zeros((2, 33, 3))
+  b = a.copy()
+  b[:, :, 1] = np.arange(33)
+  assert plan_distance(a, b) == {"mean": 16.0, "at_1s": 10.0, "at_2s": 14.0, "at_5s": 23.0, "at_10s": 32.0}
+  assert plan_distance(np.zeros((0, 33, 3)), np.zeros((0, 33, 3))) == {"mean": None}
