@@ -143,6 +143,18 @@ def test_curvature_steps_at_most_the_jerk_limit_and_is_judged_at_1_m_s_below_it(
   assert desired_curvature(creeping, 0.5, 0.32, 0.5) == pytest.approx(0.5, rel=1e-3)  # at 1 m/s, not 0.5
 
 
+def test_the_current_curvature_is_the_plans_first_yaw_rate_and_a_right_turn_is_limited_too():
+  rate = np.zeros(33)
+  rate[0] = -0.02  # only now: current curvature 0.02 / 20 = 0.001 left, no heading change to come
+  c = 0.0
+  for _ in range(100):
+    c = desired_curvature(Plan(yaw=np.zeros(33), yaw_rate=rate, vel_x=np.full(33, 20.0), acc_x=np.zeros(33)), 20.0, 0.32, c)
+  assert c == pytest.approx(-0.001, rel=1e-6)  # 2 x 0 / (v d) - current
+  for _ in range(500):
+    c = desired_curvature(_turn(-0.05, 0.0, 20.0), 20.0, 0.32, c)
+  assert c == pytest.approx(-0.0075)  # -3 m/s^2 / v^2
+
+
 def test_torque_is_feedforward_plus_pi_over_the_lat_accel_factor():
   from runtime.lib.controls import LatControlTorque
   lat = LatControlTorque(lat_accel_factor=2.5, steer_ratio=15.0, wheelbase=2.7)

@@ -130,12 +130,14 @@ def test_controls_read_a_modelv2_as_the_parser_filled_it():
   parse_supercombo.fill_plan(md, plan)
   lead = md.init("leadsV3", 3)[0]
   lead.prob, lead.x, lead.v = 0.7, [35.0, 36.0], [18.0, 18.5]
-  md.init("meta").desireState = [0.1, 0, 0, 0.3, 0.6, 0, 0, 0]
+  md.init("meta").desireState = [0.1, 0, 0, 0.6, 0.3, 0.9, 0, 0]
   md.meta.hardBrakePredicted = True
   p = Plan.from_model(md)
   assert p.vel_x[0] == 20.0 and p.acc_x[5] == -1.0 and p.yaw[32] == pytest.approx(0.1) and p.yaw_rate[3] == pytest.approx(0.01)
   assert (p.lead_prob, p.lead_x, p.lead_v) == pytest.approx((0.7, 35.0, 18.0))
-  assert p.hard_brake and p.lane_change_prob == pytest.approx(0.6)  # max of the two lane-change desires
+  assert p.hard_brake and p.lane_change_prob == pytest.approx(0.6)  # max of the two lane-change desires (3, 4)
+  md.meta.desireState = [0, 0, 0, 0.2, 0.4]
+  assert Plan.from_model(md).lane_change_prob == pytest.approx(0.4)
   assert p.finite()
   p.lead_v = float("nan")
   assert not p.finite()

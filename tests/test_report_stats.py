@@ -26,22 +26,24 @@ def _event(service: str, mono: int, size: int | None = None):
 
 
 def _log() -> dict[str, list]:
-  """Frame 1 (EOF at 1000 ms) through every hop; frame 2's carControl has no sendcan in its step."""
+  """Frame 1 (EOF at 1000 ms) through every hop; frame 2's sendcan has no echo after it; frame 3's
+  sendcan is exactly 5 ms after its carControl (another step's); frame 4's step sent nothing;
+  frame 9 was never announced."""
   ev: dict[str, list] = {k: [] for k in ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "can")}
   for service, frame, t in (("modelV2Supercombo", 1, 1010), ("deepdivePlan", 1, 1015), ("modelV2Supercombo", 2, 1061),
-                            ("modelV2Supercombo", 9, 1070)):  # frame 9 was never announced: not counted
+                            ("modelV2Supercombo", 9, 1070)):
     e = _event(service, t * MS)
     getattr(e, service).frameId = frame
     ev[service].append(e)
-  for frame, t in ((1, 1020), (2, 1070)):
+  for frame, t in ((9, 1016), (1, 1020), (2, 1070), (3, 1150), (4, 1260)):
     e = _event("modelV2", t * MS)
     e.modelV2.frameId = frame
     ev["modelV2"].append(e)
-  for model_t, t in ((1020, 1025), (1020, 1035), (1070, 1080)):  # the second acts on the same plan again
-    e = _event("carControl", t * MS)
+  for model_t, t in ((1016, 1017), (1020, 1025), (1020, 1035), (1070, 1080), (1150, 1200), (1260, 1300)):
+    e = _event("carControl", t * MS)  # the third acts on the same plan again
     e.carControl.modelMonoTime = model_t * MS
     ev["carControl"].append(e)
-  ev["sendcan"] += [_event("sendcan", 1026 * MS, 0), _event("sendcan", 1086 * MS, 0)]  # 6 ms after frame 2's step: another step
+  ev["sendcan"] += [_event("sendcan", t * MS, 0) for t in (1026, 1084, 1205)]
   can = _event("can", 1030 * MS, 3)
   for f, (src, t) in zip(can.can, ((128, 1025.5), (0, 1026.5), (128, 1027.0)), strict=True):
     f.src, f.recvMonoTime = src, int(t * MS)
@@ -49,19 +51,22 @@ def _log() -> dict[str, list]:
   return ev
 
 
+EOF_NS = {1: 1000 * MS, 2: 1050 * MS, 3: 1100 * MS, 4: 1250 * MS}
+
+
 def test_each_hop_is_matched_through_the_logs_links():
-  lat = hop_latencies(_log(), {1: 1000 * MS, 2: 1050 * MS})
+  lat = hop_latencies(_log(), EOF_NS)
   assert lat["modelV2Supercombo"] == [10.0, 11.0] and lat["deepdivePlan"] == [15.0]
-  assert lat["modelV2"] == [20.0, 20.0]
-  assert lat["carControl"] == [25.0, 30.0]  # the first carControl naming each modelV2
-  assert lat["sendcan"] == [26.0]           # frame 2's step published none within 5 ms
+  assert lat["modelV2"] == [20.0, 20.0, 50.0, 10.0]
+  assert lat["carControl"] == [25.0, 30.0, 100.0, 50.0]  # the first carControl naming each modelV2
+  assert lat["sendcan"] == [26.0, 34.0]     # within 5 ms of the carControl, in the same step
   assert lat["canBus"] == [27.0]            # the first echo (src >= 128) after the sendcan, not the one before
 
 
-def test_an_echo_more_than_20_ms_after_the_sendcan_is_not_its_frame():
+def test_an_echo_20_ms_or_more_after_the_sendcan_is_not_its_frame():
   ev = _log()
-  ev["can"][0].can[2].recvMonoTime = 1046 * MS + 1
-  assert hop_latencies(ev, {1: 1000 * MS, 2: 1050 * MS})["canBus"] == []
+  ev["can"][0].can[2].recvMonoTime = 1046 * MS
+  assert hop_latencies(ev, EOF_NS)["canBus"] == []
 
 
 def _truth() -> np.ndarray:
