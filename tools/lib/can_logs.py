@@ -1,8 +1,9 @@
 """Logged CAN from any of the formats users have, as one stream of (t, address, data, bus).
 
 - a comma2k19 segment folder (processed_log/CAN/raw_can)
-- an openpilot rlog / qlog (`.bz2`, `.zst` or raw), read with opendbc's LogReader
-- a dualpilot log folder (loggerd's segments), its `can` service
+- an openpilot rlog / qlog (`.bz2`, `.zst` or raw), or a route's segment folder holding one,
+  read with opendbc's LogReader (events other than `can` skipped)
+- a dualpilot log folder (loggerd's segments) or one segment file, its `can` service
 - `candump -L` logs (.log) and python-can's asc / blf, read with python-can's LogReader
 Buses >= 128 are the panda's echoes of frames it sent (192+ rejected ones): kept as they are,
 so the caller decides.
@@ -30,18 +31,33 @@ class CanRecord:
   bus: int
 
 
+DUALPILOT_SEGMENT = re.compile(r"rlog\.\d{3}\.zst")  # loggerd's segments; an openpilot route has rlog(.bz2|.zst)
+ROUTE_LOGS = ("rlog", "rlog.zst", "rlog.bz2", "qlog", "qlog.zst", "qlog.bz2")
+
+
+def route_log(folder: Path) -> Path | None:
+  """An openpilot segment folder's log: the rlog, else the qlog."""
+  return next((folder / n for n in ROUTE_LOGS if (folder / n).is_file()), None)
+
+
 def detect_format(path: Path) -> str:
   if path.is_dir():
     if (path / "processed_log/CAN/raw_can/t").exists():
       return "comma2k19"
-    if any(path.glob("rlog*")) or any(path.glob("*.dplog*")):
+    log_dir = path / "log" if (path / "log").is_dir() else path
+    if any(DUALPILOT_SEGMENT.fullmatch(p.name) for p in log_dir.iterdir()):
       return "dualpilot"
-    raise DriveError(f"{path}: a folder with neither comma2k19 raw_can nor a dualpilot log")
+    if route_log(path) is not None:
+      return "openpilot-route"
+    raise DriveError(f"{path}: a folder with no comma2k19 raw_can, no dualpilot log (rlog.NNN.zst) and no "
+                     f"openpilot rlog/qlog")
   name = path.name.lower()
   if name.endswith((".asc", ".blf")):
     return "python-can"
   if name.endswith(".log"):
     return "candump"
+  if DUALPILOT_SEGMENT.fullmatch(path.name):
+    return "dualpilot-segment"
   if "rlog" in name or "qlog" in name or name.endswith((".bz2", ".zst")):
     return "openpilot"
   raise DriveError(f"{path}: unknown CAN log format (comma2k19 folder, rlog/qlog(.bz2|.zst), .log, .asc, .blf)")
@@ -58,9 +74,14 @@ def read_can_log(path: str | Path, pad=None) -> Iterator[CanRecord]:
     yield from _comma2k19(path, pad)
   elif fmt == "openpilot":
     yield from _openpilot(path)
-  elif fmt == "dualpilot":
-    from tools.lib.logreader import read_log
-    for ev in read_log(path, services={"can"}):
+  elif fmt == "openpilot-route":
+    yield from _openpilot(route_log(path))
+  elif fmt in ("dualpilot", "dualpilot-segment"):
+    from tools.lib.logreader import read_log, read_segment
+    events = read_log(path, services={"can"}) if fmt == "dualpilot" else read_segment(path)
+    for ev in events:
+      if ev.which() != "can":
+        continue
       for f in ev.can:
         yield CanRecord(ev.logMonoTime / 1e9, f.address, bytes(f.dat), f.src)
   else:
@@ -80,7 +101,9 @@ def _openpilot(path: Path) -> Iterator[CanRecord]:
   from opendbc.car.logreader import LogReader
 
   def can_events(fn: str) -> list[tuple[int, list[tuple[int, bytes, int]]]]:
-    return [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can]) for e in LogReader(fn) if e.which() == "can"]
+    # only_union_types: skip the events outside opendbc's 5-member union (every real rlog has them)
+    return [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can])
+            for e in LogReader(fn, only_union_types=True) if e.which() == "can"]
 
   try:
     if path.name.endswith(".bz2"):  # opendbc reads zstd and raw logs; bz2 (older routes) is unpacked first
