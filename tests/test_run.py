@@ -42,8 +42,9 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
     assert m.provenance.source == "deepdiveSameFrame" and m.provenance.deepdiveFrameId == m.frameId
   report = write_report(cfg.out)
   assert (cfg.out / "report.json").exists() and (cfg.out / "latency.png").exists() and (cfg.out / "timeline.png").exists()
-  # every service the stack runs was logged (no panda with the log's CAN), and the report counts them
-  assert {name for name in SERVICES if by.get(name, 0) == 0} == {"pandaStates"}
+  # every service the stack publishes was logged, and the report counts them: no panda with the
+  # log's CAN, and no calibrationd (the models warp with the default calibration)
+  assert {name for name in SERVICES if by.get(name, 0) == 0} == {"pandaStates", "liveCalibration"}
   for name in SERVICES:
     assert report["services"][name]["count"] == by.get(name, 0), name
   for model, service in (("supercombo", "modelV2Supercombo"), ("deepdive", "deepdivePlan")):
@@ -70,12 +71,15 @@ def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, 
   for name, s in r["services"].items():
     if name == "pandaStates" and cfg.can_mode != "bus":
       continue
-    if name in ("cameraReplayState", "managerState", "liveCalibration"):
-      continue  # 1-4 Hz over 10 s: a single message is already 2.5-10%; checked below with a wider margin
+    if name == "liveCalibration":
+      assert s["count"] == 0  # no calibrationd in a run: the models warp with the default calibration
+      continue
+    if name in ("cameraReplayState", "managerState"):
+      continue  # 1-2 Hz over 10 s: a single message is already 5-10%; checked below with a wider margin
     assert abs(s["rate_ratio"] - 1.0) <= 0.05, (name, s)
     checked.append(name)
   assert {"roadCameraState", "modelV2", "carState", "sendcan", "can"} <= set(checked)
-  for name in ("cameraReplayState", "managerState", "liveCalibration"):
+  for name in ("cameraReplayState", "managerState"):
     assert abs(r["services"][name]["rate_ratio"] - 1.0) <= 0.25, (name, r["services"][name])
   if cfg.can_mode == "bus":
     assert r["latency_ms"]["canBus"]["n"] > 100  # commands reached the CAN bus
