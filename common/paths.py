@@ -2,7 +2,20 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
+
+LOG_SEGMENT = re.compile(r"rlog\.(\d+)\.zst")  # loggerd's segment files; an openpilot route's log is rlog(.zst|.bz2)
+
+
+def log_segment_name(index: int) -> str:
+  return f"rlog.{index:03d}.zst"
+
+
+def log_segment_index(name: str) -> int | None:
+  """The segment's number, or None when `name` is not a dualpilot log segment."""
+  m = LOG_SEGMENT.fullmatch(name)
+  return int(m.group(1)) if m else None
 
 
 def cache_dir() -> Path:

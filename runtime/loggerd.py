@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import sys
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ from pathlib import Path
 import zmq
 import zstandard as zstd
 
+from common.paths import log_segment_index, log_segment_name
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, sub_sock
 from msgs.services import SERVICES
 from runtime.lib.daemon import daemon_setup, mark_ready
@@ -27,12 +27,8 @@ DAEMON = "loggerd"
 MAX_BUFFER_BYTES = 512 << 20  # events kept in memory while the disk refuses them; beyond, the oldest go
 
 
-def segment_name(index: int) -> str:
-  return f"rlog.{index:03d}.zst"
-
-
 def next_free_index(out: Path) -> int:
-  used = [int(m.group(1)) for p in out.iterdir() if (m := re.fullmatch(r"rlog\.(\d+)\.zst", p.name))]
+  used = [i for p in out.iterdir() if (i := log_segment_index(p.name)) is not None]
   return max(used, default=-1) + 1
 
 
@@ -58,7 +54,7 @@ class Logger:
     while True:  # exclusive: never truncate what another (earlier) loggerd wrote, never follow a symlink
       index += 1
       try:
-        fd = os.open(self.out / segment_name(index), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        fd = os.open(self.out / log_segment_name(index), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         break
       except FileExistsError:
         continue
@@ -66,7 +62,7 @@ class Logger:
         if self.fd is None:
           raise
         self.write_errors += 1
-        print(f"{DAEMON}: cannot create {segment_name(index)} ({e.strerror}); staying in {segment_name(self.index)}",
+        print(f"{DAEMON}: cannot create {log_segment_name(index)} ({e.strerror}); staying in {log_segment_name(self.index)}",
               file=sys.stderr, flush=True)
         self.segment_start = time.monotonic()
         return
@@ -99,7 +95,7 @@ class Logger:
       self.write_errors += 1
       self.failing += 1
       if self.failing == 1 or self.failing % 60 == 0:
-        print(f"{DAEMON}: cannot write {self.out / segment_name(self.index)} ({e.strerror}); keeping "
+        print(f"{DAEMON}: cannot write {self.out / log_segment_name(self.index)} ({e.strerror}); keeping "
               f"{len(self.buffer)} events in memory and retrying every {self.flush_seconds:g} s", file=sys.stderr, flush=True)
       return
     if self.failing:
@@ -140,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
   logger = Logger(args.out, args.segment_seconds)
   time.sleep(0.3)  # let the subscriptions connect before saying we are ready
   mark_ready(DAEMON)
+
   def record(sock: zmq.Socket) -> None:
     service = socks[sock]
     for dat in drain_sock_raw(sock):

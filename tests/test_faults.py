@@ -288,6 +288,13 @@ def test_loggerd_records_one_message_of_every_logged_service(tmp_path):
   assert sorted(got, key=lambda x: x[1]) == [(s, k + 1) for k, s in enumerate(LOGGED)]
 
 
+def test_segments_are_read_in_number_order_past_999(tmp_path):
+  from tools.lib.logreader import segments
+  for name in ("rlog.1000.zst", "rlog.999.zst", "rlog.001.zst", "rlog.notes.zst", "rlog.zst"):
+    (tmp_path / name).touch()
+  assert [p.name for p in segments(tmp_path)] == ["rlog.001.zst", "rlog.999.zst", "rlog.1000.zst"]
+
+
 def _car_states(logger: Logger, values) -> None:
   for k in values:
     m = new_message("carState")

@@ -77,7 +77,7 @@ def test_frame_drops_follow_openpilots_filter_after_ten_warm_up_runs():
 
 
 def test_frame_drops_before_the_first_frame_and_a_lost_frame():
-  assert FrameDrops().skipped(0) == 0 and (d := FrameDrops()).skipped(0) == 0 and d.skipped(5) == 4
+  assert (d := FrameDrops()).skipped(0) == 0 and d.skipped(5) == 4  # frame 0 is a frame seen
   d = FrameDrops()
   assert d.skipped(500) == 0  # the first frame seen: nothing was announced before it
   assert d.skipped(501) == 0 and d.skipped(505) == 3 and d.skipped(505) == 0

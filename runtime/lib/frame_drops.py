@@ -24,7 +24,7 @@ class FrameDrops:
     self.last_frame_id = -1
     self.run_count = 0
     self.filter = FirstOrderFilter(0.0, DROP_FILTER_RC, 1.0 / MODEL_FREQ)
-    self.ratio = 0.0
+    self.percent = 0.0
 
   def skipped(self, frame_id: int) -> int:
     """The frames announced between the last one seen and `frame_id` (none before the first)."""
@@ -38,8 +38,4 @@ class FrameDrops:
     if self.run_count < WARM_UP_RUNS:
       self.filter.x = filtered = 0.0
     self.run_count += 1
-    self.ratio = filtered / (1 + filtered)
-
-  @property
-  def percent(self) -> float:
-    return self.ratio * 100
+    self.percent = 100 * filtered / (1 + filtered)

@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from common.comma2k19 import DriveError, Segment
+from common.paths import log_segment_index
+from tools.lib.logreader import read_log, read_segment, segments
 
 
 @dataclass(frozen=True)
@@ -31,7 +33,6 @@ class CanRecord:
   bus: int
 
 
-DUALPILOT_SEGMENT = re.compile(r"rlog\.\d{3}\.zst")  # loggerd's segments; an openpilot route has rlog(.bz2|.zst)
 ROUTE_LOGS = ("rlog", "rlog.zst", "rlog.bz2", "qlog", "qlog.zst", "qlog.bz2")
 
 
@@ -44,9 +45,11 @@ def detect_format(path: Path) -> str:
   if path.is_dir():
     if (path / "processed_log/CAN/raw_can/t").exists():
       return "comma2k19"
-    log_dir = path / "log" if (path / "log").is_dir() else path
-    if any(DUALPILOT_SEGMENT.fullmatch(p.name) for p in log_dir.iterdir()):
+    try:
+      segments(path)
       return "dualpilot"
+    except FileNotFoundError:
+      pass
     if route_log(path) is not None:
       return "openpilot-route"
     raise DriveError(f"{path}: a folder with no comma2k19 raw_can, no dualpilot log (rlog.NNN.zst) and no "
@@ -56,7 +59,7 @@ def detect_format(path: Path) -> str:
     return "python-can"
   if name.endswith(".log"):
     return "candump"
-  if DUALPILOT_SEGMENT.fullmatch(path.name):
+  if log_segment_index(path.name) is not None:
     return "dualpilot-segment"
   if "rlog" in name or "qlog" in name or name.endswith((".bz2", ".zst")):
     return "openpilot"
@@ -77,7 +80,6 @@ def read_can_log(path: str | Path, pad=None) -> Iterator[CanRecord]:
   elif fmt == "openpilot-route":
     yield from _openpilot(route_log(path))
   elif fmt in ("dualpilot", "dualpilot-segment"):
-    from tools.lib.logreader import read_log, read_segment
     events = read_log(path, services={"can"}) if fmt == "dualpilot" else read_segment(path)
     for ev in events:
       if ev.which() != "can":

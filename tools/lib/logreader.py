@@ -16,6 +16,7 @@ from typing import Any
 
 import zstandard as zstd
 
+from common.paths import log_segment_index
 from msgs.messaging import MalformedMessage, decode_event, message_length
 
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
@@ -37,7 +38,8 @@ def segments(log_dir: str | Path) -> list[Path]:
   d = Path(log_dir)
   if (d / "log").is_dir():
     d = d / "log"
-  found = sorted(d.glob("rlog.*.zst"))
+  numbered = sorted((i, p) for p in d.iterdir() if (i := log_segment_index(p.name)) is not None) if d.is_dir() else []
+  found = [p for _, p in numbered]  # by number: segment 1000 after 999
   if not found:
     raise FileNotFoundError(f"{log_dir}: no dualpilot log segments (rlog.NNN.zst)")
   return found
