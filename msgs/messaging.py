@@ -36,7 +36,7 @@ FREQ_TOLERANCE = 0.2  # freq_ok: measured rate within ±20% of the table's
 TRAVERSAL_WORDS_PER_WORD = 32
 TRAVERSAL_SLACK_WORDS = 4096
 # services whose payload is a list (CAN frames, panda states): their builders need a size
-LIST_SERVICES = frozenset({"can", "sendcan", "pandaStates"})
+LIST_SERVICES = frozenset(s for s in SERVICES if log.Event.schema.fields[s].proto.slot.type.which() == "list")
 
 
 class MalformedMessage(ValueError):

@@ -2,6 +2,8 @@
 
 Each service is one ZeroMQ socket carrying Events whose union field has the service's name.
 Rates checked by SubMaster, endpoints, and the report's expected rates all derive from here.
+The names are cereal's Event union members (msgs/log.capnp); dualpilot's own services sit in
+cereal's custom slots and travel beside the cereal message they annotate.
 """
 from __future__ import annotations
 
@@ -17,22 +19,30 @@ class Service:
 SERVICES: dict[str, Service] = {
   # camerad
   "roadCameraState": Service(20.),
+  "roadCameraBuffer": Service(20.),
   "cameraReplayState": Service(1.),
   "liveCalibration": Service(4.),
   # models
   "modelV2Supercombo": Service(20.),
+  "supercomboRun": Service(20.),
   "deepdivePlan": Service(20.),
   "cameraOdometry": Service(20.),
   # planmerger
   "modelV2": Service(20.),
+  "planProvenance": Service(20.),
   # controlsd
   "carState": Service(100.),
   "carControl": Service(100.),
   "controlsState": Service(100.),
+  "selfdriveState": Service(100.),
+  "controlsTrace": Service(100.),
   "sendcan": Service(100.),
   # pandad
   "can": Service(100.),
+  "canRecvTimes": Service(100.),
   "pandaStates": Service(10.),
+  "pandaDebug": Service(10.),
   # manager
   "managerState": Service(2.),
+  "processStats": Service(2.),
 }

@@ -1,7 +1,7 @@
 """VisionIPC-like frame transport: a ring of NV12 buffers in one shared-memory segment.
 
 Frames never travel over ZeroMQ. The server writes a frame into the next buffer of its ring and
-the publisher announces (bufferIndex, bufferSequence, frameId, timestamps) in `roadCameraState`;
+the publisher announces (bufferIndex, bufferSequence, frameId, timestamps) in `roadCameraBuffer`;
 clients map the segment once and get zero-copy numpy views.
 
 Each buffer has a seqlock: the writer makes its sequence odd before writing and even after. A

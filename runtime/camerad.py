@@ -1,6 +1,7 @@
 """camerad: replays a logged drive's video as the EON road camera.
 
-Frames go into the VisionIPC-like ring (stream "road"); `roadCameraState` announces each one.
+Frames go into the VisionIPC-like ring (stream "road"); `roadCameraBuffer` tells the models where
+each one is, `roadCameraState` (cereal's FrameData) logs its timing.
 realtime: frames are paced by the drive's own frame times / --speed, whatever the consumers do.
 lockstep: frame N+1 is published only once the merged `modelV2` of frame N arrived (or a
 timeout passed, which is counted). At the end, `cameraReplayState.done` says so, and camerad
@@ -53,7 +54,7 @@ class Replay:
     self.first = max(self.origin, args.first_frame)  # the drive's schedule still starts at `origin`
     self.late = 0  # realtime frames a restart made too late to show
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
-    self.pm = PubMaster(["roadCameraState", "cameraReplayState"])
+    self.pm = PubMaster(["roadCameraBuffer", "roadCameraState", "cameraReplayState"])
     self.sm = SubMaster(["modelV2"]) if args.lockstep else None
     self.sent = self.skipped = self.timeouts = 0
     self.errors: list[str] = []
@@ -68,7 +69,7 @@ class Replay:
       msg = new_message("can", len(frames))
       msg.logMonoTime = t0_mono + int((t_end - t0_drive) / self.args.speed * 1e9)
       for f, (a, d, b) in zip(msg.can, frames, strict=True):
-        f.address, f.dat, f.src, f.recvMonoTime = a, d, b, msg.logMonoTime
+        f.address, f.dat, f.src = a, d, b
       pm.send("can", msg)
 
   def can_realtime(self, t0_mono: int, t0_drive: float) -> None:
@@ -86,6 +87,17 @@ class Replay:
     st.done, st.lastFrameId, st.lockstep, st.speed = done, self.last_frame_id, self.args.lockstep, self.args.speed
     self.pm.send("cameraReplayState", msg)
 
+  def announce(self, fid: int, sof: int, drive_time: float, idx: int, seq: int, eof: int) -> None:
+    msg = new_message("roadCameraBuffer")
+    b = msg.roadCameraBuffer
+    b.frameId, b.timestampEof, b.bufferIndex, b.bufferSequence, b.driveTime = fid, eof, idx, seq, drive_time
+    b.width, b.height, b.stride = FULL_W, FULL_H, FULL_W
+    self.pm.send("roadCameraBuffer", msg)
+    msg = new_message("roadCameraState")
+    f = msg.roadCameraState
+    f.frameId, f.timestampSof, f.timestampEof = fid, sof, eof
+    self.pm.send("roadCameraState", msg)
+
   def wait_for_model(self, frame_id: int) -> None:
     deadline = time.monotonic() + self.args.lockstep_timeout
     while time.monotonic() < deadline:
@@ -97,7 +109,7 @@ class Replay:
 
   def run(self) -> None:
     times = self.seg.frame_times
-    if not self.pm.wait_for_subscriber("roadCameraState", self.args.wait_subscriber, self.args.subscribers):
+    if not self.pm.wait_for_subscriber("roadCameraBuffer", self.args.wait_subscriber, self.args.subscribers):
       print(f"camerad: fewer than {self.args.subscribers} subscribers after {self.args.wait_subscriber} s; starting anyway",
             file=sys.stderr)
     t0_mono, t0_drive = 0, times[self.origin]
@@ -134,12 +146,7 @@ class Replay:
         sof = time.monotonic_ns()
         if can_pm is not None:  # lockstep: the CAN logged up to this frame goes first
           self.publish_can(can_pm, float(times[fid]), t0_mono, t0_drive)
-      idx, seq, eof = self.server.send(frame.y, frame.uv, fid, sof)
-      msg = new_message("roadCameraState")
-      f = msg.roadCameraState
-      f.frameId, f.timestampSof, f.timestampEof, f.bufferIndex, f.bufferSequence = fid, sof, eof, idx, seq
-      f.width, f.height, f.stride, f.driveTime = FULL_W, FULL_H, FULL_W, float(times[fid])
-      self.pm.send("roadCameraState", msg)
+      self.announce(fid, sof, float(times[fid]), *self.server.send(frame.y, frame.uv, fid, sof))
       self.sent += 1
       self.last_frame_id = fid
       if time.monotonic() >= next_state:  # 1 Hz, on a fixed schedule

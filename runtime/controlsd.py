@@ -59,7 +59,7 @@ class Controlsd:
     self.lane_change = LaneChange()
     self.can_sock = sub_sock("can")
     self.sm = SubMaster(["modelV2"], conflate=True)
-    self.pm = PubMaster(["carState", "carControl", "controlsState", "sendcan"])
+    self.pm = PubMaster(["carState", "carControl", "controlsState", "selfdriveState", "controlsTrace", "sendcan"])
     self.curvature = 0.0
     self.malformed = 0
     self.last_can_time = 0.0
@@ -130,13 +130,12 @@ class Controlsd:
     self.publish(cs, c, actuators, sends, md, alerts, state, desire, rk, t_start)
 
   def publish(self, cs, c: Controls, actuators, sends, md, alerts, state, desire, rk, t_start: float) -> None:
+    """cereal's carState, carControl, controlsState, selfdriveState and sendcan, and our trace."""
     valid = cs.canValid
     msg = new_message("carState", valid=valid)
     fill_car_state(msg.carState, cs)
-    msg.carState.canMonoTime = self.last_can_mono
     self.pm.send("carState", msg)
 
-    model_mono = self.sm.logMonoTime["modelV2"]
     msg = new_message("carControl", valid=valid)
     cc = msg.carControl
     cc.enabled, cc.latActive, cc.longActive = c.enabled, c.lat_active, c.long_active
@@ -145,23 +144,33 @@ class Controlsd:
     a.accel, a.torque, a.curvature = c.accel, actuators.torque, c.curvature
     a.longControlState = "pid" if c.long_active else "off"
     hud = cc.init("hudControl")
-    hud.setSpeed, hud.leadVisible, hud.visualAlert = c.set_speed, c.lead_visible, "fcw" if c.fcw else ""
-    cc.modelMonoTime, cc.modelFrameId = model_mono, md.frameId
+    hud.setSpeed, hud.leadVisible, hud.visualAlert = c.set_speed, c.lead_visible, "fcw" if c.fcw else "none"
     self.pm.send("carControl", msg)
+    step_mono = msg.logMonoTime  # the trace carries the step's carControl time: latency chains join on it
 
     msg = new_message("controlsState")
     st = msg.controlsState
-    st.state, st.enabled, st.active = state, c.enabled, c.lat_active
-    st.desiredCurvature, st.desiredAccel, st.curvature = c.curvature, c.accel, c.curvature
-    st.forwardCollisionWarning, st.laneChangeState, st.desire = c.fcw, self.lane_change.state, desire
-    st.modelFrameId, st.modelMonoTime, st.cumLagMs = md.frameId, model_mono, rk.lag * 1e3
-    st.planSource = md.provenance.source
-    st.loopTimeMs = (time.perf_counter() - t_start) * 1e3
-    st.malformedMessages = self.malformed + self.sm.malformed["modelV2"]
+    st.desiredCurvature, st.curvature = c.curvature, c.curvature
+    st.longControlState = a.longControlState
+    self.pm.send("controlsState", msg)
+
+    msg = new_message("selfdriveState")
+    sd = msg.selfdriveState
+    sd.state, sd.enabled, sd.active = state, c.enabled, c.lat_active
     if alerts:
       top = max(alerts, key=lambda al: (al.status == "critical", al.disengage))
-      st.alertText1, st.alertText2, st.alertType, st.alertStatus = top.text1, top.text2, top.name, top.status
-    self.pm.send("controlsState", msg)
+      sd.alertText1, sd.alertText2, sd.alertType, sd.alertStatus = top.text1, top.text2, top.name, top.status
+    self.pm.send("selfdriveState", msg)
+
+    msg = new_message("controlsTrace")
+    msg.logMonoTime = step_mono
+    tr = msg.controlsTrace
+    tr.modelFrameId, tr.modelMonoTime, tr.canMonoTime = md.frameId, self.sm.logMonoTime["modelV2"], self.last_can_mono
+    tr.cumLagMs, tr.desire, tr.laneChangeState = rk.lag * 1e3, desire, self.lane_change.state
+    tr.desiredAccel, tr.forwardCollisionWarning = c.accel, c.fcw
+    tr.malformedMessages = self.malformed + self.sm.malformed["modelV2"]
+    tr.loopTimeMs = (time.perf_counter() - t_start) * 1e3
+    self.pm.send("controlsTrace", msg)
 
     msg = new_message("sendcan", len(sends), valid=valid)
     for f, (addr, dat, bus) in zip(msg.sendcan, sends, strict=True):

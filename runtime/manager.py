@@ -291,15 +291,16 @@ class Manager:
   # --- state and stopping ---
 
   def publish_state(self) -> None:
-    msg = new_message("managerState")
+    msg, stats = new_message("managerState"), new_message("processStats")
     ps = msg.managerState.init("processes", len(self.procs))
-    for out, m in zip(ps, self.procs, strict=True):
+    accounts = stats.processStats.init("processes", len(self.procs))
+    for out, account, m in zip(ps, accounts, self.procs, strict=True):
       m.sample_cpu()
-      out.cpuSeconds = m.cpu_seconds
-      out.name, out.pid, out.running, out.restarts = m.cfg.name, m.proc.pid if m.proc else 0, m.running, m.restarts
+      out.name, out.pid, out.running = m.cfg.name, m.proc.pid if m.proc else 0, m.running
       out.exitCode = m.exit_codes[-1] if m.exit_codes else 0
-      out.hangs = m.hangs
+      account.name, account.restarts, account.cpuSeconds, account.hangs = m.cfg.name, m.restarts, m.cpu_seconds, m.hangs
     self.pm.send("managerState", msg)
+    self.pm.send("processStats", stats)
 
   def stop(self, names: list[str] | None = None, timeout: float = 5.0) -> None:
     targets = [m for m in self.procs if (names is None or m.cfg.name in names) and m.running]
@@ -353,7 +354,7 @@ class Manager:
     self.on_ready = on_ready
     rc = 0
     try:
-      self.pm = PubMaster(["managerState"])
+      self.pm = PubMaster(["managerState", "processStats"])
       rc = self.play()
     except RunFailed as e:
       self.failure = str(e)  # the caller says it, in one line

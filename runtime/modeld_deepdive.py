@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
 
     msg = new_message("deepdivePlan", valid=loop.valid(frame) and hidden_ok and raw_ok and parsed.finite())
     dp = msg.deepdivePlan
-    loop.fill_header(dp, frame, t_exec, t_pre, model.stand_in)
+    loop.fill_header(dp, frame, t_exec)
+    dp.preprocessTime, dp.standIn = t_pre, model.stand_in
     fill_plan(dp, parsed)
     pm.send("deepdivePlan", msg)
   return 0

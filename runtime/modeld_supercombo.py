@@ -49,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
 
   model = load_model(DAEMON, args.model, SUPERCOMBO, args.threads)
   loop = FrameLoop(DAEMON)
-  controls = SubMaster(["controlsState"], conflate=True)
-  pm = PubMaster(["modelV2Supercombo", "cameraOdometry"])
+  controls = SubMaster(["controlsTrace"], conflate=True)
+  pm = PubMaster(["modelV2Supercombo", "supercomboRun", "cameraOdometry"])
   inputs = SupercomboInput()
   desire = DesireInput()
   state = np.zeros((1, 512), np.float32)
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
   for frame, imgs, t_pre in loop.inputs(lambda f, y, uv, m: inputs.update(y, uv, m)):
     controls.update(0)
     t0 = time.perf_counter()
-    out = model.run({"input_imgs": imgs, "desire": desire.update(controls["controlsState"].desire),
+    out = model.run({"input_imgs": imgs, "desire": desire.update(controls["controlsTrace"].desire),
                      "traffic_convention": traffic, "initial_state": state})["outputs"]
     t_exec = time.perf_counter() - t0
     out, finite = finite_or_zeros(out)  # zeros also reset the recurrent state
@@ -71,11 +71,16 @@ def main(argv: list[str] | None = None) -> int:
     valid = loop.valid(frame) and finite and parsed.finite()
     msg = new_message("modelV2Supercombo", valid=valid)
     md = msg.modelV2Supercombo
-    loop.fill_header(md, frame, t_exec, t_pre, model.stand_in)
+    loop.fill_header(md, frame, t_exec)
     brake = parsed.disengage
     fill_model(md, parsed, hard_brake.update(float(brake["brake3MetersPerSecondSquaredProbs"][0]),
                                              float(brake["brake5MetersPerSecondSquaredProbs"][0])))
     pm.send("modelV2Supercombo", msg)
+    run = new_message("supercomboRun", valid=valid)
+    run.logMonoTime = msg.logMonoTime
+    r = run.supercomboRun
+    r.frameId, r.preprocessTime, r.standIn, r.planProb = frame.frame_id, t_pre, model.stand_in, parsed.plan_prob
+    pm.send("supercomboRun", run)
 
     odo = new_message("cameraOdometry", valid=valid and frame.dropped < 1)
     odo.cameraOdometry.frameId, odo.cameraOdometry.timestampEof = frame.frame_id, frame.timestamp_eof

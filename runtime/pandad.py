@@ -20,11 +20,11 @@ from car.bus import DEFAULT_CAN, BusError, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from car.panda_safety import PandaSafety, SafetyBuildError, sendcan_fresh
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
-from msgs.schema import log
+from msgs.schema import car
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 
 DAEMON = "pandad"
-SAFETY_MODELS = {v: k for k, v in log.PandaState.SafetyModel.schema.enumerants.items()}  # number -> the schema's name
+SAFETY_MODELS = {v: k for k, v in car.CarParams.SafetyModel.schema.enumerants.items()}  # number -> the schema's name
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -52,7 +52,7 @@ class Pandad:
     self.rx_count = self.tx_count = self.send_errors = self.rx_errors = self.stale = self.malformed = 0
     self.sendcan = sub_sock("sendcan")
     self.heartbeat = sub_sock("carControl")
-    self.pm = PubMaster(["can", "pandaStates"])
+    self.pm = PubMaster(["can", "canRecvTimes", "pandaStates", "pandaDebug"])
     self.poller = zmq.Poller()
     self.poller.register(self.sendcan, zmq.POLLIN)
     self.poller.register(self.heartbeat, zmq.POLLIN)
@@ -104,23 +104,29 @@ class Pandad:
         self.safety.rx(address, dat, bus)
     self.rx_count += sum(1 for f in frames if f[2] < 128)
     msg = new_message("can", len(frames))
-    for out, (address, dat, bus, t) in zip(msg.can, frames, strict=True):
-      out.address, out.dat, out.src, out.recvMonoTime = address, dat, bus, t
+    for out, (address, dat, bus, _) in zip(msg.can, frames, strict=True):
+      out.address, out.dat, out.src = address, dat, bus
     self.pm.send("can", msg)
+    times = new_message("canRecvTimes")
+    times.logMonoTime = msg.logMonoTime  # names the can event it times
+    times.canRecvTimes.recvMonoTime = [t for *_, t in frames]
+    self.pm.send("canRecvTimes", times)
 
   def publish_state(self) -> None:
     msg = new_message("pandaStates", 1)
     ps = msg.pandaStates[0]
     s = self.safety
     ps.controlsAllowed, ps.safetyModel, ps.safetyParam = s.controls_allowed, SAFETY_MODELS[s.safety_mode], s.param
-    ps.relayMalfunction, ps.safetyRxChecksInvalid = s.relay_malfunction, s.rx_checks_invalid
+    ps.safetyRxChecksInvalid, ps.heartbeatLost = s.rx_checks_invalid, s.heartbeat_lost
     ps.safetyTxBlocked, ps.safetyRxInvalid = sum(s.blocked.values()), s.rx_invalid
-    ps.rxCount, ps.txCount, ps.canSendErrs, ps.canRxErrs = self.rx_count, self.tx_count, self.send_errors, self.rx_errors
-    ps.heartbeatLost, ps.sendcanStale, ps.busChannel = s.heartbeat_lost, self.stale, self.spec
-    ps.heartbeatEngagedMismatches = s.lib.dp_heartbeat_engaged_mismatches()
-    ps.blockedAddresses = sorted(s.blocked)
-    ps.malformedMessages = self.malformed
     self.pm.send("pandaStates", msg)
+    msg = new_message("pandaDebug")
+    d = msg.pandaDebug
+    d.rxCount, d.txCount, d.canSendErrs, d.canRxErrs = self.rx_count, self.tx_count, self.send_errors, self.rx_errors
+    d.sendcanStale, d.busChannel, d.blockedAddresses = self.stale, self.spec, sorted(s.blocked)
+    d.relayMalfunction, d.heartbeatEngagedMismatches = s.relay_malfunction, s.lib.dp_heartbeat_engaged_mismatches()
+    d.malformedMessages = self.malformed
+    self.pm.send("pandaDebug", msg)
 
   def run(self) -> None:
     self.reader.start()

@@ -33,7 +33,7 @@ class PlanMerger:
     self.wait_ns = int(wait_budget_s * 1e9)
     self.sc_sock = sub_sock("modelV2Supercombo")
     self.dd_sock = sub_sock("deepdivePlan")
-    self.pm = PubMaster(["modelV2"])
+    self.pm = PubMaster(["modelV2", "planProvenance"])
     self.pending: deque = deque()  # (supercombo event, arrival ns)
     self.malformed = 0
     self.poller = zmq.Poller()
@@ -69,9 +69,11 @@ class PlanMerger:
       decision = self.policy.decide(sc.frameId, now)
       # valid only when both inputs that went into it were, and it carries a plan
       valid = ev.valid and decision.source != "noPlan" and (decision.deepdive is None or decision.deepdive.valid)
-      msg = new_message("modelV2", valid=valid)
-      build_merged(msg.modelV2, ev, decision, self.policy, now, waited)
+      msg, prov = new_message("modelV2", valid=valid), new_message("planProvenance", valid=valid)
+      prov.logMonoTime = msg.logMonoTime
+      build_merged(msg.modelV2, prov.planProvenance, ev, decision, self.policy, now, waited)
       self.pm.send("modelV2", msg)
+      self.pm.send("planProvenance", prov)
       sent += 1
     return sent
 

@@ -27,12 +27,14 @@ def _value(type_: Any) -> Any:
 
 
 def fill(builder: Any) -> None:
+  """Every field we own; cereal's placeholders (AnyPointer, and the union group holding only
+  those) are left alone: they are slots we never set."""
   schema = builder.schema
-  for name in schema.non_union_fields:
-    _fill_field(builder, name, schema.fields[name].proto.slot.type)
-  if schema.union_fields:
-    name = schema.union_fields[0]
-    _fill_field(builder, name, schema.fields[name].proto.slot.type)
+  names = [n for n in schema.non_union_fields if schema.fields[n].proto.which() == "slot"]
+  for name in names + list(schema.union_fields[:1]):
+    type_ = schema.fields[name].proto.slot.type
+    if type_.which() != "anyPointer":
+      _fill_field(builder, name, type_)
 
 
 def _fill_field(builder: Any, name: str, type_: Any) -> None:

@@ -18,9 +18,9 @@ def _camerad(drive, *args):
 
 
 def _collect(proc, lockstep=False, timeout=60):
-  """Receive every roadCameraState until the replay says it is done; as a lockstep 'model',
+  """Receive every roadCameraBuffer until the replay says it is done; as a lockstep 'model',
   answer each frame with its modelV2 after checking its pixels arrived intact."""
-  cam = sub_sock("roadCameraState")
+  cam = sub_sock("roadCameraBuffer")
   sm = SubMaster(["cameraReplayState"])
   pm = PubMaster(["modelV2"]) if lockstep else None
   cam.setsockopt(zmq.RCVTIMEO, 50)
@@ -29,8 +29,8 @@ def _collect(proc, lockstep=False, timeout=60):
   deadline = time.monotonic() + timeout
   while time.monotonic() < deadline:
     sm.update(0)
-    for msg in drain_sock(cam, "roadCameraState", wait_for_one=True)[0]:
-      f = msg.roadCameraState
+    for msg in drain_sock(cam, "roadCameraBuffer", wait_for_one=True)[0]:
+      f = msg.roadCameraBuffer
       frames.append(f.frameId)
       recv_times.append(time.monotonic())
       buf = client.get(f.bufferIndex, f.frameId, f.bufferSequence)

@@ -104,7 +104,7 @@ class Feeder:
 
 
 def run_controlsd(seg, plan_fn, seconds, extra=()):
-  sendcan, controls, car_control = sub_sock("sendcan"), sub_sock("controlsState"), sub_sock("carControl")
+  sendcan, controls, car_control = sub_sock("sendcan"), sub_sock("selfdriveState"), sub_sock("carControl")
   p = subprocess.Popen([sys.executable, "-m", "runtime.controlsd", "--car", "TOYOTA_RAV4", "--engage", *extra], cwd=REPO)
   feeder = Feeder(seg, plan_fn)
   try:
@@ -116,7 +116,7 @@ def run_controlsd(seg, plan_fn, seconds, extra=()):
     feeder.thread.join()
     p.terminate()
     p.wait(10)
-  return (drain_sock(sendcan, "sendcan")[0], drain_sock(controls, "controlsState")[0],
+  return (drain_sock(sendcan, "sendcan")[0], drain_sock(controls, "selfdriveState")[0],
           drain_sock(car_control, "carControl")[0], feeder)
 
 
@@ -141,7 +141,7 @@ def test_plan_turns_into_steering_on_real_can(example_segment, shape, sign):
   cmds = steering_commands(sendcan)
   assert len(cmds) > 150  # STEERING_LKA goes out at 100 Hz
   late = [c for c, req in cmds[-50:] if req]
-  assert len(late) == 50 and all(s.controlsState.enabled for s in controls[-50:])
+  assert len(late) == 50 and all(s.selfdriveState.enabled for s in controls[-50:])
   mean = float(np.mean(late))
   if sign == 0:
     assert abs(mean) < 0.15 * 1500  # near zero (the real car's angle sensor is not exactly 0)
@@ -159,10 +159,10 @@ def test_stopping_plan_gives_negative_acceleration(example_segment):
 
 def test_stale_plan_disengages_within_200ms(example_segment):
   _, controls, _, feeder = run_controlsd(Segment(example_segment), lambda t: straight() if t < 2.0 else None, 3.0)
-  assert any(m.controlsState.enabled for m in controls)
+  assert any(m.selfdriveState.enabled for m in controls)
   last_plan_ns = feeder.last_plan_sent * 1e9
   after = [m for m in controls if m.logMonoTime > last_plan_ns]
-  first_off = next(m for m in after if not m.controlsState.enabled)
+  first_off = next(m for m in after if not m.selfdriveState.enabled)
   assert (first_off.logMonoTime - last_plan_ns) / 1e9 < 0.2
-  assert first_off.controlsState.alertType == "planStale" and first_off.controlsState.alertStatus == "critical"
-  assert not any(m.controlsState.enabled for m in after if m.logMonoTime > first_off.logMonoTime)
+  assert first_off.selfdriveState.alertType == "planStale" and first_off.selfdriveState.alertStatus == "critical"
+  assert not any(m.selfdriveState.enabled for m in after if m.logMonoTime > first_off.logMonoTime)

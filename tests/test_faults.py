@@ -183,10 +183,10 @@ def test_a_stopped_daemon_is_found_killed_and_restarted_and_the_drive_completes(
   for name in expected:
     m = manager.process(name)
     assert m.hangs == 1 and m.restarts >= 1, name
-  events = list(read_log(cfg.log_dir, services={"roadCameraState", "managerState"}))
+  events = list(read_log(cfg.log_dir, services={"roadCameraState", "processStats"}))
   frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
   assert frames[-1] == 200 and frames == sorted(set(frames))  # to the end, each frame once, in order
-  hangs = {p.name: p.hangs for p in [e for e in events if e.which() == "managerState"][-1].managerState.processes}
+  hangs = {p.name: p.hangs for p in [e for e in events if e.which() == "processStats"][-1].processStats.processes}
   assert all(hangs[n] == 1 for n in expected if n != "loggerd")  # logged (loggerd's own hang predates its log)
 
 
@@ -262,9 +262,10 @@ def test_loggerd_on_a_full_disk_keeps_running_and_loses_nothing(tmp_path):
     assert got == list(range(300))  # every event, in order, once
 
 
-LOGGED = ("roadCameraState", "cameraReplayState", "liveCalibration", "modelV2Supercombo", "deepdivePlan",
-          "cameraOdometry", "modelV2", "carState", "carControl", "controlsState", "sendcan", "can", "pandaStates",
-          "managerState")  # written out: a service loggerd forgot to subscribe to must fail here
+LOGGED = ("roadCameraState", "roadCameraBuffer", "cameraReplayState", "liveCalibration", "modelV2Supercombo",
+          "supercomboRun", "deepdivePlan", "cameraOdometry", "modelV2", "planProvenance", "carState", "carControl",
+          "controlsState", "selfdriveState", "controlsTrace", "sendcan", "can", "canRecvTimes", "pandaStates",
+          "pandaDebug", "managerState", "processStats")  # written out: a service loggerd forgot to subscribe to must fail here
 
 
 def test_loggerd_records_one_message_of_every_logged_service(tmp_path):
@@ -356,8 +357,8 @@ def _one_frame(service: str) -> bytes:
   return m.to_bytes()
 
 
-# the tag word of a one-element List(CanData): 1 element of 2 data words and 1 pointer
-CAN_LIST_TAG = struct.pack("<Q", (1 << 48) | (2 << 32) | (1 << 2))
+# the tag word of a one-element List(CanData): 1 element of 1 data word (cereal's layout) and 1 pointer
+CAN_LIST_TAG = struct.pack("<Q", (1 << 48) | (1 << 32) | (1 << 2))
 
 
 def oversized(service: str = "sendcan") -> bytes:
@@ -370,7 +371,7 @@ def oversized(service: str = "sendcan") -> bytes:
 def out_of_bounds(service: str = "sendcan") -> bytes:
   """A message whose frame's `dat` points far outside the message."""
   b = bytearray(_one_frame(service))
-  dat_pointer = b.index(CAN_LIST_TAG) + 8 + 2 * 8  # the element's pointer section, after its 2 data words
+  dat_pointer = b.index(CAN_LIST_TAG) + 8 + 1 * 8  # the element's pointer section, after its data word
   struct.pack_into("<Q", b, dat_pointer, (((len(lka(0)) << 3) | 2) << 32) | (100000 << 2) | 1)
   return bytes(b)
 
@@ -389,7 +390,7 @@ def test_pandad_counts_malformed_sendcan_and_keeps_sending(netns, tmp_path):
   lis = listener(netns, 6, out)
   p = pandad(netns)
   pm = PubMaster(["sendcan", "carControl"])
-  states = sub_sock("pandaStates")
+  states = sub_sock("pandaDebug")
   try:
     assert pm.wait_for_subscriber("sendcan", 30) and pm.wait_for_subscriber("carControl", 30)
     time.sleep(1.0)
@@ -403,7 +404,7 @@ def test_pandad_counts_malformed_sendcan_and_keeps_sending(netns, tmp_path):
       time.sleep(0.01)
     time.sleep(0.5)
     assert p.poll() is None  # alive
-    last = [decode_event(d, "pandaStates") for d in _drain(states)][-1].pandaStates[0]
+    last = [decode_event(d, "pandaDebug") for d in _drain(states)][-1].pandaDebug
     lis.wait(20)
   finally:
     p.terminate()
@@ -439,7 +440,7 @@ def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive
   from car.interface import CarInterface
   from common.comma2k19 import Segment
   from tests.test_controlsd import can_batches, model_msg, straight
-  controls = sub_sock("controlsState")
+  socks = {s: sub_sock(s) for s in ("controlsState", "selfdriveState", "controlsTrace")}
   p = subprocess.Popen([sys.executable, "-m", "runtime.controlsd", "--car", "TOYOTA_RAV4", "--engage"], cwd=REPO)
   pm = PubMaster(["can", "modelV2"])
   try:
@@ -464,13 +465,16 @@ def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive
   finally:
     p.terminate()
     p.wait(10)
-  events = [decode_event(d, "controlsState") for d in _drain(controls)]
-  states = [e.controlsState for e in events]
-  assert any(s.enabled for s in states[50:100])  # engaged on the good plan
-  late = [e.controlsState for e in events if t_end - 0.5e9 < e.logMonoTime < t_end]  # NaN plans still coming
-  assert len(late) > 30 and all(s.alertType == "planInvalid" and not s.active for s in late)
-  assert late[-1].malformedMessages == 30
-  assert np.isfinite([v for s in late for v in (s.desiredCurvature, s.desiredAccel, s.curvature)]).all()
+  events = {s: [decode_event(d, s) for d in _drain(sock)] for s, sock in socks.items()}
+  assert any(e.selfdriveState.enabled for e in events["selfdriveState"][50:100])  # engaged on the good plan
+
+  def late(s):  # while NaN plans were still coming
+    return [getattr(e, s) for e in events[s] if t_end - 0.5e9 < e.logMonoTime < t_end]
+  assert len(late("selfdriveState")) > 30 and all(s.alertType == "planInvalid" and not s.active
+                                                   for s in late("selfdriveState"))
+  assert late("controlsTrace")[-1].malformedMessages == 30
+  assert np.isfinite([v for s in late("controlsState") for v in (s.desiredCurvature, s.curvature)]).all()
+  assert np.isfinite([s.desiredAccel for s in late("controlsTrace")]).all()
 
 
 # --- frame identity --------------------------------------------------------------------------------

@@ -22,12 +22,12 @@ def dd_event(frame_id: int, eof_ns: int, best: int = 2, lateral: float = 0.0, st
   return ev
 
 
-def sc_event(frame_id: int, eof_ns: int, mono: int = 7, stand_in: bool = False):
+def sc_event(frame_id: int, eof_ns: int, mono: int = 7):
   ev = new_message("modelV2Supercombo")
   ev.logMonoTime = mono
   md = ev.modelV2Supercombo
   md.frameId, md.timestampEof, md.frameAge, md.frameDropPerc = frame_id, eof_ns, 2, 12.5
-  md.modelExecutionTime, md.preprocessTime, md.standIn, md.confidence = 0.011, 0.003, stand_in, 0.75
+  md.modelExecutionTime = 0.011
   for name, value in (("position", 20.0), ("velocity", 21.0), ("acceleration", 22.0), ("orientation", 23.0),
                       ("orientationRate", 24.0)):
     f = md.init(name)
@@ -81,23 +81,26 @@ def test_only_the_last_keep_plans_are_remembered_by_arrival():
   assert p.same_frame(1) is None and p.same_frame(3) is not None
 
 
+def merged(sc, decision, policy, now_ns, wait_ns):
+  out, prov = new_message("modelV2").modelV2, new_message("planProvenance").planProvenance
+  build_merged(out, prov, sc, decision, policy, now_ns=now_ns, wait_ns=wait_ns)
+  return out, prov
+
+
 def test_merged_message_carries_the_deepdive_plan_and_supercombos_scene():
   p = MergePolicy()
   p.add_deepdive(dd_event(8, 1_000, best=3, lateral=0.5, stand_in=True, mono=4_000))
   d = p.decide(8, 5_000)
-  out = new_message("modelV2").modelV2
-  build_merged(out, sc_event(8, 2_000, mono=3_000), d, p, now_ns=5_000, wait_ns=1_234)
+  out, prov = merged(sc_event(8, 2_000, mono=3_000), d, p, now_ns=5_000, wait_ns=1_234)
   assert out.frameId == 8 and out.frameAge == 2 and out.frameDropPerc == 12.5 and out.timestampEof == 2_000
-  assert out.modelExecutionTime == pytest.approx(0.011) and out.preprocessTime == pytest.approx(0.003)
+  assert out.modelExecutionTime == pytest.approx(0.011)
   assert list(out.laneLines[1].y) == [1.75] * 33 and list(out.laneLineProbs) == pytest.approx([0.1, 0.9, 0.8, 0.2])
   assert out.leadsV3[0].prob == pytest.approx(0.6) and out.meta.engagedProb == pytest.approx(0.4)
   # the plan is the best trajectory's points (10 t forward, 2.0 m lateral for index 3), differentiated
   assert list(out.position.x) == pytest.approx((10.0 * T_IDXS).tolist(), abs=1e-5)
   assert list(out.position.y) == pytest.approx([2.0] * 33)
   assert list(out.velocity.x) == pytest.approx([10.0] * 33, abs=1e-3)
-  assert out.confidence == pytest.approx(0.4) and out.standIn  # the best trajectory's prob; either stand-in
-  prov = out.provenance
-  assert str(prov.source) == "deepdiveSameFrame" and prov.mode == "dual"
+  assert str(prov.source) == "deepdiveSameFrame" and prov.mode == "dual" and prov.frameId == 8
   assert (prov.supercomboFrameId, prov.deepdiveFrameId, prov.planAgeNs, prov.waitNs) == (8, 8, 4_000, 1_234)
   assert (prov.supercomboLogMonoTime, prov.deepdiveLogMonoTime) == (3_000, 4_000)
   assert (prov.countSameFrame, prov.countNewest, prov.countFallback, prov.countSupercomboOnly, prov.countNoPlan) == (1, 0, 0, 0, 0)
@@ -105,20 +108,16 @@ def test_merged_message_carries_the_deepdive_plan_and_supercombos_scene():
 
 def test_fallback_copies_supercombos_plan_and_no_plan_leaves_it_empty():
   p = MergePolicy()
-  out = new_message("modelV2").modelV2
-  build_merged(out, sc_event(3, 9_000), p.decide(3, 10_000), p, now_ns=10_000, wait_ns=0)
+  out, prov = merged(sc_event(3, 9_000), p.decide(3, 10_000), p, now_ns=10_000, wait_ns=0)
   assert list(out.position.x) == [20.0] * 33 and list(out.velocity.y) == [21.5] * 33
   assert list(out.acceleration.x) == [22.0] * 33 and list(out.orientation.x) == [23.0] * 33
-  assert list(out.orientationRate.y) == [24.5] * 33 and out.confidence == pytest.approx(0.75)
-  assert not out.standIn
-  prov = out.provenance
+  assert list(out.orientationRate.y) == [24.5] * 33
   assert str(prov.source) == "supercomboFallback" and prov.deepdiveFrameId == 0 and prov.deepdiveLogMonoTime == 0
   assert prov.planAgeNs == 1_000 and prov.countFallback == 1  # age from Supercombo's own frame
   p = MergePolicy("deepdive")
-  out = new_message("modelV2").modelV2
-  build_merged(out, sc_event(3, 20_000), p.decide(3, 10_000), p, now_ns=10_000, wait_ns=0)
-  assert len(out.position.x) == 0 and str(out.provenance.source) == "noPlan"
-  assert out.provenance.planAgeNs == 0 and out.provenance.countNoPlan == 1 and out.provenance.mode == "deepdive"
+  out, prov = merged(sc_event(3, 20_000), p.decide(3, 10_000), p, now_ns=10_000, wait_ns=0)
+  assert len(out.position.x) == 0 and str(prov.source) == "noPlan"
+  assert prov.planAgeNs == 0 and prov.countNoPlan == 1 and prov.mode == "deepdive"
 
 
 def test_plan_from_points_of_a_right_turning_circle():

@@ -1,5 +1,8 @@
 """The bus: real ZeroMQ sockets between real processes, real Cap'n Proto messages."""
 import time
+from typing import Any
+
+import capnp
 
 from msgs.messaging import LIST_SERVICES, PubMaster, SubMaster, decode_event, endpoint, fnv1a64, new_message, sub_sock, tcp_port
 from msgs.services import SERVICES
@@ -76,11 +79,18 @@ def test_round_trip_of_every_payload_between_processes(spawn):
     got = sm[s]
     want = getattr(sent[s], s)
     if s in LIST_SERVICES:
-      assert [x.to_dict() for x in got] == [x.to_dict() for x in want]
+      assert [_values(x.to_dict()) for x in got] == [_values(x.to_dict()) for x in want]
       assert len(got) == 2
     else:
-      assert got.to_dict() == want.to_dict()
-      assert got.to_dict()  # filled, not defaults
+      assert _values(got.to_dict()) == _values(want.to_dict())
+      assert _values(got.to_dict())  # filled, not defaults
+
+
+def _values(d: Any) -> Any:
+  """A payload's values without cereal's unused AnyPointer slots (readers of nothing, never equal)."""
+  if isinstance(d, dict):
+    return {k: _values(v) for k, v in d.items() if not isinstance(v, capnp.lib.capnp._DynamicObjectReader)}
+  return [_values(v) for v in d] if isinstance(d, list) else d
 
 
 def _run_checks(sm, seconds):

@@ -200,7 +200,7 @@ def test_supercombo_output_blocks_are_where_the_contract_puts_them():
   assert np.allclose(md.meta.desireState, np.arange(1, 9) / 36) and md.meta.engagedProb == pytest.approx(o.engaged_prob)
   assert np.allclose(md.leadsV3[0].xStd, 3.0) and np.allclose(md.leadsV3[2].v, o.leads[2, :, 2])
   assert np.allclose(md.laneLineProbs, o.lane_line_probs) and np.allclose(md.roadEdgeStds, o.road_edge_stds)
-  assert md.confidence == pytest.approx(o.plan_prob) and not md.meta.hardBrakePredicted
+  assert not md.meta.hardBrakePredicted
 
 
 def test_lane_lines_take_their_times_from_the_plans_x():
@@ -291,19 +291,19 @@ def _drive_daemon(module, model, service, frames=5, gray=lambda k: 20 + 10 * k, 
   daemon = subprocess.Popen([sys.executable, "-m", module, "--model", str(model)], cwd=REPO)
   try:
     server = VisionIpcServer("road", FULL_W, FULL_H, num_buffers=4)
-    pm = PubMaster(["roadCameraState"])
+    pm = PubMaster(["roadCameraBuffer"])
     sm = SubMaster([service])
-    assert pm.wait_for_subscriber("roadCameraState", 30)
+    assert pm.wait_for_subscriber("roadCameraBuffer", 30)
     time.sleep(0.3)
     outputs = []
     for k in range(frames):
       g, fid = gray(k), frame_ids(k)
       uv = np.full((FULL_H // 2, FULL_W), g if chroma is None else chroma, np.uint8)
       idx, seq, eof = server.send(np.full((FULL_H, FULL_W), g, np.uint8), uv, fid, time.monotonic_ns())
-      m = new_message("roadCameraState")
-      f = m.roadCameraState
+      m = new_message("roadCameraBuffer")
+      f = m.roadCameraBuffer
       f.frameId, f.bufferIndex, f.bufferSequence, f.timestampEof = fid, idx, seq, eof
-      pm.send("roadCameraState", m)
+      pm.send("roadCameraBuffer", m)
       deadline = time.monotonic() + 20
       while time.monotonic() < deadline:
         sm.update(50)
@@ -328,7 +328,7 @@ def test_supercombo_daemon_carries_state_and_stacks_two_frames(tmp_path):
   assert [round(o.position.x[0], 4) for o in outs] == [0.0, 1.0, 2.0, 3.0, 4.0]
   # input: previous frame's 6 channels (zeros at start), then the current one's; gray frames 20, 30, ...
   assert [round(o.position.y[0], 3) for o in outs] == [10.0, 25.0, 35.0, 45.0, 55.0]
-  assert all(o.timestampEof > 0 and o.modelExecutionTime > 0 and not o.standIn for o in outs)
+  assert all(o.timestampEof > 0 and o.modelExecutionTime > 0 for o in outs)
 
 
 @pytest.mark.process

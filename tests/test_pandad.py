@@ -5,6 +5,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,7 +33,7 @@ def listener(ns, seconds, path):
 
 
 def test_can_replay_of_real_can_through_pandad_in_order_and_on_time(netns, example_segment):
-  can_sock = sub_sock("can")
+  can_sock, times_sock = sub_sock("can"), sub_sock("canRecvTimes")
   p = pandad(netns)
   try:
     time.sleep(2.0)  # pandad up and subscribed to its bus
@@ -41,11 +42,13 @@ def test_can_replay_of_real_can_through_pandad_in_order_and_on_time(netns, examp
                        timeout=120)
     assert r.returncode == 0, r.stderr
     time.sleep(0.5)
-    events = drain_sock(can_sock, "can")[0]
+    events = [e for e in drain_sock(can_sock, "can")[0] if len(e.can)]  # pandad's idle batches still come
+    times = {e.logMonoTime: list(e.canRecvTimes.recvMonoTime) for e in drain_sock(times_sock, "canRecvTimes")[0]}
   finally:
     p.terminate()
     p.wait(10)
-  got = [(f.address, bytes(f.dat), f.src, f.recvMonoTime) for ev in events for f in ev.can]
+  assert all(len(times[ev.logMonoTime]) == len(ev.can) for ev in events)  # every can event timed, frame by frame
+  got = [(f.address, bytes(f.dat), f.src, t) for ev in events for f, t in zip(ev.can, times[ev.logMonoTime], strict=True)]
   from car.interface import CarInterface
   car = CarInterface("TOYOTA_RAV4")
   logged = [x for x in read_can_log(example_segment, pad=car.pad) if x.bus < 128]
@@ -78,9 +81,29 @@ def lka(torque: int, req: bool = True, counter: int = 0) -> bytes:
                                                  "COUNTER": counter % 64, "SET_ME_1": 1})[1]
 
 
-def latest_state(sock):
-  events = drain_sock(sock, "pandaStates")[0]
-  return events[-1].pandaStates[0] if events else None
+class PandaSocks:
+  """pandad's 10 Hz pandaStates[0] (cereal's fields) and pandaDebug (its own), read as one state."""
+  def __init__(self):
+    self.socks = sub_sock("pandaStates"), sub_sock("pandaDebug")
+    self.state: Any = None
+    self.debug: Any = None
+
+  def latest(self) -> "PandaSocks | None":
+    states, debugs = drain_sock(self.socks[0], "pandaStates")[0], drain_sock(self.socks[1], "pandaDebug")[0]
+    self.state = states[-1].pandaStates[0] if states else self.state
+    self.debug = debugs[-1].pandaDebug if debugs else self.debug
+    return self if states and self.debug is not None else None
+
+  def close(self) -> None:
+    for sock in self.socks:
+      sock.close()
+
+  def __getattr__(self, name: str) -> Any:
+    return getattr(self.state, name) if hasattr(self.state, name) else getattr(self.debug, name)
+
+
+def latest_state(socks: PandaSocks) -> PandaSocks | None:
+  return socks.latest()
 
 
 def wait_state(sock, pred, timeout: float):
@@ -105,7 +128,7 @@ def test_pandad_runs_the_firmwares_safety_on_the_real_drive(netns, tmp_path):
   lis = listener(netns, 20, out)
   p = pandad(netns)
   pm = PubMaster(["sendcan", "carControl"])
-  states = sub_sock("pandaStates")
+  states = PandaSocks()
   heartbeat = threading.Event()
   heartbeat.set()
 
@@ -173,7 +196,7 @@ def test_damaged_pcm_cruise_through_pandad_never_engages(netns, tmp_path):
       lines.append(f"({r.t:.6f}) can{r.bus} {r.address:03X}#{d.hex().upper()}")
     log.write_text("\n".join(lines) + "\n")
     p = pandad(netns)
-    states = sub_sock("pandaStates")
+    states = PandaSocks()
     pm = PubMaster(["carControl"])
     try:
       assert wait_state(states, lambda s: True, 30) is not None
@@ -205,7 +228,7 @@ def bus_rig(netns, tmp_path, seconds: float):
   lis = listener(netns, seconds, out)
   p = pandad(netns)
   pm = PubMaster(["sendcan", "carControl"])
-  states = sub_sock("pandaStates")
+  states = PandaSocks()
   inject = subprocess.Popen(in_netns(netns, sys.executable, "-c", INJECTOR), cwd=REPO, stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)
   return out, lis, p, pm, states, inject
@@ -280,7 +303,7 @@ def test_pandad_runs_other_brands_in_their_own_modes(netns, tmp_path, car, messa
   lis = listener(netns, 8, out)
   p = pandad(netns, car=car)
   pm = PubMaster(["sendcan", "carControl"])
-  states = sub_sock("pandaStates")
+  states = PandaSocks()
   try:
     assert pm.wait_for_subscriber("sendcan", 30)
     st = wait_state(states, lambda s: True, 30)

@@ -2,6 +2,8 @@
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ def merger(request):
   p = subprocess.Popen([sys.executable, "-m", "runtime.planmerger", "--mode", mode, "--wait-budget", str(BUDGET),
                         "--max-age", "1.0"], cwd=REPO)
   pm = PubMaster(["modelV2Supercombo", "deepdivePlan"])
-  out = sub_sock("modelV2", timeout_ms=100)
+  out = sub_sock("modelV2", timeout_ms=100), sub_sock("planProvenance", timeout_ms=100)
   assert pm.wait_for_subscriber("modelV2Supercombo", 30) and pm.wait_for_subscriber("deepdivePlan", 30)
   time.sleep(0.3)
   yield pm, out
@@ -53,12 +55,21 @@ def dd_msg(frame_id, curve=0.0, valid=True):
   return m
 
 
-def receive(out, n, timeout=10.0):
-  got = []
+@dataclass
+class Merged:
+  ev: Any    # the modelV2 event
+  md: Any    # its payload
+  prov: Any  # the planProvenance published with it
+
+
+def receive(out, n, timeout=10.0) -> list[Merged]:
+  models, provs = [], []
   deadline = time.monotonic() + timeout
-  while len(got) < n and time.monotonic() < deadline:
-    got += drain_sock(out, "modelV2", wait_for_one=True)[0]
-  return got
+  while min(len(models), len(provs)) < n and time.monotonic() < deadline:
+    models += drain_sock(out[0], "modelV2", wait_for_one=True)[0]
+    provs += drain_sock(out[1], "planProvenance")[0]
+  assert [e.logMonoTime for e in models] == [e.logMonoTime for e in provs]  # one provenance per modelV2
+  return [Merged(e, e.modelV2, p.planProvenance) for e, p in zip(models, provs, strict=True)]
 
 
 @pytest.mark.parametrize("merger", ["dual"], indirect=True)
@@ -75,18 +86,18 @@ def test_same_frame_pairing_in_any_order(merger):
   pm.send("modelV2Supercombo", sc_msg(3))
   pm.send("modelV2Supercombo", sc_msg(4))
   got = receive(out, 4)
-  assert [m.modelV2.frameId for m in got] == [1, 2, 3, 4]
+  assert [m.md.frameId for m in got] == [1, 2, 3, 4]
   for m in got:
-    md = m.modelV2
-    assert md.provenance.source == "deepdiveSameFrame"
-    assert md.provenance.deepdiveFrameId == md.provenance.supercomboFrameId == md.frameId
+    md = m.md
+    assert m.prov.source == "deepdiveSameFrame" and m.prov.frameId == md.frameId
+    assert m.prov.deepdiveFrameId == m.prov.supercomboFrameId == md.frameId
     # the plan is OP-Deepdive's best trajectory of that frame; the lanes are Supercombo's
     assert np.allclose(md.position.y, md.frameId) and np.allclose(md.position.x, 15.0 * T_IDXS, atol=1e-4)
     assert np.allclose(md.velocity.x, 15.0, atol=1e-3) and np.allclose(md.acceleration.x, 0.0, atol=1e-3)
-    assert md.laneLines[0].y[0] == pytest.approx(-2.25) and md.confidence == pytest.approx(0.6)
-    assert m.valid
-  assert got[1].modelV2.provenance.waitNs >= 40e6  # frame 2 waited for its plan
-  assert got[-1].modelV2.provenance.countSameFrame == 4
+    assert md.laneLines[0].y[0] == pytest.approx(-2.25)
+    assert m.ev.valid
+  assert got[1].prov.waitNs >= 40e6  # frame 2 waited for its plan
+  assert got[-1].prov.countSameFrame == 4
 
 
 @pytest.mark.parametrize("merger", ["dual"], indirect=True)
@@ -94,20 +105,20 @@ def test_late_plan_uses_newest_then_falls_back(merger):
   pm, out = merger
   pm.send("deepdivePlan", dd_msg(10))
   pm.send("modelV2Supercombo", sc_msg(10))
-  assert receive(out, 1)[0].modelV2.provenance.source == "deepdiveSameFrame"
+  assert receive(out, 1)[0].prov.source == "deepdiveSameFrame"
   pm.send("modelV2Supercombo", sc_msg(11))  # its plan never comes: the newest one (frame 10) is used
-  m = receive(out, 1)[0].modelV2
-  assert m.frameId == 11 and m.provenance.source == "deepdiveNewest" and m.provenance.deepdiveFrameId == 10
-  assert m.provenance.waitNs >= BUDGET * 1e9 * 0.9
+  m = receive(out, 1)[0]
+  assert m.md.frameId == 11 and m.prov.source == "deepdiveNewest" and m.prov.deepdiveFrameId == 10
+  assert m.prov.waitNs >= BUDGET * 1e9 * 0.9
   time.sleep(1.1)  # now frame 10's plan is older than the maximum age
   pm.send("modelV2Supercombo", sc_msg(12))
-  m = receive(out, 1)[0].modelV2
-  assert m.provenance.source == "supercomboFallback" and np.allclose(m.position.x, 20 * T_IDXS, atol=1e-4)
-  assert (m.provenance.countSameFrame, m.provenance.countNewest, m.provenance.countFallback) == (1, 1, 1)
+  m = receive(out, 1)[0]
+  assert m.prov.source == "supercomboFallback" and np.allclose(m.md.position.x, 20 * T_IDXS, atol=1e-4)
+  assert (m.prov.countSameFrame, m.prov.countNewest, m.prov.countFallback) == (1, 1, 1)
   pm.send("deepdivePlan", dd_msg(11))  # arrives after its frame was published: used for nothing
   pm.send("deepdivePlan", dd_msg(13))
   pm.send("modelV2Supercombo", sc_msg(13))
-  assert receive(out, 1)[0].modelV2.provenance.deepdiveFrameId == 13
+  assert receive(out, 1)[0].prov.deepdiveFrameId == 13
 
 
 @pytest.mark.parametrize("merger", ["supercombo"], indirect=True)
@@ -115,20 +126,20 @@ def test_supercombo_mode_passes_its_plan_through(merger):
   pm, out = merger
   pm.send("deepdivePlan", dd_msg(1))
   pm.send("modelV2Supercombo", sc_msg(1))
-  m = receive(out, 1)[0].modelV2
-  assert m.provenance.source == "supercombo" and np.allclose(m.position.x, 20 * T_IDXS, atol=1e-4)
+  m = receive(out, 1)[0]
+  assert m.prov.source == "supercombo" and np.allclose(m.md.position.x, 20 * T_IDXS, atol=1e-4)
 
 
 @pytest.mark.parametrize("merger", ["deepdive"], indirect=True)
 def test_deepdive_mode_has_no_fallback(merger):
   pm, out = merger
   pm.send("modelV2Supercombo", sc_msg(1))
-  ev = receive(out, 1)[0]
-  assert ev.modelV2.provenance.source == "noPlan" and not ev.valid and len(ev.modelV2.position.x) == 0
+  m = receive(out, 1)[0]
+  assert m.prov.source == "noPlan" and not m.ev.valid and len(m.md.position.x) == 0
   pm.send("deepdivePlan", dd_msg(2, valid=False))
   pm.send("modelV2Supercombo", sc_msg(2))
-  ev = receive(out, 1)[0]
-  assert ev.modelV2.provenance.source == "deepdiveSameFrame" and not ev.valid  # an invalid plan stays invalid
+  m = receive(out, 1)[0]
+  assert m.prov.source == "deepdiveSameFrame" and not m.ev.valid  # an invalid plan stays invalid
 
 
 def test_plan_from_points_derives_velocity_acceleration_and_yaw_rate():

@@ -29,7 +29,8 @@ def _log() -> dict[str, list]:
   """Frame 1 (EOF at 1000 ms) through every hop; frame 2's sendcan has no echo after it; frame 3's
   sendcan is exactly 5 ms after its carControl (another step's); frame 4's step sent nothing;
   frame 9 was never announced."""
-  ev: dict[str, list] = {k: [] for k in ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "can")}
+  ev: dict[str, list] = {k: [] for k in ("modelV2Supercombo", "deepdivePlan", "modelV2", "controlsTrace", "sendcan", "can",
+                                     "canRecvTimes")}
   for service, frame, t in (("modelV2Supercombo", 1, 1010), ("deepdivePlan", 1, 1015), ("modelV2Supercombo", 2, 1061),
                             ("modelV2Supercombo", 9, 1070)):
     e = _event(service, t * MS)
@@ -40,14 +41,17 @@ def _log() -> dict[str, list]:
     e.modelV2.frameId = frame
     ev["modelV2"].append(e)
   for model_t, t in ((1016, 1017), (1020, 1025), (1020, 1035), (1070, 1080), (1150, 1200), (1260, 1300)):
-    e = _event("carControl", t * MS)  # the third acts on the same plan again
-    e.carControl.modelMonoTime = model_t * MS
-    ev["carControl"].append(e)
+    e = _event("controlsTrace", t * MS)  # the step's carControl time; the third acts on the same plan again
+    e.controlsTrace.modelMonoTime = model_t * MS
+    ev["controlsTrace"].append(e)
   ev["sendcan"] += [_event("sendcan", t * MS, 0) for t in (1026, 1084, 1205)]
-  can = _event("can", 1030 * MS, 3)
-  for f, (src, t) in zip(can.can, ((128, 1025.5), (0, 1026.5), (128, 1027.0)), strict=True):
-    f.src, f.recvMonoTime = src, int(t * MS)
+  can, times = _event("can", 1030 * MS, 3), _event("canRecvTimes", 1030 * MS)
+  frames = ((128, 1025.5), (0, 1026.5), (128, 1027.0))
+  for f, (src, _) in zip(can.can, frames, strict=True):
+    f.src = src
+  times.canRecvTimes.recvMonoTime = [int(t * MS) for _, t in frames]
   ev["can"].append(can)
+  ev["canRecvTimes"].append(times)
   return ev
 
 
@@ -65,7 +69,7 @@ def test_each_hop_is_matched_through_the_logs_links():
 
 def test_an_echo_20_ms_or_more_after_the_sendcan_is_not_its_frame():
   ev = _log()
-  ev["can"][0].can[2].recvMonoTime = 1046 * MS
+  ev["canRecvTimes"][0].canRecvTimes.recvMonoTime[2] = 1046 * MS
   assert hop_latencies(ev, EOF_NS)["canBus"] == []
 
 

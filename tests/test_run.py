@@ -35,16 +35,18 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
   events = list(read_log(cfg.log_dir))
   by = Counter(e.which() for e in events)
   merged = [e.modelV2 for e in events if e.which() == "modelV2"]
+  provenance = [e.planProvenance for e in events if e.which() == "planProvenance"]
   frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
   assert frames == list(range(201))
-  assert sorted(m.frameId for m in merged) == list(range(201))
-  for m in merged:  # every merged plan is OP-Deepdive's plan of its own frame
-    assert m.provenance.source == "deepdiveSameFrame" and m.provenance.deepdiveFrameId == m.frameId
+  assert sorted(m.frameId for m in merged) == sorted(p.frameId for p in provenance) == list(range(201))
+  for p in provenance:  # every merged plan is OP-Deepdive's plan of its own frame
+    assert p.source == "deepdiveSameFrame" and p.deepdiveFrameId == p.frameId
   report = write_report(cfg.out)
   assert (cfg.out / "report.json").exists() and (cfg.out / "latency.png").exists() and (cfg.out / "timeline.png").exists()
   # every service the stack publishes was logged, and the report counts them: no panda with the
   # log's CAN, and no calibrationd (the models warp with the default calibration)
-  assert {name for name in SERVICES if by.get(name, 0) == 0} == {"pandaStates", "liveCalibration"}
+  assert {name for name in SERVICES if by.get(name, 0) == 0} == {"pandaStates", "pandaDebug", "canRecvTimes",
+                                                                 "liveCalibration"}
   for name in SERVICES:
     assert report["services"][name]["count"] == by.get(name, 0), name
   for model, service in (("supercombo", "modelV2Supercombo"), ("deepdive", "deepdivePlan")):
@@ -69,28 +71,31 @@ def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, 
   r = analyse(cfg.out)
   checked = []
   for name, s in r["services"].items():
-    if name == "pandaStates" and cfg.can_mode != "bus":
+    if name in ("pandaStates", "pandaDebug", "canRecvTimes") and cfg.can_mode != "bus":
       continue
     if name == "liveCalibration":
       assert s["count"] == 0  # no calibrationd in a run: the models warp with the default calibration
       continue
-    if name in ("cameraReplayState", "managerState"):
+    if name in ("cameraReplayState", "managerState", "processStats"):
       continue  # 1-2 Hz over 10 s: a single message is already 5-10%; checked below with a wider margin
     assert abs(s["rate_ratio"] - 1.0) <= 0.05, (name, s)
     checked.append(name)
   assert {"roadCameraState", "modelV2", "carState", "sendcan", "can"} <= set(checked)
-  for name in ("cameraReplayState", "managerState"):
+  for name in ("cameraReplayState", "managerState", "processStats"):
     assert abs(r["services"][name]["rate_ratio"] - 1.0) <= 0.25, (name, r["services"][name])
   if cfg.can_mode == "bus":
     assert r["latency_ms"]["canBus"]["n"] > 100  # commands reached the CAN bus
     # the drive's CAN played on the bus at the drive's clock, in step with its frames
-    events = list(read_log(cfg.log_dir, services={"roadCameraState", "can"}))
+    events = list(read_log(cfg.log_dir, services={"roadCameraState", "roadCameraBuffer", "can", "canRecvTimes"}))
     first = next(e.roadCameraState for e in events if e.which() == "roadCameraState")
-    got = np.array([f.recvMonoTime for e in events if e.which() == "can" for f in e.can if f.src < 128])
+    drive_t0 = next(e.roadCameraBuffer.driveTime for e in events if e.which() == "roadCameraBuffer")
+    times = {e.logMonoTime: e.canRecvTimes.recvMonoTime for e in events if e.which() == "canRecvTimes"}
+    got = np.array([t for e in events if e.which() == "can"
+                    for f, t in zip(e.can, times[e.logMonoTime], strict=True) if f.src < 128])
     raw = Segment(synth_drive_10s).raw_can()
-    logged = np.sort(raw.t[(raw.src < 128) & (raw.t >= first.driveTime)])
+    logged = np.sort(raw.t[(raw.src < 128) & (raw.t >= drive_t0)])
     assert len(got) == len(logged)  # every frame, none of pandad's own sent frames among them
-    offset = (got - first.timestampSof) / 1e9 - (logged - first.driveTime)
+    offset = (got - first.timestampSof) / 1e9 - (logged - drive_t0)
     assert abs(np.median(offset)) < 0.010 and np.percentile(np.abs(offset), 95) < 0.020
 
 
@@ -105,12 +110,14 @@ def test_killed_model_falls_back_restarts_and_the_run_finishes(tmp_path, synth_d
   rc = manager.run(on_ready=lambda m: threading.Thread(target=kill_later, daemon=True).start())
   assert rc == 0
   events = list(read_log(cfg.log_dir))
-  sources = Counter(str(e.modelV2.provenance.source) for e in events if e.which() == "modelV2")
+  sources = Counter(str(e.planProvenance.source) for e in events if e.which() == "planProvenance")
   assert sources["supercomboFallback"] + sources["deepdiveNewest"] >= 5  # the gap was bridged
   assert sources["deepdiveSameFrame"] > 50  # before the kill and after the restart
   states = [e.managerState for e in events if e.which() == "managerState"]
   dd = [p for p in states[-1].processes if p.name == "modeld_deepdive"][0]
-  assert dd.restarts == 1 and dd.exitCode == -9 and dd.running  # killed, logged, restarted once, running again
+  restarts = [p.restarts for p in [e for e in events if e.which() == "processStats"][-1].processStats.processes
+              if p.name == "modeld_deepdive"]
+  assert restarts == [1] and dd.exitCode == -9 and dd.running  # killed, logged, restarted once, running again
   assert any(not p.running for s in states for p in s.processes if p.name == "modeld_deepdive")  # the gap was logged
   frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
   assert frames[-1] == 200  # the drive played to its end

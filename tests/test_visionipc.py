@@ -17,14 +17,14 @@ from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 W, H = 1164, 874
 srv = VisionIpcServer("road", W, H, num_buffers={nbuf})
-pm = PubMaster(["roadCameraState"])
-pm.wait_for_subscriber("roadCameraState", 10); time.sleep(0.2)
+pm = PubMaster(["roadCameraBuffer"])
+pm.wait_for_subscriber("roadCameraBuffer", 10); time.sleep(0.2)
 for fid in range({frames}):
   y = np.full((H, W), fid % 256, np.uint8); uv = np.full(((H + 1) // 2, W), (fid * 7) % 256, np.uint8)
   idx, seq, _ = srv.send(y, uv, fid, time.monotonic_ns(), time.monotonic_ns())
-  m = new_message("roadCameraState"); f = m.roadCameraState
+  m = new_message("roadCameraBuffer"); f = m.roadCameraBuffer
   f.frameId, f.bufferIndex, f.bufferSequence, f.width, f.height = fid, idx, seq, W, H
-  pm.send("roadCameraState", m)
+  pm.send("roadCameraBuffer", m)
   time.sleep({period})
 time.sleep({linger})
 """
@@ -35,7 +35,7 @@ def _server(spawn, frames=20, nbuf=4, period=0.02, linger=1.0):
 
 
 def test_client_reads_every_frame_zero_copy(spawn):
-  sm = SubMaster(["roadCameraState"])
+  sm = SubMaster(["roadCameraBuffer"])
   _server(spawn, frames=20)
   client = VisionIpcClient("road")
   assert client.connect(timeout=10)
@@ -43,8 +43,8 @@ def test_client_reads_every_frame_zero_copy(spawn):
   t_end = time.monotonic() + 10
   while len(got) < 20 and time.monotonic() < t_end:
     sm.update(100)
-    if sm.updated["roadCameraState"]:
-      f = sm["roadCameraState"]
+    if sm.updated["roadCameraBuffer"]:
+      f = sm["roadCameraBuffer"]
       buf = client.get(f.bufferIndex, f.frameId, f.bufferSequence)
       assert buf is not None
       assert buf.y.shape == (H, W) and buf.uv.shape == (H // 2, W)
@@ -57,7 +57,7 @@ def test_client_reads_every_frame_zero_copy(spawn):
 
 
 def test_slow_reader_notices_overwrite(spawn):
-  sm = SubMaster(["roadCameraState"])
+  sm = SubMaster(["roadCameraBuffer"])
   _server(spawn, frames=40, nbuf=2, period=0.01)
   client = VisionIpcClient("road")
   assert client.connect(timeout=10)
@@ -65,9 +65,9 @@ def test_slow_reader_notices_overwrite(spawn):
   t_end = time.monotonic() + 10
   while time.monotonic() < t_end and overwritten + intact < 5:
     sm.update(100)
-    if not sm.updated["roadCameraState"]:
+    if not sm.updated["roadCameraBuffer"]:
       continue
-    f = sm["roadCameraState"]
+    f = sm["roadCameraBuffer"]
     buf = client.get(f.bufferIndex, f.frameId, f.bufferSequence)
     if buf is None:  # already gone before we looked: also an overwrite, caught up front
       overwritten += 1

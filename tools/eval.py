@@ -47,10 +47,13 @@ def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], bool]:
   plans: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
   wanted = {v: k for k, v in SOURCES.items()}
   stand_in = False
-  for ev in read_log(run_dir / "log", services=set(wanted)):
-    pts = plan_points(ev)
+  for ev in read_log(run_dir / "log", services=set(wanted) | {"supercomboRun"}):
     msg = getattr(ev, ev.which())
-    stand_in |= msg.standIn
+    if ev.which() in ("supercomboRun", "deepdivePlan"):  # where the models say what weights they ran
+      stand_in |= msg.standIn
+    if ev.which() == "supercomboRun":
+      continue
+    pts = plan_points(ev)
     if pts is not None:
       plans[wanted[ev.which()]][msg.frameId] = pts
   return plans, stand_in

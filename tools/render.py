@@ -37,10 +37,13 @@ def collect(run_dir: Path) -> dict:
   """Per frameId: the plans, lane lines, road edges and latencies the run produced for it."""
   frames: dict[int, dict] = defaultdict(dict)
   eof = {}
-  for ev in read_log(run_dir / "log", services={"roadCameraState", "modelV2Supercombo", "deepdivePlan", "modelV2"}):
+  for ev in read_log(run_dir / "log", services={"roadCameraState", "modelV2Supercombo", "deepdivePlan", "modelV2", "planProvenance"}):
     w = ev.which()
     if w == "roadCameraState":
       eof[ev.roadCameraState.frameId] = ev.roadCameraState.timestampEof
+      continue
+    if w == "planProvenance":
+      frames[ev.planProvenance.frameId]["source"] = str(ev.planProvenance.source)
       continue
     msg = getattr(ev, w)
     fid = msg.frameId
@@ -54,8 +57,6 @@ def collect(run_dir: Path) -> dict:
       frames[fid]["lanes"] = [(np.stack([ln.x, ln.y, ln.z], 1), p) for ln, p in zip(msg.laneLines, msg.laneLineProbs,
                                                                                       strict=False) if len(ln.x)]
       frames[fid]["edges"] = [np.stack([e.x, e.y, e.z], 1) for e in msg.roadEdges if len(e.x)]
-    if w == "modelV2":
-      frames[fid]["source"] = str(msg.provenance.source)
   return frames
 
 

@@ -58,33 +58,37 @@ def analyse(run_dir: Path) -> dict[str, Any]:
 
   models = {}
   stand_in = False
-  for name, field in (("supercombo", "modelV2Supercombo"), ("deepdive", "deepdivePlan")):
-    outs = [getattr(e, field) for e in events[field]]
+  # (outputs, their run records): Supercombo's cost and weights travel in supercomboRun
+  for name, field, run_field in (("supercombo", "modelV2Supercombo", "supercomboRun"), ("deepdive", "deepdivePlan", "deepdivePlan")):
+    outs, runs = [getattr(e, field) for e in events[field]], [getattr(e, run_field) for e in events[run_field]]
     if not outs:
       continue
     done = {o.frameId for o in outs}
-    stand_in |= any(o.standIn for o in outs)
+    stand_in |= any(r.standIn for r in runs)
     models[name] = {"frames_in": len(eof), "processed": len(done & set(eof)), "dropped": len(set(eof) - done),
                     "dropped_pct": 100.0 * len(set(eof) - done) / len(eof),
                     "execution_ms": pct(o.modelExecutionTime * 1e3 for o in outs),
-                    "preprocess_ms": pct(o.preprocessTime * 1e3 for o in outs)}
+                    "preprocess_ms": pct(r.preprocessTime * 1e3 for r in runs)}
 
-  merged = [e.modelV2 for e in events["modelV2"]]
-  sources = Counter(str(m.provenance.source) for m in merged)
-  merge = {"count": len(merged), "sources": dict(sources),
-           "same_frame_fraction": sources.get("deepdiveSameFrame", 0) / len(merged) if merged else None,
-           "plan_age_ms": pct(m.provenance.planAgeNs / 1e6 for m in merged)}
+  provenance = [e.planProvenance for e in events["planProvenance"]]
+  sources = Counter(str(p.source) for p in provenance)
+  merge = {"count": len(events["modelV2"]), "sources": dict(sources),
+           "same_frame_fraction": sources.get("deepdiveSameFrame", 0) / len(provenance) if provenance else None,
+           "plan_age_ms": pct(p.planAgeNs / 1e6 for p in provenance)}
 
   latency = hop_latencies(events, eof)
   processes = {}
   if events["managerState"]:
     for p in events["managerState"][-1].managerState.processes:
-      processes[p.name] = {"cpu_percent": 100.0 * p.cpuSeconds / duration, "restarts": p.restarts, "exit_code": p.exitCode,
-                         "hangs": p.hangs}
+      processes[p.name] = {"exit_code": p.exitCode}
+  if events["processStats"]:
+    for p in events["processStats"][-1].processStats.processes:
+      processes.setdefault(p.name, {}).update(cpu_percent=100.0 * p.cpuSeconds / duration, restarts=p.restarts,
+                                              hangs=p.hangs)
   replay = events["cameraReplayState"][-1].cameraReplayState if events["cameraReplayState"] else None
   return {
     "run": str(run_dir), "duration_s": duration, "frames": len(eof), "stand_in_weights": stand_in,
-    "mode": str(merged[-1].provenance.mode) if merged else None,
+    "mode": str(provenance[-1].mode) if provenance else None,
     "lockstep": bool(replay.lockstep) if replay else None,
     "frames_skipped_undecodable": int(replay.framesSkipped) if replay else None,
     "services": services, "models": models, "merge": merge,
@@ -92,7 +96,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
     "processes": processes,
     "_timeline": {"eof": eof, "supercombo": sorted({e.modelV2Supercombo.frameId for e in events["modelV2Supercombo"]}),
                   "deepdive": sorted({e.deepdivePlan.frameId for e in events["deepdivePlan"]}),
-                  "merged": [(m.frameId, str(m.provenance.source)) for m in merged], "latency": latency},
+                  "merged": [(p.frameId, str(p.source)) for p in provenance], "latency": latency},
   }
 
 
@@ -131,7 +135,8 @@ def summary_text(r: dict) -> str:
   if r["processes"]:
     lines.append("\nprocesses (CPU % of one core, restarts)")
     for name, p in r["processes"].items():
-      lines.append(f"  {name:<20}{p['cpu_percent']:>6.1f}%  {p['restarts']}")
+      if "cpu_percent" in p:  # an openpilot log has managerState without dualpilot's processStats
+        lines.append(f"  {name:<20}{p['cpu_percent']:>6.1f}%  {p['restarts']}")
   return "\n".join(lines)
 
 

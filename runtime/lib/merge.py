@@ -13,10 +13,16 @@ from typing import Any
 import numpy as np
 
 from common.constants import T_IDXS
+from msgs.schema import custom
 from runtime.lib.parse_supercombo import fill_plan
 
-MODES = ("dual", "supercombo", "deepdive")
-SOURCES = ("deepdiveSameFrame", "deepdiveNewest", "supercomboFallback", "supercombo", "noPlan")
+
+def _enumerants(enum: Any) -> tuple[str, ...]:
+  return tuple(sorted(enum.schema.enumerants, key=enum.schema.enumerants.get))
+
+
+MODES = _enumerants(custom.PlanProvenance.Mode)
+SOURCES = _enumerants(custom.PlanProvenance.PlanSource)
 
 
 STILL_SPEED = 0.1  # m/s: slower than this the velocity's direction is noise; the heading is held
@@ -101,12 +107,13 @@ class MergePolicy:
     return d
 
 
-def build_merged(msg_md: Any, sc_event: Any, decision: Decision, policy: MergePolicy, now_ns: int, wait_ns: int) -> None:
-  """Fill modelV2 (`msg_md`) from the modelV2Supercombo event and the decision's plan."""
+def build_merged(msg_md: Any, prov: Any, sc_event: Any, decision: Decision, policy: MergePolicy, now_ns: int,
+                 wait_ns: int) -> None:
+  """Fill modelV2 (`msg_md`) from the modelV2Supercombo event and the decision's plan, and its
+  planProvenance (`prov`) with how it was made."""
   sc = sc_event.modelV2Supercombo
   msg_md.frameId, msg_md.frameAge, msg_md.frameDropPerc = sc.frameId, sc.frameAge, sc.frameDropPerc
-  msg_md.timestampEof, msg_md.modelExecutionTime, msg_md.preprocessTime = sc.timestampEof, sc.modelExecutionTime, sc.preprocessTime
-  msg_md.standIn = sc.standIn
+  msg_md.timestampEof, msg_md.modelExecutionTime = sc.timestampEof, sc.modelExecutionTime
   msg_md.laneLines, msg_md.laneLineProbs, msg_md.laneLineStds = sc.laneLines, sc.laneLineProbs, sc.laneLineStds
   msg_md.roadEdges, msg_md.roadEdgeStds, msg_md.leadsV3, msg_md.meta = sc.roadEdges, sc.roadEdgeStds, sc.leadsV3, sc.meta
   dp = decision.plan
@@ -114,12 +121,10 @@ def build_merged(msg_md: Any, sc_event: Any, decision: Decision, policy: MergePo
     pass
   elif dp is None:
     msg_md.position, msg_md.velocity, msg_md.acceleration = sc.position, sc.velocity, sc.acceleration
-    msg_md.orientation, msg_md.orientationRate, msg_md.confidence = sc.orientation, sc.orientationRate, sc.confidence
+    msg_md.orientation, msg_md.orientationRate = sc.orientation, sc.orientationRate
   else:
     fill_plan(msg_md, plan_from_points(deepdive_points(dp)))
-    msg_md.confidence = dp.trajectories[dp.bestIndex].prob
-    msg_md.standIn = sc.standIn or dp.standIn
-  prov = msg_md.init("provenance")
+  prov.frameId = sc.frameId
   prov.source = decision.source
   prov.mode = policy.mode
   prov.supercomboFrameId = sc.frameId

@@ -64,7 +64,7 @@ class Frame:
 class FrameLoop:
   def __init__(self, daemon: str):
     self.daemon = daemon
-    self.sm = SubMaster(["roadCameraState", "liveCalibration"], conflate=True)
+    self.sm = SubMaster(["roadCameraBuffer", "liveCalibration"], conflate=True)
     self.vipc = VisionIpcClient("road")
     self.drops = FrameDrops()
     self.overwritten = 0
@@ -81,9 +81,9 @@ class FrameLoop:
   def next_frame(self, timeout_ms: int = 100) -> Frame | None:
     self.sm.update(timeout_ms)
     self._update_calibration()
-    if not self.sm.updated["roadCameraState"]:
+    if not self.sm.updated["roadCameraBuffer"]:
       return None
-    f = self.sm["roadCameraState"]
+    f = self.sm["roadCameraBuffer"]
     buf = self.vipc.get(f.bufferIndex, f.frameId, f.bufferSequence)
     dropped = self.drops.skipped(f.frameId)
     if buf is None:  # overwritten before we could look: this frame is lost too
@@ -91,7 +91,7 @@ class FrameLoop:
       self.drops.count(dropped + 1)
       return None
     self.drops.count(dropped)
-    return Frame(buf, f.frameId, f.timestampEof, dropped, self.sm.valid["roadCameraState"])
+    return Frame(buf, f.frameId, f.timestampEof, dropped, self.sm.valid["roadCameraBuffer"])
 
   def inputs(self, build: Callable[[Frame, np.ndarray, np.ndarray, np.ndarray], Any]) -> Iterator[tuple[Frame, Any, float]]:
     """Forever: each new frame with its model input, built by `build(frame, y, uv, cam_from_model)`,
@@ -105,11 +105,10 @@ class FrameLoop:
       if not self.lost_while_reading(frame):
         yield frame, imgs, time.perf_counter() - t0
 
-  def fill_header(self, out, frame: Frame, execution_s: float, preprocess_s: float, stand_in: bool) -> None:
+  def fill_header(self, out, frame: Frame, execution_s: float) -> None:
     """The header fields modelV2 and deepdivePlan share, filled as openpilot's modeld does."""
     out.frameId, out.frameAge, out.frameDropPerc = frame.frame_id, self.frame_age(frame), self.drops.percent
-    out.timestampEof, out.modelExecutionTime, out.preprocessTime = frame.timestamp_eof, execution_s, preprocess_s
-    out.standIn = stand_in
+    out.timestampEof, out.modelExecutionTime = frame.timestamp_eof, execution_s
 
   def lost_while_reading(self, frame: Frame) -> bool:
     """True when camerad overwrote the buffer while we preprocessed it: the input is garbage."""
@@ -123,7 +122,7 @@ class FrameLoop:
 
   def frame_age(self, frame: Frame) -> int:
     """How many newer frames camerad announced while this one was processed."""
-    newest = self.sm["roadCameraState"].frameId
+    newest = self.sm["roadCameraBuffer"].frameId
     return max(0, newest - frame.frame_id)
 
   def valid(self, frame: Frame) -> bool:

@@ -177,7 +177,6 @@ def fill_plan(md, plan: np.ndarray, plan_std: np.ndarray | None = None) -> None:
 
 def fill_model(md, o: SupercomboOutput, hard_brake: bool) -> None:
   fill_plan(md, o.plan, o.plan_std)
-  md.confidence = o.plan_prob
   lls = md.init("laneLines", 4)
   for i in range(4):
     _xyzt(lls[i], X_IDXS, o.lane_lines[i, :, 0], o.lane_lines[i, :, 1], o.lane_line_t)

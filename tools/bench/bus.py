@@ -64,8 +64,8 @@ def _frame_server(count: int, ns: str) -> None:
   from msgs.messaging import PubMaster, new_message
   from msgs.visionipc import VisionIpcServer
   srv = VisionIpcServer("road", W, H, num_buffers=4)
-  pm = PubMaster(["roadCameraState"])
-  pm.wait_for_subscriber("roadCameraState", 10)
+  pm = PubMaster(["roadCameraBuffer"])
+  pm.wait_for_subscriber("roadCameraBuffer", 10)
   time.sleep(0.3)
   y = np.random.randint(0, 255, (H, W), np.uint8)
   uv = np.random.randint(0, 255, (H // 2, W), np.uint8)
@@ -74,11 +74,11 @@ def _frame_server(count: int, ns: str) -> None:
     t0 = time.monotonic_ns()
     idx, seq, _ = srv.send(y, uv, fid, t0, t0)
     write_ms.append((time.monotonic_ns() - t0) / 1e6)
-    m = new_message("roadCameraState")
-    f = m.roadCameraState
+    m = new_message("roadCameraBuffer")
+    f = m.roadCameraBuffer
     f.frameId, f.bufferIndex, f.bufferSequence, f.width, f.height = fid, idx, seq, W, H
     m.logMonoTime = time.monotonic_ns()
-    pm.send("roadCameraState", m)
+    pm.send("roadCameraBuffer", m)
     time.sleep(0.01)
   print(f"  NV12 frame write into shared memory: {fmt(percentiles(write_ms))}")
   time.sleep(0.5)
@@ -90,15 +90,15 @@ def bench_frames(count: int) -> dict[str, float]:
   os.environ["DUALPILOT_ZMQ_TCP"] = ""
   from msgs.messaging import decode_event, ipc_dir, sub_sock
   from msgs.visionipc import VisionIpcClient
-  sock = sub_sock("roadCameraState", timeout_ms=10000)
+  sock = sub_sock("roadCameraBuffer", timeout_ms=10000)
   p = mp.get_context("spawn").Process(target=_frame_server, args=(count, ns))
   p.start()
   client = VisionIpcClient("road")
   assert client.connect(10)
   lat, intact = [], 0
   for _ in range(count):
-    msg = decode_event(sock.recv(), "roadCameraState")
-    f = msg.roadCameraState
+    msg = decode_event(sock.recv(), "roadCameraBuffer")
+    f = msg.roadCameraBuffer
     buf = client.get(f.bufferIndex, f.frameId, f.bufferSequence)
     lat.append((time.monotonic_ns() - msg.logMonoTime) / 1e6)
     intact += buf is not None and buf.intact()

@@ -40,7 +40,7 @@ def main() -> None:
   batches = [[(int(can.address[k]), car.pad(int(can.address[k]), bytes(can.data[k])), int(can.src[k]))
               for k in idx if can.src[k] < 128] for idx in np.split(np.arange(len(can.t)), edges)]
   plan = plan_from_points(np.stack([20 * T_IDXS, 0 * T_IDXS, 0 * T_IDXS], 1))
-  controls = sub_sock("controlsState")
+  controls, selfdrive = sub_sock("controlsTrace"), sub_sock("selfdriveState")
   pm = PubMaster(["can", "modelV2"])
   proc = subprocess.Popen([sys.executable, "-m", "runtime.controlsd", "--car", "TOYOTA_RAV4", "--engage"], cwd=REPO)
   stop = threading.Event()
@@ -65,23 +65,25 @@ def main() -> None:
   pm.wait_for_subscriber("can", 30)
   feeder = threading.Thread(target=feed, daemon=True)
   feeder.start()
-  msgs = []
+  msgs, states = [], []
   t_end = time.monotonic() + args.seconds
   while time.monotonic() < t_end:  # drain as we go: a SUB queue holds 1000 messages
     time.sleep(0.5)
-    msgs += drain_sock(controls, "controlsState")[0]
+    msgs += drain_sock(controls, "controlsTrace")[0]
+    states += drain_sock(selfdrive, "selfdriveState")[0]
   stop.set()
   feeder.join()
   msgs = msgs[200:]  # past start-up
   proc.terminate()
   proc.wait(10)
-  loop = [m.controlsState.loopTimeMs for m in msgs]
+  states = states[200:]
+  loop = [m.controlsTrace.loopTimeMs for m in msgs]
   period = np.diff([m.logMonoTime for m in msgs]) / 1e6
   print(f"machine: {machine()}")
   print(f"controlsd loop time: {fmt(percentiles(loop))}")
   print(f"controlsd period (target 10 ms): {fmt(percentiles(period))}; jitter |period - 10 ms|: "
         f"{fmt(percentiles(np.abs(period - 10.0)))}")
-  print(f"engaged in {np.mean([m.controlsState.enabled for m in msgs]) * 100:.1f}% of steps")
+  print(f"engaged in {np.mean([m.selfdriveState.enabled for m in states]) * 100:.1f}% of steps")
 
 
 if __name__ == "__main__":
