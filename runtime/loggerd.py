@@ -3,13 +3,15 @@
 A segment is `rlog.NNN.zst` in the log folder: the Events as received (serialized bytes,
 concatenated), compressed as a series of independent zstd frames with checksums, one per flush
 (at least every second). A process killed mid-segment leaves a file readable up to its last
-flush. loggerd never destroys data: a restarted loggerd continues at the next free index
+flush. A finished segment is sealed into one frame, the layout openpilot's own tools read.
+loggerd never destroys data: a restarted loggerd continues at the next free index
 (files are created exclusively), and a failed write (disk full) is undone, counted and retried
 at the next flush with the events kept in memory.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -19,6 +21,7 @@ import zmq
 import zstandard as zstd
 
 from common.paths import log_segment_index, log_segment_name
+from common.zstd_frames import Damage, decompress_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, sub_sock
 from msgs.services import SERVICES
 from runtime.lib.daemon import daemon_setup, mark_ready
@@ -119,6 +122,39 @@ class Logger:
         print(f"{DAEMON}: exiting with {len(self.buffer)} events the disk refused", file=sys.stderr, flush=True)
       os.close(self.fd)
       self.fd = None
+      seal(self.out / log_segment_name(self.index), self.compressor)
+
+
+def seal(path: Path, compressor: zstd.ZstdCompressor) -> bool:
+  """Rewrite a finished segment as one zstd frame that states its size, as openpilot's rlog.zst:
+  openpilot's LogReader (`zstd.decompress`) reads only a file's first frame, and only when its
+  header holds the size. Atomic (a new file renamed over the old): a crash meanwhile leaves the
+  flushed frames, which dualpilot's reader reads. A damaged segment is left as it is."""
+  damage = Damage()
+  try:
+    raw = b"".join(decompress_frames(path.read_bytes(), damage))
+  except OSError:
+    return False
+  if damage:
+    return False
+  tmp = path.with_name(path.name + ".sealing")
+  try:
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+    try:
+      frame = compressor.compress(raw)
+      written = 0
+      while written < len(frame):
+        written += os.write(fd, frame[written:])
+      os.fsync(fd)
+    finally:
+      os.close(fd)
+    os.replace(tmp, path)
+  except OSError as e:  # a full disk: the unsealed segment stays, readable by dualpilot
+    print(f"{DAEMON}: cannot seal {path.name} into one frame ({e.strerror}); left as flushed", file=sys.stderr, flush=True)
+    with contextlib.suppress(OSError):
+      tmp.unlink()
+    return False
+  return True
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,10 +27,11 @@ def _value(type_: Any) -> Any:
 
 
 def fill(builder: Any) -> None:
-  """Every field we own; cereal's placeholders (AnyPointer, and the union group holding only
-  those) are left alone: they are slots we never set."""
+  """Every field but placeholders: deprecated ones, the slots dualpilot declares only to keep
+  cereal's layout (`*Unused`, AnyPointer), and groups (cereal's hold only those)."""
   schema = builder.schema
-  names = [n for n in schema.non_union_fields if schema.fields[n].proto.which() == "slot"]
+  names = [n for n in schema.non_union_fields
+           if schema.fields[n].proto.which() == "slot" and not n.endswith(("Unused", "DEPRECATED"))]
   for name in names + list(schema.union_fields[:1]):
     type_ = schema.fields[name].proto.slot.type
     if type_.which() != "anyPointer":
@@ -43,6 +44,8 @@ def _fill_field(builder: Any, name: str, type_: Any) -> None:
     fill(builder.init(name))
   elif which == "list":
     elem = type_.list.elementType
+    if elem.which() in ("enum", "list", "anyPointer"):  # only cereal's deprecated fields are lists of these
+      return
     lst = builder.init(name, 2)
     for i in range(2):
       if elem.which() == "struct":

@@ -43,12 +43,12 @@ def test_openpilot_rlogs(tmp_path, name, pack):
 
 def _cereal_rlog_bytes() -> bytes:
   """An rlog as openpilot writes it, by cereal's own schema: initData, carParams, then the CAN
-  interleaved with roadEncodeIdx, liveCalibration, carState and modelV2 (tests/cereal_rlog.py)."""
+  interleaved with roadEncodeIdx, liveCalibration, carState and modelV2 (tests/cereal_client.py)."""
   pytest.importorskip("openpilot_logging", reason="openpilot-logging (a test dependency) is missing")
   with tempfile.TemporaryDirectory() as d:
     out = os.path.join(d, "rlog")
     frames = json.dumps([(t, a, dat.hex(), b) for t, a, dat, b in FRAMES])
-    subprocess.run([sys.executable, "-m", "tests.cereal_rlog", out, frames], cwd=REPO, check=True)
+    subprocess.run([sys.executable, "-m", "tests.cereal_client", "can", out, frames], cwd=REPO, check=True)
     with open(out, "rb") as f:
       return f.read()
 

@@ -333,7 +333,7 @@ def test_the_log_reader_resynchronises_after_damaged_bytes(tmp_path, capsys):
     logger.write("carState", m.to_bytes())
     if k % 100 == 99:
       logger.flush()  # three zstd frames of 100 events
-  logger.close()
+  os.close(logger.fd)  # killed before it could seal the segment: the flushed frames are what is left
   seg = out / "rlog.000.zst"
   data = bytearray(seg.read_bytes())
   frame2 = data.find(b"\x28\xb5\x2f\xfd", 4)

@@ -15,7 +15,8 @@ from msgs.services import SERVICES
 from runtime.manager import Manager
 from runtime.process_config import RunConfig
 from tests.conftest import REPO
-from tools.lib.logreader import read_log
+from tests.test_cereal_wire import cereal, cereal_name
+from tools.lib.logreader import read_log, segments
 from tools.report import analyse, write_report
 from tools.run import choose_can
 
@@ -41,6 +42,9 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
   assert sorted(m.frameId for m in merged) == sorted(p.frameId for p in provenance) == list(range(201))
   for p in provenance:  # every merged plan is OP-Deepdive's plan of its own frame
     assert p.source == "deepdiveSameFrame" and p.deepdiveFrameId == p.frameId
+  # openpilot's own LogReader sees the same log: each shared service as itself, as many times
+  theirs = Counter(which for which, _, _ in cereal("read", *(str(p) for p in segments(cfg.log_dir))))
+  assert theirs == Counter(cereal_name(s) for s in by.elements())
   report = write_report(cfg.out)
   assert (cfg.out / "report.json").exists() and (cfg.out / "latency.png").exists() and (cfg.out / "timeline.png").exists()
   # every service the stack publishes was logged, and the report counts them: no panda with the

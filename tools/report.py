@@ -39,7 +39,7 @@ def add_compare_arguments(p: argparse.ArgumentParser) -> None:
 
 def analyse(run_dir: Path) -> dict[str, Any]:
   events = defaultdict(list)
-  for ev in read_log(run_dir / "log"):
+  for ev in read_log(run_dir):  # a run's log, or an openpilot route's segment folder
     events[ev.which()].append(ev)
   cam = events["roadCameraState"]
   if not cam:
@@ -123,7 +123,10 @@ def summary_text(r: dict) -> str:
   mg = r["merge"]
   if mg["count"]:
     src = ", ".join(f"{k} {v}" for k, v in sorted(mg["sources"].items()))
-    lines.append(f"\nmerged plans: {mg['count']} ({src}); same frame as Supercombo: {100 * mg['same_frame_fraction']:.1f}%")
+    if mg["same_frame_fraction"] is None:  # an openpilot log: modelV2 without dualpilot's planProvenance
+      lines.append(f"\nmodelV2: {mg['count']} (no planProvenance: not merged by dualpilot)")
+    else:
+      lines.append(f"\nmerged plans: {mg['count']} ({src}); same frame as Supercombo: {100 * mg['same_frame_fraction']:.1f}%")
   lines.append("\nlatency per hop")
   for h in HOPS:
     lines.append(f"  {HOP_LABELS[h]:<28}{_fmt_pct(r['latency_ms'].get(h))}")
@@ -155,7 +158,8 @@ def plot(r: dict, out: Path) -> list[Path]:
   ax.set_ylabel("fraction of frames")
   ax.set_title("latency per hop (CDF)" + ("  [stand-in weights]" if r["stand_in_weights"] else ""))
   ax.grid(alpha=0.3)
-  ax.legend(fontsize=8, loc="lower right")
+  if ax.lines:
+    ax.legend(fontsize=8, loc="lower right")
   fig.tight_layout()
   paths.append(out / "latency.png")
   fig.savefig(paths[-1], dpi=100)
@@ -229,8 +233,8 @@ def compare_rows(a: dict, b: dict) -> list[tuple[str, str, str]]:
   for h in HOPS:
     rows.append((HOP_LABELS[h], *(_fmt_pct(r["latency_ms"].get(h)).split(" / max")[0] for r in (a, b))))
   for name in sorted(set(a["processes"]) | set(b["processes"])):
-    rows.append((f"CPU {name}", *(f"{r['processes'][name]['cpu_percent']:.0f}%" if name in r["processes"] else "—"
-                                  for r in (a, b))))
+    rows.append((f"CPU {name}", *(f"{r['processes'][name]['cpu_percent']:.0f}%"
+                                  if "cpu_percent" in r["processes"].get(name, {}) else "—" for r in (a, b))))
   return rows
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from common.comma2k19 import DriveError, Segment
 from common.paths import log_segment_index
-from tools.lib.logreader import read_log, read_segment, segments
+from tools.lib.logreader import read_log, read_segment, route_log, segments
 
 
 @dataclass(frozen=True)
@@ -31,14 +31,6 @@ class CanRecord:
   address: int
   data: bytes
   bus: int
-
-
-ROUTE_LOGS = ("rlog", "rlog.zst", "rlog.bz2", "qlog", "qlog.zst", "qlog.bz2")
-
-
-def route_log(folder: Path) -> Path | None:
-  """An openpilot segment folder's log: the rlog, else the qlog."""
-  return next((folder / n for n in ROUTE_LOGS if (folder / n).is_file()), None)
 
 
 def detect_format(path: Path) -> str:

@@ -1,6 +1,7 @@
-"""Reader of dualpilot logs (loggerd's segments): Events in the order they were recorded.
+"""Reader of dualpilot logs (loggerd's segments) and openpilot's (rlog / qlog, raw, .zst or .bz2):
+Events in the order they were recorded. Both are cereal on the wire (msgs/log.capnp).
 
-A segment is a series of independent zstd frames, each holding whole Events and carrying a
+A segment is one or more zstd frames (common/zstd_frames.py), each holding whole Events and carrying a
 checksum. The reader is tolerant of what a crash or a bad disk leaves: a damaged frame is
 skipped and reading resynchronises at the next intact one; a cut-off last frame is read up to
 its last whole frame; events that fail validation are skipped. Each is reported on stderr, once
@@ -8,30 +9,37 @@ per segment, with what was skipped.
 """
 from __future__ import annotations
 
+import bz2
 import sys
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import zstandard as zstd
-
 from common.paths import log_segment_index
+from common.zstd_frames import ZSTD_MAGIC, Damage, decompress_frames
 from msgs.messaging import MalformedMessage, decode_event, message_length
 
-ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+ROUTE_LOGS = ("rlog", "rlog.zst", "rlog.bz2", "qlog", "qlog.zst", "qlog.bz2")
 
 
-@dataclass
-class Damage:
-  """What reading a segment had to skip."""
-  bytes_skipped: int = 0
-  frames_skipped: int = 0
-  events_skipped: int = 0
-  notes: list[str] = field(default_factory=list)
+def route_log(folder: Path) -> Path | None:
+  """An openpilot segment folder's log: the rlog, else the qlog."""
+  return next((folder / n for n in ROUTE_LOGS if (folder / n).is_file()), None)
 
-  def __bool__(self) -> bool:
-    return bool(self.bytes_skipped or self.events_skipped)
+
+def log_files(path: str | Path) -> list[Path]:
+  """The files of a log, in order: a run folder's log/, a dualpilot log folder (rlog.NNN.zst),
+  an openpilot segment folder (its rlog, else its qlog), or one log file."""
+  p = Path(path)
+  if p.is_file():
+    return [p]
+  if p.is_dir() and not (p / "log").is_dir() and (found := route_log(p)) is not None:
+    return [found]
+  try:
+    return segments(p)
+  except FileNotFoundError:
+    raise FileNotFoundError(f"{path}: no log here: neither a dualpilot run or log folder (rlog.NNN.zst) nor an openpilot "
+                            f"segment folder or rlog/qlog file") from None
 
 
 def segments(log_dir: str | Path) -> list[Path]:
@@ -43,37 +51,6 @@ def segments(log_dir: str | Path) -> list[Path]:
   if not found:
     raise FileNotFoundError(f"{log_dir}: no dualpilot log segments (rlog.NNN.zst)")
   return found
-
-
-def _one_frame(data: bytes, pos: int) -> tuple[bytes, int] | None:
-  """The zstd frame at `pos` decompressed, and where it ends; None when it is damaged or cut off."""
-  try:
-    dobj = zstd.ZstdDecompressor().decompressobj()
-    out = dobj.decompress(data[pos:])
-  except zstd.ZstdError:
-    return None
-  if not dobj.eof:
-    return None
-  return out, len(data) - len(dobj.unused_data)
-
-
-def decompress_frames(data: bytes, damage: Damage) -> Iterator[bytes]:
-  """Every intact zstd frame of `data`; damaged stretches are skipped up to the next intact frame."""
-  pos = 0
-  while pos < len(data):
-    got = _one_frame(data, pos) if data.startswith(ZSTD_MAGIC, pos) else None
-    if got is not None:
-      yield got[0]
-      pos = got[1]
-      continue
-    nxt = data.find(ZSTD_MAGIC, pos + 1)
-    while nxt != -1 and _one_frame(data, nxt) is None:  # a magic inside damaged bytes is no frame
-      nxt = data.find(ZSTD_MAGIC, nxt + 1)
-    end = len(data) if nxt == -1 else nxt
-    damage.frames_skipped += 1
-    damage.bytes_skipped += end - pos
-    damage.notes.append(f"bytes {pos}-{end} damaged or cut off" + ("" if nxt == -1 else "; resumed at the next intact frame"))
-    pos = end
 
 
 def split_events(raw: bytes, damage: Damage) -> Iterator[Any]:
@@ -94,9 +71,21 @@ def split_events(raw: bytes, damage: Damage) -> Iterator[Any]:
 
 
 def read_segment(path: Path, damage: Damage | None = None) -> Iterator[Any]:
+  """One log file's Events: zstd frames (dualpilot's segments, openpilot's rlog.zst), bzip2
+  (older openpilot routes) or raw (openpilot's uncompressed rlog)."""
   damage = Damage() if damage is None else damage
-  for raw in decompress_frames(path.read_bytes(), damage):
-    yield from split_events(raw, damage)
+  data = path.read_bytes()
+  if data.startswith(b"BZh"):
+    try:
+      data = bz2.decompress(data)
+    except (OSError, ValueError) as e:
+      damage.bytes_skipped, damage.notes = len(data), [f"not readable bzip2 ({e})"]
+      data = b""
+  if data.startswith(ZSTD_MAGIC):
+    for raw in decompress_frames(data, damage):
+      yield from split_events(raw, damage)
+  else:
+    yield from split_events(data, damage)
   if damage:
     first = damage.notes[0] if damage.notes else ""
     print(f"logreader: {path.name}: skipped {damage.bytes_skipped} damaged bytes ({damage.frames_skipped} frames) and "
@@ -104,8 +93,9 @@ def read_segment(path: Path, damage: Damage | None = None) -> Iterator[Any]:
 
 
 def read_log(log_dir: str | Path, services: Iterable[str] | None = None) -> Iterator[Any]:
+  """Every Event of a log (see log_files for what `log_dir` may be), of `services` when given."""
   wanted = set(services) if services is not None else None
-  for seg in segments(log_dir):
+  for seg in log_files(log_dir):
     for ev in read_segment(seg):
       if wanted is None or ev.which() in wanted:
         yield ev
