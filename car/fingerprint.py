@@ -13,7 +13,8 @@ from collections.abc import Iterable, Iterator
 
 from opendbc.car import CanData
 from opendbc.car.car_helpers import can_fingerprint
-from opendbc.car.fingerprints import all_legacy_fingerprint_cars
+from opendbc.car.fingerprints import MIGRATION, all_legacy_fingerprint_cars
+from opendbc.car.values import PLATFORMS
 
 from car.interface import CarError
 
@@ -58,3 +59,12 @@ def identify(frames: Iterable[tuple[float, int, bytes, int]], source: str = "the
                    f"{len(all_legacy_fingerprint_cars())} GM and comma body platforms; other brands are told apart "
                    f"by firmware versions, which a log does not carry): name the car with --car, e.g. --car TOYOTA_RAV4")
   return str(car)
+
+
+def platform_of(fingerprint: str, source: str = "the route") -> str:
+  """A logged carParams.carFingerprint as today's opendbc platform: older routes name their car
+  the old way ("TOYOTA RAV4 2017"), which opendbc's MIGRATION maps."""
+  name = str(MIGRATION.get(fingerprint, fingerprint))
+  if name not in PLATFORMS:
+    raise CarError(f"{source}: carFingerprint {fingerprint!r} is no opendbc platform this version knows: pass --car PLATFORM")
+  return name

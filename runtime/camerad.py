@@ -6,6 +6,8 @@ realtime: frames are paced by the drive's own frame times / --speed, whatever th
 lockstep: frame N+1 is published only once the merged `modelV2` of frame N arrived (or a
 timeout passed, which is counted). At the end, `cameraReplayState.done` says so, and camerad
 exits 0. Undecodable frames are skipped and reported; their frameIds stay unused downstream.
+An openpilot route is replayed with the frame times it logged, and its logged liveCalibration
+is published as the drive reaches it (the models warp with it).
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
 from runtime.lib.log_can import LogCan
+from runtime.lib.route import Route, open_drive
 
 DAEMON = "camerad"
 STREAM = "road"
@@ -28,7 +31,7 @@ STREAM = "road"
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog="camerad", description=__doc__)
-  p.add_argument("--drive", required=True, help="comma2k19-layout segment folder")
+  p.add_argument("--drive", required=True, help="comma2k19-layout segment folder, or an openpilot route's segment folder")
   p.add_argument("--speed", type=float, default=1.0, help="replay speed in realtime mode")
   p.add_argument("--lockstep", action="store_true", help="wait for each frame's merged modelV2")
   p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for modelV2 in lockstep")
@@ -46,7 +49,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 class Replay:
-  def __init__(self, seg: Segment, args: argparse.Namespace):
+  def __init__(self, seg: Segment | Route, args: argparse.Namespace):
     self.seg, self.args = seg, args
     times = seg.frame_times
     self.origin = int((times < times[0] + args.start - 1e-3).sum())  # 1 ms: frame times jitter
@@ -54,7 +57,8 @@ class Replay:
     self.first = max(self.origin, args.first_frame)  # the drive's schedule still starts at `origin`
     self.late = 0  # realtime frames a restart made too late to show
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
-    self.pm = PubMaster(["roadCameraBuffer", "roadCameraState", "cameraReplayState"])
+    self.pm = PubMaster(["roadCameraBuffer", "roadCameraState", "cameraReplayState", "liveCalibration"])
+    self.calibrations = list(seg.log.calibrations) if isinstance(seg, Route) else []
     self.sm = SubMaster(["modelV2"]) if args.lockstep else None
     self.sent = self.skipped = self.timeouts = 0
     self.errors: list[str] = []
@@ -71,6 +75,16 @@ class Replay:
       for f, (a, d, b) in zip(msg.can, frames, strict=True):
         f.address, f.dat, f.src = a, d, b
       pm.send("can", msg)
+
+  def publish_calibration(self, t_drive: float, t0_mono: int, t0_drive: float) -> None:
+    """The route's logged calibration up to drive time t, stamped on the drive's clock."""
+    while self.calibrations and self.calibrations[0].t <= t_drive:
+      c = self.calibrations.pop(0)
+      msg = new_message("liveCalibration")
+      msg.logMonoTime = t0_mono + max(0, int((c.t - t0_drive) / self.args.speed * 1e9))
+      cal = msg.liveCalibration
+      cal.rpyCalib, cal.calStatus = list(c.rpy), "calibrated" if c.calibrated else "uncalibrated"
+      self.pm.send("liveCalibration", msg)
 
   def can_realtime(self, t0_mono: int, t0_drive: float) -> None:
     pm = PubMaster(["can"])  # its own socket: ZeroMQ sockets stay in one thread
@@ -146,6 +160,7 @@ class Replay:
         sof = time.monotonic_ns()
         if can_pm is not None:  # lockstep: the CAN logged up to this frame goes first
           self.publish_can(can_pm, float(times[fid]), t0_mono, t0_drive)
+      self.publish_calibration(float(times[fid]), t0_mono, t0_drive)
       self.announce(fid, sof, float(times[fid]), *self.server.send(frame.y, frame.uv, fid, sof))
       self.sent += 1
       self.last_frame_id = fid
@@ -169,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
   args = parse_args(argv)
   try:
-    seg = Segment(args.drive)
+    seg = open_drive(args.drive)
     if not seg.has_video():
       raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {args.drive}`")
     replay = Replay(seg, args)

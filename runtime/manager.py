@@ -346,6 +346,7 @@ class Manager:
     passed its deadline, 128 + the signal when stopped by one. The log is kept in every case."""
     cfg = self.cfg
     cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / "run.json").write_text(cfg.to_json())
     self.stderr_dir.mkdir(exist_ok=True)
     os.environ[NAMESPACE_ENV] = self.namespace
     runtime_dir(self.namespace)

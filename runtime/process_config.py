@@ -12,6 +12,8 @@ manager kills a hung process and restarts it.
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +45,10 @@ class RunConfig:
   @property
   def log_dir(self) -> Path:
     return self.out / "log"
+
+  def to_json(self) -> str:
+    """The run's configuration as the manager records it in OUT/run.json (what drive, which models)."""
+    return json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(self).items()}, indent=1)
 
   def drive_deadline(self) -> float:
     """How long the drive may take before the run is stopped as stuck: realtime, its length at

@@ -4,6 +4,7 @@ process that loads both.
 
   python -m tests.cereal_client can OUT FRAMES_JSON    an rlog of CAN interleaved with other services
   python -m tests.cereal_client filled OUT SERVICES    an rlog of one filled event per service; prints them
+  python -m tests.cereal_client route OUT SPEC_JSON    a route segment's rlog, as a device logs one
   python -m tests.cereal_client read FILE...           openpilot's LogReader on a log; prints its events
 
 Printed events are JSON lines `[which, valid, payload as a dict or a list of them]` (bytes as hex).
@@ -66,9 +67,64 @@ def write_filled(out: str, services: list[str]) -> None:
     print(dump(e))
 
 
+def write_route(out: str, spec: dict) -> None:
+  """An rlog interleaved as a device logs it: initData and carParams first, then by time the CAN
+  in 10 ms batches, and for each camera frame its roadCameraState, roadEncodeIdx and openpilot's
+  modelV2 (the plan `spec["plan_y"]` m to the side); liveCalibration at 4 Hz. SPEC_JSON names a
+  file: frame_times and CAN [(t, address, hex, bus)] on the drive's clock (s), fingerprint, rpy."""
+  t0 = spec["frame_times"][0] - 100.0  # the drive's clock minus 100 s: logMonoTime
+  ns = lambda t: int((t - t0) * 1e9)  # noqa: E731
+  timed = []
+  init = log.Event.new_message(logMonoTime=ns(spec["frame_times"][0] - 1.0), valid=True)
+  init.init("initData").dongleId = "0123456789abcdef"
+  cp = log.Event.new_message(logMonoTime=ns(spec["frame_times"][0] - 0.9), valid=True)
+  if spec.get("fingerprint"):
+    cp.init("carParams").carFingerprint = spec["fingerprint"]
+    timed.append(cp)
+  timed.insert(0, init)
+  batch: list = []
+  for t, address, dat, bus in spec["can"]:
+    if batch and t >= batch[0][0] + 0.01:
+      timed.append(_can_event(batch, ns(batch[-1][0])))
+      batch = []
+    batch.append((t, address, dat, bus))
+  if batch:
+    timed.append(_can_event(batch, ns(batch[-1][0])))
+  for k, t in enumerate(spec["frame_times"]):
+    fid, sof = 1000 + k, ns(t)
+    cam = log.Event.new_message(logMonoTime=sof + 2_000_000, valid=True)
+    cam.init("roadCameraState").frameId, cam.roadCameraState.timestampSof = fid, sof
+    enc = log.Event.new_message(logMonoTime=sof + 3_000_000, valid=True)
+    e = enc.init("roadEncodeIdx")
+    e.frameId, e.type, e.segmentId, e.encodeId, e.timestampSof, e.timestampEof = fid, "fullHEVC", k, k, sof, sof + 1_000_000
+    md = log.Event.new_message(logMonoTime=sof + 40_000_000, valid=True)
+    m = md.init("modelV2")
+    m.frameId = fid
+    pos = m.init("position")
+    pos.x, pos.y, pos.z = [float(i) for i in range(33)], [spec["plan_y"]] * 33, [0.0] * 33
+    timed += [cam, enc, md]
+    if k % 5 == 0:
+      cal = log.Event.new_message(logMonoTime=sof + 1_000_000, valid=True)
+      cal.init("liveCalibration").rpyCalib, cal.liveCalibration.calStatus = spec["rpy"], "calibrated"
+      timed.append(cal)
+  timed.sort(key=lambda e: e.logMonoTime)
+  with open(out, "wb") as fh:
+    fh.write(b"".join(e.to_bytes() for e in timed))
+
+
+def _can_event(frames: list, mono: int):
+  e = log.Event.new_message(logMonoTime=mono, valid=True)
+  for f, (_, address, dat, bus) in zip(e.init("can", len(frames)), frames, strict=True):
+    f.address, f.dat, f.src = address, bytes.fromhex(dat), bus
+  return e
+
+
 def main(argv: list[str]) -> None:
   if argv[0] == "can":
     write_can(argv[1], json.loads(argv[2]))
+  elif argv[0] == "route":
+    with open(argv[2]) as f:
+      write_route(argv[1], json.load(f))
   elif argv[0] == "filled":
     write_filled(argv[1], json.loads(argv[2]))
   else:

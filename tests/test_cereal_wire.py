@@ -18,13 +18,13 @@ from typing import Any
 import capnp
 import zstandard
 
+from msgs.logreader import read_log
 from msgs.messaging import LIST_SERVICES, new_message
 from msgs.schema import log
 from msgs.services import SERVICES
 from runtime.loggerd import Logger
 from tests.conftest import REPO
 from tests.schema_fill import fill
-from tools.lib.logreader import read_log
 
 CUSTOM = {f.proto.name: int(f.proto.ordinal.explicit) for f in log.Event.schema.fields.values()
           if 107 <= f.proto.ordinal.explicit <= 116 or 136 <= f.proto.ordinal.explicit <= 145}

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from common.video import decode_nv12
+from msgs.logreader import read_log
 from msgs.messaging import PubMaster, SubMaster, decode_event, ipc_dir, new_message, sub_sock
 from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR
@@ -33,7 +34,6 @@ from tests.test_models import _drive_daemon
 from tests.test_pandad import listener, lka, pandad, sendcan_msg
 from tests.test_run import make_config
 from tools.lib import netns as netns_lib
-from tools.lib.logreader import read_log
 from tools.run import choose_can
 
 CONFIG_ERROR = 78  # sysexits' EX_CONFIG: what a daemon exits with when its inputs are wrong
@@ -290,7 +290,7 @@ def test_loggerd_records_one_message_of_every_logged_service(tmp_path):
 
 
 def test_segments_are_read_in_number_order_past_999(tmp_path):
-  from tools.lib.logreader import segments
+  from msgs.logreader import segments
   for name in ("rlog.1000.zst", "rlog.999.zst", "rlog.001.zst", "rlog.notes.zst", "rlog.zst"):
     (tmp_path / name).touch()
   assert [p.name for p in segments(tmp_path)] == ["rlog.001.zst", "rlog.999.zst", "rlog.1000.zst"]

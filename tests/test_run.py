@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from common.comma2k19 import Segment
+from msgs.logreader import read_log, segments
 from msgs.messaging import PubMaster, new_message
 from msgs.services import SERVICES
 from runtime.manager import Manager
 from runtime.process_config import RunConfig
 from tests.conftest import REPO
 from tests.test_cereal_wire import cereal, cereal_name
-from tools.lib.logreader import read_log, segments
 from tools.report import analyse, write_report
 from tools.run import choose_can
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from common.comma2k19 import DriveError, Segment, paper_future_trajectory
-from tools.lib.logreader import read_log
+from msgs.logreader import read_log
 from tools.lib.metrics import AP_THRESHOLDS, RANGES, comfort, imitation, imitation_paper, plan_distance, range_name
 
 SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merged": "modelV2"}

@@ -73,7 +73,7 @@ def show(msg, as_json: bool) -> None:
 
 
 def print_log(args: argparse.Namespace) -> int:
-  from tools.lib.logreader import read_log
+  from msgs.logreader import read_log
   members = set(log.Event.schema.union_fields)
   unknown = [s for s in args.services if s not in members]
   if unknown:

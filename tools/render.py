@@ -16,10 +16,10 @@ import cv2
 import numpy as np
 
 from common.comma2k19 import DriveError, Segment
+from msgs.logreader import read_log
 from runtime.lib.camera import CAMERA_HEIGHT, FULL_H, FULL_W, project_device_points
 from runtime.lib.preprocess import nv12_to_bgr
 from tools.eval import plan_points
-from tools.lib.logreader import read_log
 
 PANEL_W = 400
 BEV_RANGE_X, BEV_RANGE_Y = 100.0, 20.0  # m ahead, m to each side

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from msgs.logreader import read_log
 from msgs.services import SERVICES
 from tools.lib.latency import HOPS, hop_latencies, pct
-from tools.lib.logreader import read_log
 
 HOP_LABELS = {"modelV2Supercombo": "EOF -> modelV2Supercombo", "deepdivePlan": "EOF -> deepdivePlan",
               "modelV2": "EOF -> merged modelV2", "carControl": "EOF -> carControl", "sendcan": "EOF -> sendcan",
@@ -77,6 +77,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
            "plan_age_ms": pct(p.planAgeNs / 1e6 for p in provenance)}
 
   latency = hop_latencies(events, eof)
+  logged = logged_model(run_dir, events["modelV2Supercombo"])
   processes = {}
   if events["managerState"]:
     for p in events["managerState"][-1].managerState.processes:
@@ -91,13 +92,41 @@ def analyse(run_dir: Path) -> dict[str, Any]:
     "mode": str(provenance[-1].mode) if provenance else None,
     "lockstep": bool(replay.lockstep) if replay else None,
     "frames_skipped_undecodable": int(replay.framesSkipped) if replay else None,
-    "services": services, "models": models, "merge": merge,
+    "services": services, "models": models, "merge": merge, "logged_model": logged,
     "latency_ms": {h: pct(v) for h, v in latency.items()},
     "processes": processes,
     "_timeline": {"eof": eof, "supercombo": sorted({e.modelV2Supercombo.frameId for e in events["modelV2Supercombo"]}),
                   "deepdive": sorted({e.deepdivePlan.frameId for e in events["deepdivePlan"]}),
                   "merged": [(p.frameId, str(p.source)) for p in provenance], "latency": latency},
   }
+
+
+def logged_model(run_dir: Path, ours: list) -> dict | None:
+  """When the run's drive is an openpilot route that logged openpilot's own modelV2: per frame, how
+  far our Supercombo's plan is from it (mean over the 33 points; lateral alone, and in 3-D) — a
+  process-replay check for whoever runs the route's own model file."""
+  cfg = run_dir / "run.json"
+  if not cfg.exists():
+    return None
+  from common.comma2k19 import DriveError
+  from runtime.lib.route import Route, open_drive
+  try:
+    drive = open_drive(json.loads(cfg.read_text())["drive"])
+  except (DriveError, OSError, KeyError, ValueError):  # the drive moved or is unreadable now: the report goes on
+    return None
+  if not isinstance(drive, Route) or not drive.log.plans:
+    return None
+  lateral, distance = [], []
+  for e in ours:
+    md = e.modelV2Supercombo
+    k = md.frameId
+    theirs = drive.log.plans.get(int(drive.camera_frame_ids[k])) if k < len(drive.camera_frame_ids) else None
+    if theirs is None or len(md.position.x) != 33:
+      continue
+    mine = np.stack([md.position.x, md.position.y, md.position.z], 1)
+    lateral.append(float(np.abs(mine[:, 1] - theirs[:, 1]).mean()))
+    distance.append(float(np.linalg.norm(mine - theirs, axis=1).mean()))
+  return {"frames": len(distance), "lateral_m": pct(lateral), "distance_m": pct(distance)}
 
 
 def public(report: dict) -> dict:
@@ -127,6 +156,10 @@ def summary_text(r: dict) -> str:
       lines.append(f"\nmodelV2: {mg['count']} (no planProvenance: not merged by dualpilot)")
     else:
       lines.append(f"\nmerged plans: {mg['count']} ({src}); same frame as Supercombo: {100 * mg['same_frame_fraction']:.1f}%")
+  lg = r.get("logged_model")
+  if lg and lg["frames"]:
+    lines.append(f"\nSupercombo vs the route's logged modelV2 ({lg['frames']} frames): mean distance "
+                 f"{_fmt_pct(lg['distance_m'], 'm')}; lateral {_fmt_pct(lg['lateral_m'], 'm')}")
   lines.append("\nlatency per hop")
   for h in HOPS:
     lines.append(f"  {HOP_LABELS[h]:<28}{_fmt_pct(r['latency_ms'].get(h))}")

@@ -1,4 +1,5 @@
-"""`dualpilot run --drive SEG --out DIR`: the whole stack against a logged drive, then its report."""
+"""`dualpilot run --drive SEG --out DIR`: the whole stack against a logged drive (a comma2k19-layout
+segment, or an openpilot route's segment folder with its rlog and fcamera.hevc), then its report."""
 from __future__ import annotations
 
 import argparse
@@ -10,6 +11,7 @@ from car.interface import DEFAULT_CAR, CarError, CarInterface
 from common.comma2k19 import DriveError, Segment
 from common.video import probe_video
 from runtime.lib.merge import MODES
+from runtime.lib.route import Route, open_drive
 from runtime.process_config import RunConfig
 from tools.lib.argtypes import non_negative_float, positive_float, positive_int
 
@@ -17,15 +19,16 @@ UDP_GROUP = "udp_multicast:239.74.163.2"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-  p.add_argument("--drive", type=Path, default=None, help="comma2k19-layout segment with video (default: the bundled drive)")
+  p.add_argument("--drive", type=Path, default=None, help="comma2k19-layout segment with video, or an openpilot route's "
+                 "segment folder (rlog + fcamera.hevc) (default: the bundled drive)")
   p.add_argument("--out", type=Path, required=True, help="folder for the log, the report and its plots")
   p.add_argument("--mode", choices=MODES, default="dual")
   timing = p.add_mutually_exclusive_group()
   timing.add_argument("--lockstep", action="store_true", help="no frame lost: each frame waits for the last one's plan")
   timing.add_argument("--speed", type=positive_float, default=1.0, help="realtime replay speed")
   p.add_argument("--can", default="auto", help="auto | log | socketcan:vcan0 | udp_multicast:GROUP")
-  p.add_argument("--car", default="auto", help="opendbc platform; auto: the drive's CAR file, else what its CAN "
-                 "fingerprints as (opendbc's CAN fingerprints)")
+  p.add_argument("--car", default="auto", help="opendbc platform; auto: the drive's CAR file or a route's logged "
+                 "carParams, else what its CAN fingerprints as (opendbc's CAN fingerprints)")
   p.add_argument("--supercombo", type=Path, default=None, help="supercombo.onnx (default: full stand-in)")
   p.add_argument("--deepdive", type=Path, default=None, help="deepdive.onnx (default: full stand-in)")
   p.add_argument("--seconds", type=positive_float, default=None)
@@ -40,7 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def resolve(args: argparse.Namespace) -> RunConfig:
   from tools.lib.cache import default_drive, stand_in_models
   drive = args.drive or default_drive()
-  seg = Segment(drive)
+  seg = open_drive(drive)
   if not seg.has_video():
     raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {drive}`")
   probe_video(seg.video_path)
@@ -57,9 +60,15 @@ def resolve(args: argparse.Namespace) -> RunConfig:
   return cfg
 
 
-def auto_car(seg: Segment, drive: Path) -> str:
-  """The drive's CAR file, else the platform its CAN fingerprints as (one line asking for --car
-  when it cannot be told); a drive without CAN drives no car, and controlsd runs as DEFAULT_CAR."""
+def auto_car(seg: Segment | Route, drive: Path) -> str:
+  """The drive's CAR file or a route's logged carParams, else the platform its CAN fingerprints as
+  (one line asking for --car when it cannot be told); a drive without CAN drives no car, and
+  controlsd runs as DEFAULT_CAR."""
+  from car.fingerprint import platform_of
+  if isinstance(seg, Route):
+    if seg.car is None:
+      raise CarError(f"{seg.log_path}: no carParams in the route's log, so its car is unknown: pass --car PLATFORM")
+    return platform_of(seg.car, str(seg.log_path))
   if seg.car:
     return seg.car
   if not seg.has_can():
@@ -98,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
   from tools.report import print_summary, write_report
   try:
     cfg = resolve(args)
-    want_ns, why = choose_can(cfg, args.can, Segment(cfg.drive).has_can())
+    want_ns, why = choose_can(cfg, args.can, open_drive(cfg.drive).has_can())
   except (DriveError, CarError) as e:
     print(f"run: {e}", file=sys.stderr)
     return 1

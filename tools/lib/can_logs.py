@@ -22,7 +22,7 @@ import numpy as np
 
 from common.comma2k19 import DriveError, Segment
 from common.paths import log_segment_index
-from tools.lib.logreader import read_log, read_segment, route_log, segments
+from msgs.logreader import read_log, read_segment, route_log, segments
 
 
 @dataclass(frozen=True)
