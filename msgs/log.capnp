@@ -64,7 +64,8 @@ struct Event {
     pandaStates @81 :List(PandaState);
     navInstruction @82 :AnyPointer; navRoute @83 :AnyPointer; navThumbnail @84 :AnyPointer;
     errorLogMessage @85 :AnyPointer; roadEncodeData @86 :AnyPointer; driverEncodeData @87 :AnyPointer;
-    wideRoadEncodeData @88 :AnyPointer; qRoadEncodeData @89 :AnyPointer; qRoadEncodeIdx @90 :AnyPointer;
+    wideRoadEncodeData @88 :AnyPointer; qRoadEncodeData @89 :AnyPointer;
+    qRoadEncodeIdx @90 :EncodeIndex;
     gnssMeasurements @91 :AnyPointer; driverStateV2 @92 :AnyPointer; userFlag @93 :AnyPointer;
     liveTorqueParameters @94 :AnyPointer; magnetometer @95 :AnyPointer; lightSensor @96 :AnyPointer;
     temperatureSensor @97 :AnyPointer; accelerometer @98 :AnyPointer; gyroscope @99 :AnyPointer;

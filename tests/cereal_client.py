@@ -71,7 +71,8 @@ def write_route(out: str, spec: dict) -> None:
   """An rlog interleaved as a device logs it: initData and carParams first, then by time the CAN
   in 10 ms batches, and for each camera frame its roadCameraState, roadEncodeIdx and openpilot's
   modelV2 (the plan `spec["plan_y"]` m to the side); liveCalibration at 4 Hz. SPEC_JSON names a
-  file: frame_times and CAN [(t, address, hex, bus)] on the drive's clock (s), fingerprint, rpy."""
+  file: frame_times and CAN [(t, address, hex, bus)] on the drive's clock (s), fingerprint, rpy,
+  and qcamera (index the frames as qcamera.ts's, qRoadEncodeIdx, instead of fcamera.hevc's)."""
   t0 = spec["frame_times"][0] - 100.0  # the drive's clock minus 100 s: logMonoTime
   ns = lambda t: int((t - t0) * 1e9)  # noqa: E731
   timed = []
@@ -95,8 +96,9 @@ def write_route(out: str, spec: dict) -> None:
     cam = log.Event.new_message(logMonoTime=sof + 2_000_000, valid=True)
     cam.init("roadCameraState").frameId, cam.roadCameraState.timestampSof = fid, sof
     enc = log.Event.new_message(logMonoTime=sof + 3_000_000, valid=True)
-    e = enc.init("roadEncodeIdx")
-    e.frameId, e.type, e.segmentId, e.encodeId, e.timestampSof, e.timestampEof = fid, "fullHEVC", k, k, sof, sof + 1_000_000
+    e = enc.init("qRoadEncodeIdx" if spec.get("qcamera") else "roadEncodeIdx")
+    e.frameId, e.segmentId, e.encodeId, e.timestampSof, e.timestampEof = fid, k, k, sof, sof + 1_000_000
+    e.type = "qcameraH264" if spec.get("qcamera") else "fullHEVC"
     md = log.Event.new_message(logMonoTime=sof + 40_000_000, valid=True)
     m = md.init("modelV2")
     m.frameId = fid

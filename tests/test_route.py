@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import av
+import cv2
 import numpy as np
 import pytest
 import zstandard
@@ -24,12 +26,13 @@ RPY = [0.0, 0.03, -0.02]
 PLAN_Y = 0.75  # m: openpilot's logged plan runs this far to the side
 
 
-def make_route(folder: Path, drive: Path, fingerprint: str | None = "TOYOTA RAV4 2017", video: bool = True) -> Path:
+def make_route(folder: Path, drive: Path, fingerprint: str | None = "TOYOTA RAV4 2017", video: str | None = "fcamera") -> Path:
   folder.mkdir(parents=True)
   car = CarInterface("TOYOTA_RAV4")
   seg = Segment(drive)
   can = [(r.t, r.address, car.pad(r.address, r.data, r.bus % 128).hex(), r.bus) for r in read_can_log(drive)]
-  spec = {"frame_times": seg.frame_times.tolist(), "can": can, "fingerprint": fingerprint, "rpy": RPY, "plan_y": PLAN_Y}
+  spec = {"frame_times": seg.frame_times.tolist(), "can": can, "fingerprint": fingerprint, "rpy": RPY, "plan_y": PLAN_Y,
+          "qcamera": video == "qcamera"}
   (folder / "spec.json").write_text(json.dumps(spec))
   subprocess.run([sys.executable, "-m", "tests.cereal_client", "route", str(folder / "rlog"), str(folder / "spec.json")],
                  cwd=REPO, check=True)
@@ -37,9 +40,25 @@ def make_route(folder: Path, drive: Path, fingerprint: str | None = "TOYOTA RAV4
   raw = folder / "rlog"
   (folder / "rlog.zst").write_bytes(zstandard.ZstdCompressor(level=10).compress(raw.read_bytes()))  # as openpilot stores it
   raw.unlink()
-  if video:
+  if video == "fcamera":
     shutil.copy(seg.video_path, folder / "fcamera.hevc")
+  elif video == "qcamera":
+    write_qcamera(seg, folder / "qcamera.ts")
   return folder
+
+
+def write_qcamera(seg: Segment, out: Path) -> None:
+  """The drive's video as a device uploads it with its qlog: H.264 in MPEG-TS at 526x330."""
+  with av.open(str(out), mode="w", format="mpegts") as container:
+    stream = container.add_stream("libx264", rate=20)
+    stream.width, stream.height, stream.pix_fmt = 526, 330, "yuv420p"
+    for f in seg.frames():
+      small = cv2.resize(f.y, (526, 330), interpolation=cv2.INTER_AREA)
+      yuv = np.concatenate([small, np.full((330 // 2 * 2 // 2, 526), 128, np.uint8)])  # gray chroma
+      for packet in stream.encode(av.VideoFrame.from_ndarray(yuv, format="yuv420p")):
+        container.mux(packet)
+    for packet in stream.encode():
+      container.mux(packet)
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +106,23 @@ def test_a_route_runs_in_lockstep_with_its_frames_can_car_and_calibration(route,
   ("unknown car", "carFingerprint 'MYSTERY CAR 2031' is no opendbc platform"),
 ])
 def test_a_bad_route_gets_one_line(tmp_path, synth_drive_10s, case, expected):
-  folder = make_route(tmp_path / "2024-01-01--12-00-00--1", synth_drive_10s, video=case != "no camera",
+  folder = make_route(tmp_path / "2024-01-01--12-00-00--1", synth_drive_10s, video=None if case == "no camera" else "fcamera",
                       fingerprint={"no carParams": None, "unknown car": "MYSTERY CAR 2031"}.get(case, "TOYOTA_RAV4"))
   r = cli("run", "--drive", str(folder), "--lockstep", "--out", str(tmp_path / "run"), "--quiet")
   lines = r.stderr.strip().splitlines()
   assert r.returncode == 1 and len(lines) == 1 and expected in lines[0] and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_qcamera_route_plays_its_small_video_scaled_up(tmp_path, synth_drive_10s, tiny_models):
+  folder = make_route(tmp_path / "2024-01-01--12-00-00--2", synth_drive_10s, video="qcamera")
+  from runtime.lib.route import Route
+  scaled, full = next(Route(folder).frames(10)), next(Segment(synth_drive_10s).frames(10))
+  assert scaled.index == 10 and scaled.y.shape == full.y.shape and scaled.uv.shape == full.uv.shape
+  assert np.abs(scaled.y.astype(float) - full.y).mean() < 8  # the same picture, blurred by the round trip
+  out = tmp_path / "run"
+  r = cli("run", "--drive", str(folder), "--lockstep", "--seconds", "3", "--out", str(out), "--supercombo",
+          str(tiny_models["supercombo"]), "--deepdive", str(tiny_models["deepdive"]))
+  assert r.returncode == 0, r.stderr
+  report = json.loads((out / "report.json").read_text())
+  assert report["frames"] == 60 and report["models"]["supercombo"]["processed"] == 60  # 3 s at 20 Hz
+  assert report["frames_skipped_undecodable"] == 0

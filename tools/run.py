@@ -46,7 +46,7 @@ def resolve(args: argparse.Namespace) -> RunConfig:
   seg = open_drive(drive)
   if not seg.has_video():
     raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {drive}`")
-  probe_video(seg.video_path)
+  seg.probe() if isinstance(seg, Route) else probe_video(seg.video_path)
   models = stand_in_models("full") if args.supercombo is None or args.deepdive is None else {}
   car = auto_car(seg, drive) if args.car == "auto" else args.car
   CarInterface(car)  # an unknown car fails here, in one line

@@ -1,5 +1,6 @@
-"""An openpilot route's segment folder as a drive: its road camera video (fcamera.hevc), the
-times the route logged for each of its frames (roadEncodeIdx, else roadCameraState), its CAN,
+"""An openpilot route's segment folder as a drive: its road camera video (fcamera.hevc, else the
+small qcamera.ts scaled up to the camera's size), the times the route logged for each of its
+frames (roadEncodeIdx / qRoadEncodeIdx, else roadCameraState), its CAN,
 its car (carParams), its calibration (liveCalibration) and openpilot's own plans (modelV2), all
 from its rlog (or qlog). It offers what camerad and the run need of a comma2k19 Segment.
 
@@ -12,14 +13,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 
 from common.comma2k19 import DriveError, RawCan, Segment, VideoFrame
-from common.video import decode_nv12
+from common.video import decode_nv12, probe_video
 from msgs.logreader import read_log, route_log
 from runtime.lib.camera import FULL_H, FULL_W
 
 CAMERA_FILE = "fcamera.hevc"  # the road camera at full rate and size (EON / comma two: 1164x874)
+QCAMERA_FILE = "qcamera.ts"   # the same camera, H.264 at 526x330, as uploaded with qlogs
 
 
 @dataclass
@@ -32,7 +35,8 @@ class Calibration:
 @dataclass
 class RouteLog:
   """What a drive needs from a route's log, read once."""
-  frames: dict[int, tuple[int, int]] = field(default_factory=dict)      # video index -> (camera frameId, SOF ns)
+  frames: dict[int, tuple[int, int]] = field(default_factory=dict)      # fcamera index -> (camera frameId, SOF ns)
+  qframes: dict[int, tuple[int, int]] = field(default_factory=dict)     # qcamera index -> (camera frameId, SOF ns)
   camera_states: list[tuple[int, int]] = field(default_factory=list)     # (frameId, SOF ns) of roadCameraState
   can: list[tuple[float, int, bytes, int]] = field(default_factory=list)
   fingerprint: str | None = None
@@ -42,13 +46,14 @@ class RouteLog:
 
 def read_route_log(path: Path) -> RouteLog:
   out = RouteLog()
-  wanted = {"roadEncodeIdx", "roadCameraState", "can", "carParams", "liveCalibration", "modelV2"}
+  wanted = {"roadEncodeIdx", "qRoadEncodeIdx", "roadCameraState", "can", "carParams", "liveCalibration", "modelV2"}
   for ev in read_log(path, wanted):
     which = ev.which()
-    if which == "roadEncodeIdx":
-      e = ev.roadEncodeIdx
-      if str(e.type) == "fullHEVC":
-        out.frames[e.segmentId] = (e.frameId, e.timestampSof)
+    if which in ("roadEncodeIdx", "qRoadEncodeIdx"):
+      e = getattr(ev, which)
+      index = {"fullHEVC": out.frames, "qcameraH264": out.qframes}.get(str(e.type))
+      if index is not None:
+        index[e.segmentId] = (e.frameId, e.timestampSof)
     elif which == "roadCameraState":
       out.camera_states.append((ev.roadCameraState.frameId, ev.roadCameraState.timestampSof))
     elif which == "can":
@@ -74,11 +79,13 @@ class Route:
     self.log_path = route_log(self.path)
     if self.log_path is None:
       raise DriveError(f"{self.path}: no rlog or qlog in this folder: not an openpilot route segment")
-    if not self.video_path.exists():
-      raise DriveError(f"{self.path}: no {CAMERA_FILE}: download the road camera with the route "
+    self.video_path = next((self.path / n for n in (CAMERA_FILE, QCAMERA_FILE) if (self.path / n).exists()), None)
+    if self.video_path is None:
+      raise DriveError(f"{self.path}: no {CAMERA_FILE} (or {QCAMERA_FILE}): download the road camera with the route "
                        f"(the log alone has no frames to replay)")
     self.log = read_route_log(self.log_path)
-    indexed = [self.log.frames[k] for k in sorted(self.log.frames)]
+    frames = self.log.frames if self.video_path.name == CAMERA_FILE else self.log.qframes
+    indexed = [frames[k] for k in sorted(frames)]
     source = indexed if indexed else sorted(self.log.camera_states)  # frame k of the file is the k-th frame logged
     if not source:
       raise DriveError(f"{self.log_path}: no roadEncodeIdx and no roadCameraState: the frames' times are unknown")
@@ -86,10 +93,6 @@ class Route:
     self.frame_times = np.array([sof for _, sof in source], np.float64) / 1e9
     if (np.diff(self.frame_times) <= 0).any():
       raise DriveError(f"{self.log_path}: the logged frame times do not increase")
-
-  @property
-  def video_path(self) -> Path:
-    return self.path / CAMERA_FILE
 
   def has_video(self) -> bool:
     return self.video_path.exists()
@@ -111,9 +114,20 @@ class Route:
     return RawCan(np.array([f[0] for f in can], np.float64), np.array([f[1] for f in can], np.int64),
                   np.array([f[2] for f in can], "S64"), np.array([f[3] for f in can], np.int64))
 
+  def probe(self) -> None:
+    """Fail in one line, before a stack starts, when the camera file cannot be replayed."""
+    if self.video_path.name == QCAMERA_FILE:
+      next(decode_scaled(self.video_path), None)
+    else:
+      check_size(self.video_path)
+      probe_video(self.video_path)
+
   def frames(self, start: int = 0) -> Iterator[VideoFrame]:
-    check_size(self.video_path)
-    yield from decode_nv12(self.video_path, start)
+    if self.video_path.name == QCAMERA_FILE:
+      yield from decode_scaled(self.video_path, start)
+    else:
+      check_size(self.video_path)
+      yield from decode_nv12(self.video_path, start)
 
 
 def check_size(video: Path) -> None:
@@ -127,6 +141,31 @@ def check_size(video: Path) -> None:
   if (w, h) != (FULL_W, FULL_H) and w and h:
     raise DriveError(f"{video}: {w}x{h} frames; dualpilot replays the EON / comma two road camera "
                      f"({FULL_W}x{FULL_H}), as openpilot 0.8.10's Supercombo was trained on")
+
+
+def decode_scaled(video: Path, start: int = 0) -> Iterator[VideoFrame]:
+  """A qcamera.ts's frames in display order, scaled up to the road camera's size (qcamera is the
+  whole field of view, downscaled), as NV12."""
+  try:
+    container = av.open(str(video))
+  except (av.error.FFmpegError, OSError) as e:
+    raise DriveError(f"{video}: cannot open ({e})") from None
+  with container:
+    try:
+      for index, frame in enumerate(container.decode(video=0)):
+        if index >= start:
+          yield VideoFrame(index, *scaled_nv12(frame.to_ndarray(format="yuv420p"), frame.width, frame.height))
+    except av.error.FFmpegError as e:
+      raise DriveError(f"{video}: not a readable video ({e})") from None
+
+
+def scaled_nv12(planes: np.ndarray, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+  y = cv2.resize(planes[:h], (FULL_W, FULL_H), interpolation=cv2.INTER_LINEAR)
+  chroma = planes[h:].reshape(2, h // 2, w // 2)
+  uv = np.empty((FULL_H // 2, FULL_W), np.uint8)
+  for k in (0, 1):  # U into the even columns, V into the odd ones
+    uv[:, k::2] = cv2.resize(chroma[k], (FULL_W // 2, FULL_H // 2), interpolation=cv2.INTER_LINEAR)
+  return y, uv
 
 
 def open_drive(path: str | Path) -> Segment | Route:
