@@ -69,7 +69,7 @@ def write_filled(out: str, services: list[str]) -> None:
 
 def write_route(out: str, spec: dict) -> None:
   """An rlog interleaved as a device logs it: initData and carParams first, then by time the CAN
-  in 10 ms batches, and for each camera frame its roadCameraState, roadEncodeIdx and openpilot's
+  in 10 ms batches each with openpilot's carState, and for each camera frame its roadCameraState, roadEncodeIdx and openpilot's
   modelV2 (the plan `spec["plan_y"]` m to the side); liveCalibration at 4 Hz. SPEC_JSON names a
   file: frame_times and CAN [(t, address, hex, bus)] on the drive's clock (s), fingerprint, rpy,
   and qcamera (index the frames as qcamera.ts's, qRoadEncodeIdx, instead of fcamera.hevc's)."""
@@ -87,6 +87,9 @@ def write_route(out: str, spec: dict) -> None:
   for t, address, dat, bus in spec["can"]:
     if batch and t >= batch[0][0] + 0.01:
       timed.append(_can_event(batch, ns(batch[-1][0])))
+      cs = log.Event.new_message(logMonoTime=ns(batch[-1][0]) + 500_000, valid=True)
+      cs.init("carState").vEgo = -1.0  # openpilot's own carState: a replay must not take it for its own
+      timed.append(cs)
       batch = []
     batch.append((t, address, dat, bus))
   if batch:

@@ -85,6 +85,7 @@ def test_a_route_runs_in_lockstep_with_its_frames_can_car_and_calibration(route,
   v = np.array([e.carState.vEgo for e in events if e.which() == "carState"])
   # (the car speeds up from 8 to 20 m/s; how many steps a lockstep run takes is issue 14's)
   assert len(v) > 100 and abs(v[-1] - speed[-1]) < 0.3 and abs(v[v > 0].min() - speed[0]) < 0.3
+  assert (v >= 0).all()  # controlsd's own carState, none of the route's
   # the route's calibration reached the models: every liveCalibration logged before the last frame
   # (41 in the route, one a millisecond after every 5th frame), as logged
   cals = [e.liveCalibration for e in events if e.which() == "liveCalibration"]

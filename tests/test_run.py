@@ -94,7 +94,9 @@ def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, 
     first = next(e.roadCameraState for e in events if e.which() == "roadCameraState")
     drive_t0 = next(e.roadCameraBuffer.driveTime for e in events if e.which() == "roadCameraBuffer")
     times = {e.logMonoTime: e.canRecvTimes.recvMonoTime for e in events if e.which() == "canRecvTimes"}
-    got = np.array([t for e in events if e.which() == "can"
+    can = [e for e in events if e.which() == "can" and len(e.can)]
+    assert sum(e.logMonoTime not in times for e in can) <= 1  # the last one's times may miss the end of the log
+    got = np.array([t for e in can if e.logMonoTime in times
                     for f, t in zip(e.can, times[e.logMonoTime], strict=True) if f.src < 128])
     raw = Segment(synth_drive_10s).raw_can()
     logged = np.sort(raw.t[(raw.src < 128) & (raw.t >= drive_t0)])
