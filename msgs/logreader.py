@@ -15,6 +15,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+import capnp
+
 from common.paths import log_segment_index
 from common.zstd_frames import ZSTD_MAGIC, Damage, decompress_frames
 from msgs.messaging import MalformedMessage, decode_event, message_length
@@ -99,3 +101,19 @@ def read_log(log_dir: str | Path, services: Iterable[str] | None = None) -> Iter
     for ev in read_segment(seg):
       if wanted is None or ev.which() in wanted:
         yield ev
+
+
+def as_data(payload: Any) -> Any:
+  """A payload (struct or list of structs) as plain dicts and lists, without the AnyPointer slots
+  dualpilot declares only to keep cereal's layout (a reader of nothing, equal to nothing)."""
+  if hasattr(payload, "to_dict"):
+    return _plain(payload.to_dict())
+  return [_plain(p.to_dict()) for p in payload]
+
+
+def _plain(value: Any) -> Any:
+  if isinstance(value, dict):
+    return {k: _plain(v) for k, v in value.items() if not isinstance(v, capnp.lib.capnp._DynamicObjectReader)}
+  if isinstance(value, list):
+    return [_plain(v) for v in value]
+  return value

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+HOST = ("*",)  # the whole payload describes the host (pids, CPU time), not the drive
+
 
 @dataclass(frozen=True)
 class Service:
   frequency: float  # Hz the publisher aims for; 0 = event driven, no rate check
   logged: bool = True
+  # fields that measure wall-clock cost: the only ones two lockstep runs of a drive may differ in
+  timing: tuple[str, ...] = ()
 
 
 SERVICES: dict[str, Service] = {
@@ -23,19 +27,19 @@ SERVICES: dict[str, Service] = {
   "cameraReplayState": Service(1.),
   "liveCalibration": Service(4.),
   # models
-  "modelV2Supercombo": Service(20.),
-  "supercomboRun": Service(20.),
-  "deepdivePlan": Service(20.),
+  "modelV2Supercombo": Service(20., timing=("modelExecutionTime",)),
+  "supercomboRun": Service(20., timing=("preprocessTime",)),
+  "deepdivePlan": Service(20., timing=("modelExecutionTime", "preprocessTime")),
   "cameraOdometry": Service(20.),
   # planmerger
-  "modelV2": Service(20.),
-  "planProvenance": Service(20.),
+  "modelV2": Service(20., timing=("modelExecutionTime",)),
+  "planProvenance": Service(20., timing=("waitNs",)),
   # controlsd
   "carState": Service(100.),
   "carControl": Service(100.),
   "controlsState": Service(100.),
   "selfdriveState": Service(100.),
-  "controlsTrace": Service(100.),
+  "controlsTrace": Service(100., timing=("cumLagMs", "loopTimeMs")),
   "sendcan": Service(100.),
   # pandad
   "can": Service(100.),
@@ -43,6 +47,6 @@ SERVICES: dict[str, Service] = {
   "pandaStates": Service(10.),
   "pandaDebug": Service(10.),
   # manager
-  "managerState": Service(2.),
-  "processStats": Service(2.),
+  "managerState": Service(2., timing=HOST),
+  "processStats": Service(2., timing=HOST),
 }

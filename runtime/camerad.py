@@ -4,7 +4,8 @@ Frames go into the VisionIPC-like ring (stream "road"); `roadCameraBuffer` tells
 each one is, `roadCameraState` (cereal's FrameData) logs its timing.
 realtime: frames are paced by the drive's own frame times / --speed, whatever the consumers do.
 lockstep: frame N+1 is published only once the merged `modelV2` of frame N arrived (or a
-timeout passed, which is counted). At the end, `cameraReplayState.done` says so, and camerad
+timeout passed, which is counted); every time camerad publishes is the drive's own (its frame
+times, in ns), so a lockstep run does not depend on how fast the machine is. At the end, `cameraReplayState.done` says so, and camerad
 exits 0. Undecodable frames are skipped and reported; their frameIds stay unused downstream.
 An openpilot route is replayed with the frame times it logged, and its logged liveCalibration
 is published as the drive reaches it (the models warp with it).
@@ -66,35 +67,46 @@ class Replay:
     self.log_can = LogCan(seg, args.can_from_log) if args.can_from_log and seg.has_can() else None
     self.can_thread: threading.Thread | None = None
     self.stop = threading.Event()
+    self.t0_mono, self.t0_drive = 0, 0.0
 
-  def publish_can(self, pm: PubMaster, t_drive: float, t0_mono: int, t0_drive: float) -> None:
-    """Logged CAN up to drive time t, stamped on the drive's clock (its parsers judge timing by it)."""
+  def stamp(self, t_drive: float) -> int:
+    """The monotonic ns of drive time t: in lockstep the drive's clock itself; in realtime where
+    the replay's start put it, at its speed."""
+    if self.args.lockstep:
+      return int(round(t_drive * 1e9))
+    return self.t0_mono + int((t_drive - self.t0_drive) / self.args.speed * 1e9)
+
+  def publish_can(self, pm: PubMaster, t_drive: float) -> None:
+    """Logged CAN up to drive time t, stamped on the drive's clock (its parsers judge timing by it),
+    one `can` every 10 ms of drive time (empty when nothing was logged): controlsd's steps in lockstep."""
     for t_end, frames in self.log_can.batches_until(t_drive):
       msg = new_message("can", len(frames))
-      msg.logMonoTime = t0_mono + int((t_end - t0_drive) / self.args.speed * 1e9)
+      msg.logMonoTime = self.stamp(t_end)
       for f, (a, d, b) in zip(msg.can, frames, strict=True):
         f.address, f.dat, f.src = a, d, b
       pm.send("can", msg)
 
-  def publish_calibration(self, t_drive: float, t0_mono: int, t0_drive: float) -> None:
+  def publish_calibration(self, t_drive: float) -> None:
     """The route's logged calibration up to drive time t, stamped on the drive's clock."""
     while self.calibrations and self.calibrations[0].t <= t_drive:
       c = self.calibrations.pop(0)
       msg = new_message("liveCalibration")
-      msg.logMonoTime = t0_mono + max(0, int((c.t - t0_drive) / self.args.speed * 1e9))
+      msg.logMonoTime = self.stamp(max(c.t, self.t0_drive))
       cal = msg.liveCalibration
       cal.rpyCalib, cal.calStatus = list(c.rpy), "calibrated" if c.calibrated else "uncalibrated"
       self.pm.send("liveCalibration", msg)
 
-  def can_realtime(self, t0_mono: int, t0_drive: float) -> None:
+  def can_realtime(self) -> None:
     pm = PubMaster(["can"])  # its own socket: ZeroMQ sockets stay in one thread
     while not self.stop.is_set():
-      t_drive = t0_drive + (time.monotonic_ns() - t0_mono) / 1e9 * self.args.speed
-      self.publish_can(pm, t_drive, t0_mono, t0_drive)
+      t_drive = self.t0_drive + (time.monotonic_ns() - self.t0_mono) / 1e9 * self.args.speed
+      self.publish_can(pm, t_drive)
       time.sleep(0.005)
 
-  def publish_state(self, done: bool) -> None:
+  def publish_state(self, done: bool, mono: int | None = None) -> None:
     msg = new_message("cameraReplayState")
+    if mono is not None:
+      msg.logMonoTime = mono
     st = msg.cameraReplayState
     st.framesSent, st.framesSkipped, st.lockstepTimeouts = self.sent, self.skipped, self.timeouts
     st.decodeErrors = self.errors[-20:]
@@ -103,11 +115,15 @@ class Replay:
 
   def announce(self, fid: int, sof: int, drive_time: float, idx: int, seq: int, eof: int) -> None:
     msg = new_message("roadCameraBuffer")
+    if self.args.lockstep:
+      msg.logMonoTime = eof
     b = msg.roadCameraBuffer
     b.frameId, b.timestampEof, b.bufferIndex, b.bufferSequence, b.driveTime = fid, eof, idx, seq, drive_time
     b.width, b.height, b.stride = FULL_W, FULL_H, FULL_W
     self.pm.send("roadCameraBuffer", msg)
     msg = new_message("roadCameraState")
+    if self.args.lockstep:
+      msg.logMonoTime = eof
     f = msg.roadCameraState
     f.frameId, f.timestampSof, f.timestampEof = fid, sof, eof
     self.pm.send("roadCameraState", msg)
@@ -126,16 +142,16 @@ class Replay:
     if not self.pm.wait_for_subscriber("roadCameraBuffer", self.args.wait_subscriber, self.args.subscribers):
       print(f"camerad: fewer than {self.args.subscribers} subscribers after {self.args.wait_subscriber} s; starting anyway",
             file=sys.stderr)
-    t0_mono, t0_drive = 0, times[self.origin]
+    self.t0_drive = float(times[self.origin])
     next_state = time.monotonic() + 1.0
     can_pm = PubMaster(["can"]) if self.log_can is not None and self.args.lockstep else None
     if self.log_can is not None:
       self.log_can.seek(times[self.first])
     for frame in self.seg.frames(start=self.first):
-      if not t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
-        t0_mono = wait_for_start(self.args.sync_file, "camerad")
+      if not self.t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
+        self.t0_mono = wait_for_start(self.args.sync_file, "camerad")
         if self.log_can is not None and not self.args.lockstep:
-          self.can_thread = threading.Thread(target=self.can_realtime, args=(t0_mono, t0_drive), daemon=True)
+          self.can_thread = threading.Thread(target=self.can_realtime, daemon=True)
           self.can_thread.start()
       fid = frame.index
       if fid >= self.last:
@@ -148,7 +164,7 @@ class Replay:
         self.errors.append(frame.error)
         print(f"camerad: skipping undecodable {frame.error}", file=sys.stderr)
         continue
-      sof = t0_mono + int((times[fid] - t0_drive) / self.args.speed * 1e9)
+      sof = self.stamp(float(times[fid]))
       if not self.args.lockstep:
         delay = (sof - time.monotonic_ns()) / 1e9
         if self.args.first_frame and delay < -1.0 / MODEL_FREQ:  # resumed: the camera did not wait for us
@@ -156,15 +172,17 @@ class Replay:
           continue
         if delay > 0:
           time.sleep(delay)
-      else:
-        sof = time.monotonic_ns()
-        if can_pm is not None:  # lockstep: the CAN logged up to this frame goes first
-          self.publish_can(can_pm, float(times[fid]), t0_mono, t0_drive)
-      self.publish_calibration(float(times[fid]), t0_mono, t0_drive)
-      self.announce(fid, sof, float(times[fid]), *self.server.send(frame.y, frame.uv, fid, sof))
+      elif can_pm is not None:  # lockstep: the CAN logged up to this frame goes first
+        self.publish_can(can_pm, float(times[fid]))
+      self.publish_calibration(float(times[fid]))
+      # lockstep: the frame ends as it starts (a fixed readout would only shift every time alike)
+      eof = sof if self.args.lockstep else None
+      self.announce(fid, sof, float(times[fid]), *self.server.send(frame.y, frame.uv, fid, sof, eof))
       self.sent += 1
       self.last_frame_id = fid
-      if time.monotonic() >= next_state:  # 1 Hz, on a fixed schedule
+      if self.args.lockstep and (fid - self.first) % MODEL_FREQ == MODEL_FREQ - 1:  # 1 Hz of the drive's time
+        self.publish_state(False, sof)
+      elif not self.args.lockstep and time.monotonic() >= next_state:  # 1 Hz, on a fixed schedule
         self.publish_state(False)
         next_state += 1.0
       if self.args.lockstep:
@@ -175,8 +193,9 @@ class Replay:
       print(f"{DAEMON}: {self.seg.video_path}: replayed {self.sent} of {self.last - self.first} frames "
             f"({self.skipped} undecodable; the video may be truncated)", file=sys.stderr)
     self.stop.set()
-    for _ in range(3):  # subscribers conflating or just connecting should not miss the end
-      self.publish_state(True)
+    end = self.stamp(float(times[min(self.last_frame_id, len(times) - 1)]))
+    for k in range(3):  # subscribers conflating or just connecting should not miss the end
+      self.publish_state(True, end + k + 1 if self.args.lockstep else None)
       time.sleep(0.05)
 
 

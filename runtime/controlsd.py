@@ -3,12 +3,20 @@
 Engagement follows the car's cruise (PCM) state, or is forced with --engage for replays. A stale
 or invalid plan and invalid CAN disengage at once with an alert; a model dropping more than 20%
 of its frames (openpilot 0.8.10's modeldLagging) soft-disables.
+
+--lockstep: no clock of its own. It steps once per `can` (camerad sends one every 10 ms of drive
+time), at that message's time, with the newest modelV2 stamped at or before it (models stamp a
+frame's plan at its EOF + the declared model latency); before a step it waits for the plan of
+every frame announced that is due by then. The same drive gives the same steps on any machine.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections import deque
+
+import zmq
 
 from car.interface import DEFAULT_CAR, CarError, CarInterface, Controls, fill_car_state
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, sub_sock
@@ -37,10 +45,74 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--car", default=DEFAULT_CAR, help="opendbc platform, e.g. LEXUS_ES_TSS2, TOYOTA_RAV4")
   p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state (replays)")
   p.add_argument("--plan-timeout", type=float, default=0.12, help="s without a modelV2 before the plan is stale")
-  p.add_argument("--lockstep", action="store_true", help="plans come when the replay steps: no staleness by time")
+  p.add_argument("--lockstep", action="store_true", help="step on the drive's clock: once per `can`, see above")
+  p.add_argument("--model-latency", type=float, default=0.035,
+                 help="lockstep: s after its frame's EOF that a plan is stamped (and so used)")
+  p.add_argument("--lockstep-timeout", type=float, default=5.0, help="lockstep: s to wait for a due plan")
   p.add_argument("--model-accel", action="store_true",
                  help="follow the model's acceleration output (0.8.10 never used it: by default the slope of its velocity)")
   return p.parse_args(argv)
+
+
+class LockstepFeed:
+  """controlsd's inputs in lockstep: every `can` in order, each with the newest modelV2 stamped at
+  or before its time. A plan is due at its frame's EOF + the model latency: before a step, the
+  plans of every announced frame due by then are waited for (the frame announcements come long
+  before: camerad sends the CAN after a frame only once that frame's plan is out)."""
+
+  def __init__(self, latency_s: float, timeout_s: float):
+    self.latency_ns, self.timeout_s = int(round(latency_s * 1e9)), timeout_s
+    self.socks = {s: sub_sock(s) for s in ("can", "modelV2", "roadCameraState")}
+    self.poller = zmq.Poller()
+    for sock in self.socks.values():
+      self.poller.register(sock, zmq.POLLIN)
+    self.can: deque = deque()
+    self.due: dict[int, int] = {}   # frameId -> when its plan is due (ns), until it arrives
+    self.planned: set[int] = set()  # frameIds whose plan came (maybe before their announcement: two sockets)
+    self.plans: list = []           # modelV2 events not yet superseded, in arrival order
+    self.malformed = self.timeouts = 0
+
+  def receive(self, timeout_ms: int) -> None:
+    self.poller.poll(timeout_ms)
+    for service, sock in self.socks.items():
+      events, bad = drain_sock(sock, service)
+      self.malformed += bad
+      for ev in events:
+        if service == "can":
+          self.can.append(ev)
+        elif service == "roadCameraState":
+          if ev.roadCameraState.frameId not in self.planned:
+            self.due[ev.roadCameraState.frameId] = ev.roadCameraState.timestampEof + self.latency_ns
+        else:
+          self.due.pop(ev.modelV2.frameId, None)
+          self.planned.add(ev.modelV2.frameId)
+          self.plans.append(ev)
+    if len(self.planned) > 1000:  # only recent frames can still be announced
+      self.planned = set(sorted(self.planned)[-100:])
+
+  def next(self, timeout_ms: int = 100):
+    """(the next can event, the plan for its step or None), or None when no CAN came."""
+    self.receive(0 if self.can else timeout_ms)
+    if not self.can:
+      return None
+    ev = self.can.popleft()
+    now = ev.logMonoTime
+    deadline = time.monotonic() + self.timeout_s
+    while any(t <= now for t in self.due.values()):
+      if time.monotonic() > deadline:
+        late = sorted(f for f, t in self.due.items() if t <= now)
+        print(f"{DAEMON}: lockstep: no modelV2 for frames {late} within {self.timeout_s} s", file=sys.stderr)
+        self.timeouts += len(late)
+        for f in late:
+          del self.due[f]
+        break
+      self.receive(10)
+    usable = [p for p in self.plans if p.logMonoTime <= now]
+    if not usable:
+      return ev, None
+    newest = max(usable, key=lambda p: p.logMonoTime)
+    self.plans = [p for p in self.plans if p.logMonoTime >= newest.logMonoTime]
+    return ev, newest
 
 
 class Controlsd:
@@ -57,14 +129,15 @@ class Controlsd:
     self.long_delay = longitudinal_delay(cp.longitudinalActuatorDelay)
     self.engagement = Engagement(forced=args.engage)
     self.lane_change = LaneChange()
-    self.can_sock = sub_sock("can")
-    self.sm = SubMaster(["modelV2"], conflate=True)
+    # live inputs (in lockstep LockstepFeed has its own)
+    self.can_sock = sub_sock("can") if not args.lockstep else None
+    self.sm = SubMaster(["modelV2"], conflate=True) if not args.lockstep else None
     self.pm = PubMaster(["carState", "carControl", "controlsState", "selfdriveState", "controlsTrace", "sendcan"])
     self.curvature = 0.0
     self.malformed = 0
     self.last_can_time = 0.0
     self.last_can_mono = 0
-    self.start = time.monotonic()
+    self.start: float | None = None  # s, the first step's time
 
   def read_can(self):
     events, bad = drain_sock(self.can_sock, "can")
@@ -75,13 +148,11 @@ class Controlsd:
       cs = self.car.update(ev.logMonoTime, frames)
       self.last_can_time, self.last_can_mono = time.monotonic(), ev.logMonoTime
     if cs is None:
-      # no CAN this tick: let the parsers see time pass (in lockstep the CAN's own clock is the only one)
-      cs = self.car.state if self.args.lockstep else self.car.update(time.monotonic_ns(), [])
+      cs = self.car.update(time.monotonic_ns(), [])  # no CAN this tick: the parsers see time pass
     return cs
 
-  def alerts(self, cs, plan_ok: bool, md_valid: bool, frame_drop: float, fcw: bool) -> list:
+  def alerts(self, cs, now: float, plan_ok: bool, md_valid: bool, frame_drop: float, fcw: bool) -> list:
     out = []
-    now = time.monotonic()
     can_ok = cs.canValid and (self.args.lockstep or now - self.last_can_time < CAN_TIMEOUT_S)
     if not can_ok and now - self.start > 1.0:
       out.append(ALERTS["canError"])
@@ -96,18 +167,37 @@ class Controlsd:
     return out
 
   def step(self, rk: Ratekeeper) -> None:
+    """One live step at the wall clock's 100 Hz: the CAN since the last one, the newest plan."""
     t_start = time.perf_counter()
     cs = self.read_can()
     self.sm.update(0)
-    md = self.sm["modelV2"]
-    fresh = self.sm.seen["modelV2"] and (self.args.lockstep or time.monotonic() - self.sm.recv_time["modelV2"] < self.args.plan_timeout)
-    plan = Plan.from_model(md) if fresh else None
+    md = self.sm["modelV2"] if self.sm.seen["modelV2"] else None
+    fresh = md is not None and time.monotonic() - self.sm.recv_time["modelV2"] < self.args.plan_timeout
+    self.control(cs, md if fresh else None, self.sm.valid["modelV2"], self.sm.logMonoTime["modelV2"], time.monotonic_ns(),
+                 rk.lag * 1e3, t_start)
+
+  def step_lockstep(self, can_event, md_event) -> None:
+    """One step at drive time `can_event.logMonoTime`, with its CAN and the plan due by then."""
+    t_start = time.perf_counter()
+    frames = [(f.address, bytes(f.dat), f.src) for f in can_event.can if f.src < 128]
+    cs = self.car.update(can_event.logMonoTime, frames)
+    self.last_can_mono = can_event.logMonoTime
+    md = md_event.modelV2 if md_event is not None else None
+    self.control(cs, md, md_event is not None and md_event.valid, md_event.logMonoTime if md_event is not None else 0,
+                 can_event.logMonoTime, 0.0, t_start)
+
+  def control(self, cs, md, md_valid: bool, model_mono: int, now_ns: int, lag_ms: float, t_start: float) -> None:
+    """The step itself, the same live and in lockstep: car state `cs`, the plan `md` (None: none
+    fresh) at time `now_ns` -> commands, published."""
+    now = now_ns / 1e9
+    self.start = now if self.start is None else self.start
+    plan = Plan.from_model(md) if md is not None else None
     finite = plan is None or plan.finite()
     if not finite:
       plan = None
     v_ego = cs.vEgo
     fcw = plan is not None and forward_collision_warning(plan, v_ego)
-    alerts = self.alerts(cs, plan is not None or not finite, self.sm.valid["modelV2"] and finite, md.frameDropPerc, fcw)
+    alerts = self.alerts(cs, now, plan is not None or not finite, md_valid and finite, md.frameDropPerc if md else 0.0, fcw)
     state = self.engagement.update(cs.cruiseState.enabled, cs.brakePressed, alerts)
     enabled = state in ("enabled", "softDisabling")  # softDisabling still steers while it warns
     desire = self.lane_change.update(enabled, v_ego, cs.leftBlinker, cs.rightBlinker,
@@ -125,18 +215,31 @@ class Controlsd:
       self.curvature = 0.0
     c.curvature, c.accel = self.curvature, accel
     c.torque = self.lat.update(c.lat_active, v_ego, cs.steeringAngleDeg, self.curvature)
-    now_ns = time.monotonic_ns()
     actuators, sends = self.car.apply(c, now_ns)
-    self.publish(cs, c, actuators, sends, md, alerts, state, desire, rk, t_start)
+    trace = new_message("controlsTrace")
+    tr = trace.controlsTrace
+    tr.modelFrameId, tr.modelMonoTime, tr.canMonoTime = md.frameId if md else 0, model_mono, self.last_can_mono
+    tr.cumLagMs, tr.desire, tr.laneChangeState = lag_ms, desire, self.lane_change.state
+    tr.desiredAccel, tr.forwardCollisionWarning = c.accel, c.fcw
+    tr.malformedMessages = self.malformed + (self.sm.malformed["modelV2"] if self.sm is not None else 0)
+    self.publish(cs, c, actuators, sends, alerts, state, trace, now_ns if self.args.lockstep else None, t_start)
 
-  def publish(self, cs, c: Controls, actuators, sends, md, alerts, state, desire, rk, t_start: float) -> None:
-    """cereal's carState, carControl, controlsState, selfdriveState and sendcan, and our trace."""
+  def publish(self, cs, c: Controls, actuators, sends, alerts, state, trace, stamp: int | None, t_start: float) -> None:
+    """cereal's carState, carControl, controlsState, selfdriveState and sendcan, and our trace,
+    stamped `stamp` (lockstep: the step's drive time) or as they go out."""
     valid = cs.canValid
-    msg = new_message("carState", valid=valid)
+
+    def message(service: str, size: int | None = None, valid: bool = True):
+      msg = new_message(service, size, valid=valid)
+      if stamp is not None:
+        msg.logMonoTime = stamp
+      return msg
+
+    msg = message("carState", valid=valid)
     fill_car_state(msg.carState, cs)
     self.pm.send("carState", msg)
 
-    msg = new_message("carControl", valid=valid)
+    msg = message("carControl", valid=valid)
     cc = msg.carControl
     cc.enabled, cc.latActive, cc.longActive = c.enabled, c.lat_active, c.long_active
     cc.leftBlinker, cc.rightBlinker = c.left_blinker, c.right_blinker
@@ -148,13 +251,13 @@ class Controlsd:
     self.pm.send("carControl", msg)
     step_mono = msg.logMonoTime  # the trace carries the step's carControl time: latency chains join on it
 
-    msg = new_message("controlsState")
+    msg = message("controlsState")
     st = msg.controlsState
     st.desiredCurvature, st.curvature = c.curvature, c.curvature
     st.longControlState = a.longControlState
     self.pm.send("controlsState", msg)
 
-    msg = new_message("selfdriveState")
+    msg = message("selfdriveState")
     sd = msg.selfdriveState
     sd.state, sd.enabled, sd.active = state, c.enabled, c.lat_active
     if alerts:
@@ -162,17 +265,11 @@ class Controlsd:
       sd.alertText1, sd.alertText2, sd.alertType, sd.alertStatus = top.text1, top.text2, top.name, top.status
     self.pm.send("selfdriveState", msg)
 
-    msg = new_message("controlsTrace")
-    msg.logMonoTime = step_mono
-    tr = msg.controlsTrace
-    tr.modelFrameId, tr.modelMonoTime, tr.canMonoTime = md.frameId, self.sm.logMonoTime["modelV2"], self.last_can_mono
-    tr.cumLagMs, tr.desire, tr.laneChangeState = rk.lag * 1e3, desire, self.lane_change.state
-    tr.desiredAccel, tr.forwardCollisionWarning = c.accel, c.fcw
-    tr.malformedMessages = self.malformed + self.sm.malformed["modelV2"]
-    tr.loopTimeMs = (time.perf_counter() - t_start) * 1e3
-    self.pm.send("controlsTrace", msg)
+    trace.logMonoTime = step_mono
+    trace.controlsTrace.loopTimeMs = (time.perf_counter() - t_start) * 1e3
+    self.pm.send("controlsTrace", trace)
 
-    msg = new_message("sendcan", len(sends), valid=valid)
+    msg = message("sendcan", len(sends), valid=valid)
     for f, (addr, dat, bus) in zip(msg.sendcan, sends, strict=True):
       f.address, f.dat, f.src = addr, dat, bus
     self.pm.send("sendcan", msg)
@@ -180,7 +277,15 @@ class Controlsd:
 
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
-  controls = Controlsd(parse_args(argv))
+  args = parse_args(argv)
+  controls = Controlsd(args)
+  if args.lockstep:
+    feed = LockstepFeed(args.model_latency, args.lockstep_timeout)
+    mark_ready(DAEMON)
+    while True:
+      if (step := feed.next()) is not None:
+        controls.malformed = feed.malformed
+        controls.step_lockstep(*step)
   rk = Ratekeeper(100)
   mark_ready(DAEMON)
   while True:

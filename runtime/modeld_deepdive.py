@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
   args = p.parse_args(argv)
 
   model = load_model(DAEMON, args.model, DEEPDIVE, args.threads)
-  loop = FrameLoop(DAEMON)
+  loop = FrameLoop(DAEMON, args.lockstep_latency)
   pm = PubMaster(["deepdivePlan"])
   inputs = DeepdiveInput()
   hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     parsed = parse(raw)
 
     msg = new_message("deepdivePlan", valid=loop.valid(frame) and hidden_ok and raw_ok and parsed.finite())
+    loop.stamp(msg, frame)
     dp = msg.deepdivePlan
     loop.fill_header(dp, frame, t_exec)
     dp.preprocessTime, dp.standIn = t_pre, model.stand_in

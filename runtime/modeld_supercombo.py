@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
   args = p.parse_args(argv)
 
   model = load_model(DAEMON, args.model, SUPERCOMBO, args.threads)
-  loop = FrameLoop(DAEMON)
+  loop = FrameLoop(DAEMON, args.lockstep_latency)
   controls = SubMaster(["controlsTrace"], conflate=True)
   pm = PubMaster(["modelV2Supercombo", "supercomboRun", "cameraOdometry"])
   inputs = SupercomboInput()
@@ -70,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
 
     valid = loop.valid(frame) and finite and parsed.finite()
     msg = new_message("modelV2Supercombo", valid=valid)
+    loop.stamp(msg, frame)
     md = msg.modelV2Supercombo
     loop.fill_header(md, frame, t_exec)
     brake = parsed.disengage
@@ -83,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     pm.send("supercomboRun", run)
 
     odo = new_message("cameraOdometry", valid=valid and frame.dropped < 1)
+    loop.stamp(odo, frame)
     odo.cameraOdometry.frameId, odo.cameraOdometry.timestampEof = frame.frame_id, frame.timestamp_eof
     fill_odometry(odo.cameraOdometry, parsed)
     pm.send("cameraOdometry", odo)

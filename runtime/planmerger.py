@@ -24,11 +24,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--mode", choices=MODES, default="dual")
   p.add_argument("--wait-budget", type=float, default=0.030, help="s to wait for the same frame's OP-Deepdive plan")
   p.add_argument("--max-age", type=float, default=0.200, help="s: the oldest OP-Deepdive plan still usable")
+  p.add_argument("--lockstep", action="store_true",
+                 help="judge plans' ages and stamp modelV2 by the drive's clock (Supercombo's output time), not this one's")
   return p.parse_args(argv)
 
 
 class PlanMerger:
-  def __init__(self, mode: str, wait_budget_s: float, max_age_s: float):
+  def __init__(self, mode: str, wait_budget_s: float, max_age_s: float, lockstep: bool = False):
+    self.lockstep = lockstep
     self.policy = MergePolicy(mode=mode, max_age_ns=int(max_age_s * 1e9))
     self.wait_ns = int(wait_budget_s * 1e9)
     self.sc_sock = sub_sock("modelV2Supercombo")
@@ -66,10 +69,14 @@ class PlanMerger:
       if self.policy.mode != "supercombo" and self.policy.same_frame(sc.frameId) is None and waited < self.wait_ns:
         break  # keep waiting (and keep the order)
       self.pending.popleft()
+      if self.lockstep:  # the drive's clock: Supercombo's output is stamped at its frame's EOF + the model latency
+        now = ev.logMonoTime
       decision = self.policy.decide(sc.frameId, now)
       # valid only when both inputs that went into it were, and it carries a plan
       valid = ev.valid and decision.source != "noPlan" and (decision.deepdive is None or decision.deepdive.valid)
       msg, prov = new_message("modelV2", valid=valid), new_message("planProvenance", valid=valid)
+      if self.lockstep:
+        msg.logMonoTime = now
       prov.logMonoTime = msg.logMonoTime
       build_merged(msg.modelV2, prov.planProvenance, ev, decision, self.policy, now, waited)
       self.pm.send("modelV2", msg)
@@ -81,7 +88,7 @@ class PlanMerger:
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
   args = parse_args(argv)
-  merger = PlanMerger(args.mode, args.wait_budget, args.max_age)
+  merger = PlanMerger(args.mode, args.wait_budget, args.max_age, args.lockstep)
   mark_ready(DAEMON)
   while True:
     merger.step()

@@ -40,6 +40,9 @@ class RunConfig:
   drive_seconds: float = 0.0          # of the drive that plays (after --seconds)
   deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
   lockstep_timeout: float = 5.0       # camerad's wait for each frame's plan in lockstep
+  # lockstep: a frame's plan is stamped, and used by controlsd, this long after its EOF: the dual
+  # stack's EOF -> merged modelV2 p50 in realtime here (32.8 ms, BENCHMARKS.md), rounded up
+  model_latency: float = 0.035
   hang_seconds: float = 3.0           # the shortest silence (or stop) that counts as a hang
 
   @property
@@ -70,7 +73,7 @@ class ProcessConfig:
   drive: bool = False
   netns: bool = False
   nice: int = 0  # the latency-critical light daemons preempt the two CPU-bound models (negative needs root)
-  reads_frames: bool = False  # subscribes to roadCameraState: camerad waits for it before the first frame
+  reads_frames: bool = False  # subscribes to roadCameraBuffer: camerad waits for it before the first frame
   publishes: str | None = None  # the service whose silence means it hangs
   fed_by: str | None = None     # ... judged only while this service keeps coming
   writes: Callable[[RunConfig], Path] | None = None  # the folder whose stillness means it hangs
@@ -103,14 +106,22 @@ def _can_replay(c: RunConfig) -> list[str]:
 
 
 def _merger(c: RunConfig) -> list[str]:
-  a = ["--mode", c.mode]
+  a = ["--mode", c.mode, *(["--lockstep"] if c.lockstep else [])]
   if c.wait_budget is not None:
     a += ["--wait-budget", str(c.wait_budget)]
   return a
 
 
 def _controlsd(c: RunConfig) -> list[str]:
-  return ["--car", c.car, *(["--engage"] if c.engage else []), *(["--lockstep"] if c.lockstep else [])]
+  lockstep = ["--lockstep", "--model-latency", repr(c.model_latency), "--lockstep-timeout", repr(c.lockstep_timeout)]
+  return ["--car", c.car, *(["--engage"] if c.engage else []), *(lockstep if c.lockstep else [])]
+
+
+def _model(path: Callable[[RunConfig], Path]) -> Callable[[RunConfig], list[str]]:
+  def args(c: RunConfig) -> list[str]:
+    return ["--model", str(path(c)), "--threads", str(c.threads),
+            *(["--lockstep-latency", repr(c.model_latency)] if c.lockstep else [])]
+  return args
 
 
 PROCS: list[ProcessConfig] = [
@@ -121,12 +132,11 @@ PROCS: list[ProcessConfig] = [
   ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, publishes="carState"),
   ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10, publishes="modelV2", fed_by="modelV2Supercombo",
                 may_wait=lambda c: c.wait_budget or 0.0),
-  ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo",
-                lambda c: ["--model", str(c.supercombo), "--threads", str(c.threads)], reads_frames=True,
+  ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo", _model(lambda c: c.supercombo), reads_frames=True,
                 publishes="modelV2Supercombo", fed_by="roadCameraState"),
-  ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive",
-                lambda c: ["--model", str(c.deepdive), "--threads", str(c.threads)], enabled=lambda c: c.mode != "supercombo",
-                reads_frames=True, publishes="deepdivePlan", fed_by="roadCameraState"),
+  ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive", _model(lambda c: c.deepdive),
+                enabled=lambda c: c.mode != "supercombo", reads_frames=True, publishes="deepdivePlan",
+                fed_by="roadCameraState"),
   ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, nice=-10, publishes="roadCameraState",
                 may_wait=lambda c: c.lockstep_timeout if c.lockstep else 0.0, ends_drive=True,
                 resume=lambda last_frame: ["--first-frame", str(last_frame + 1)]),

@@ -15,10 +15,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import capnp
 import zstandard
 
-from msgs.logreader import read_log
+from msgs.logreader import as_data, read_log
 from msgs.messaging import LIST_SERVICES, new_message
 from msgs.schema import log
 from msgs.services import SERVICES
@@ -48,21 +47,18 @@ def cereal(*args: str) -> list[list]:
   return [json.loads(line) for line in out.stdout.splitlines()]
 
 
-def _plain(value: Any) -> Any:
-  """A payload as data, without the fields dualpilot never sets (cereal's placeholders here)."""
+def _owned(value: Any) -> Any:
+  """Plain data without the fields dualpilot never sets (cereal's placeholders here), bytes as hex."""
   if isinstance(value, dict):
-    return {k: _plain(v) for k, v in value.items()
-            if not k.endswith(("Unused", "DEPRECATED")) and not isinstance(v, capnp.lib.capnp._DynamicObjectReader)}
+    return {k: _owned(v) for k, v in value.items() if not k.endswith(("Unused", "DEPRECATED"))}
   if isinstance(value, list):
-    return [_plain(v) for v in value]
+    return [_owned(v) for v in value]
   return value.hex() if isinstance(value, bytes) else value
 
 
 def ours(event: Any) -> list:
   which = event.which()
-  payload = getattr(event, which)
-  body = [_plain(p.to_dict()) for p in payload] if which in LIST_SERVICES else _plain(payload.to_dict())
-  return [which, event.valid, body]
+  return [which, event.valid, _owned(as_data(getattr(event, which)))]
 
 
 def differences(mine: Any, theirs: Any, path: str = "") -> list[str]:

@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state")
   p.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads per model")
   p.add_argument("--wait-budget", type=non_negative_float, default=None, help="planmerger's wait for the same frame's plan (s)")
+  p.add_argument("--model-latency", type=non_negative_float, default=RunConfig.model_latency,
+                 help="lockstep: s after a frame's EOF that its plan is stamped and used (default: %(default)s, "
+                      "the dual stack's realtime EOF -> modelV2 p50 here)")
   p.add_argument("--quiet", action="store_true")
 
 
@@ -57,6 +60,7 @@ def resolve(args: argparse.Namespace) -> RunConfig:
   times = seg.frame_times
   cfg.drive_seconds = float(times[-1] - times[0]) if args.seconds is None else min(args.seconds, float(times[-1] - times[0]))
   cfg.deadline = args.deadline
+  cfg.model_latency = args.model_latency
   return cfg
 
 

@@ -32,6 +32,8 @@ def add_model_arguments(p: argparse.ArgumentParser, name: str) -> None:
   p.add_argument("--model", default=str(stand_in_model_path(name)),
                  help="ONNX file matching the model's contract (default: the cached full stand-in)")
   p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+  p.add_argument("--lockstep-latency", type=float, default=None, metavar="S",
+                 help="lockstep: stamp each output at its frame's EOF + S (the declared model latency), not by the clock")
 
 
 def load_model(daemon: str, path: str, contract: Contract, threads: int) -> ModelRunner:
@@ -62,8 +64,9 @@ class Frame:
 
 
 class FrameLoop:
-  def __init__(self, daemon: str):
+  def __init__(self, daemon: str, lockstep_latency: float | None = None):
     self.daemon = daemon
+    self.lockstep_latency_ns = None if lockstep_latency is None else int(round(lockstep_latency * 1e9))
     self.sm = SubMaster(["roadCameraBuffer", "liveCalibration"], conflate=True)
     self.vipc = VisionIpcClient("road")
     self.drops = FrameDrops()
@@ -109,6 +112,12 @@ class FrameLoop:
     """The header fields modelV2 and deepdivePlan share, filled as openpilot's modeld does."""
     out.frameId, out.frameAge, out.frameDropPerc = frame.frame_id, self.frame_age(frame), self.drops.percent
     out.timestampEof, out.modelExecutionTime = frame.timestamp_eof, execution_s
+
+  def stamp(self, msg: Any, frame: Frame) -> None:
+    """In lockstep an output is published at its frame's EOF + the declared latency, on the
+    drive's clock: the same on any machine."""
+    if self.lockstep_latency_ns is not None:
+      msg.logMonoTime = frame.timestamp_eof + self.lockstep_latency_ns
 
   def lost_while_reading(self, frame: Frame) -> bool:
     """True when camerad overwrote the buffer while we preprocessed it: the input is garbage."""

@@ -1,0 +1,77 @@
+"""Lockstep on the drive's clock alone: the same drive gives the same log, event for event, apart
+from the fields that measure wall-clock cost (msgs/services.py `timing`), however fast each
+process ran; controlsd steps once per 10 ms of drive time."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+from common.comma2k19 import Segment
+from msgs.logreader import read_log
+from runtime.manager import Manager
+from tests.test_run import make_config
+from tools.lib.logdiff import diff_logs
+from tools.run import choose_can
+
+
+def lockstep_run(drive, out, models, slow: str | None = None):
+  cfg = make_config(drive, out, models, lockstep=True, wait_budget=10.0)
+  choose_can(cfg, "auto", True)
+  manager = Manager(cfg, quiet=True)
+  stop = threading.Event()
+
+  def slow_down() -> None:  # the process really runs slower: stopped 0.2 s out of every 0.5 s
+    while not stop.wait(0.3):
+      m = manager.process(slow)
+      if m is not None and m.running:
+        os.kill(m.proc.pid, signal.SIGSTOP)
+        time.sleep(0.2)
+        os.kill(m.proc.pid, signal.SIGCONT)
+
+  def on_ready(_):
+    if slow:
+      threading.Thread(target=slow_down, daemon=True).start()
+
+  try:
+    assert manager.run(on_ready=on_ready) == 0
+  finally:
+    stop.set()
+  return cfg
+
+
+def test_two_lockstep_runs_give_the_same_log_however_slow_a_model(tmp_path, synth_drive_10s, tiny_models):
+  a = lockstep_run(synth_drive_10s, tmp_path / "a", tiny_models)
+  b = lockstep_run(synth_drive_10s, tmp_path / "b", tiny_models, slow="modeld_deepdive")
+  assert diff_logs(a.log_dir, b.log_dir) == []
+  events = list(read_log(a.log_dir))
+  steps = sum(1 for e in events if e.which() == "carState")
+  times = Segment(synth_drive_10s).frame_times
+  assert steps == sum(1 for e in events if e.which() == "can")  # one step per 10 ms of CAN
+  assert abs(steps - round(100 * (times[200] - times[0]))) <= 1  # ... of the drive's 10 s
+
+
+def test_the_comparison_names_what_differs(tmp_path):
+  """The comparison can fail, and says where: one field of one event, one event missing; a
+  timing field alone is no difference."""
+  from msgs.messaging import new_message
+  from runtime.loggerd import Logger
+
+  def log(path, speeds, exec_time=0.01, drop_last=False):
+    logger = Logger(path, 60.0)
+    for k, v in enumerate(speeds):
+      m = new_message("carState")
+      m.logMonoTime, m.carState.vEgo = k, v
+      logger.write("carState", m.to_bytes())
+    for k in range(2 if drop_last else 3):
+      m = new_message("modelV2Supercombo")
+      m.logMonoTime, m.modelV2Supercombo.frameId, m.modelV2Supercombo.modelExecutionTime = k, k, exec_time
+      logger.write("modelV2Supercombo", m.to_bytes())
+    logger.close()
+    return path
+
+  a = log(tmp_path / "a", [1.0, 2.0, 3.0])
+  assert diff_logs(a, log(tmp_path / "b", [1.0, 2.0, 3.0], exec_time=0.5)) == []
+  assert diff_logs(a, log(tmp_path / "c", [1.0, 2.5, 3.0], drop_last=True)) == [
+    "carState #1.carState.vEgo: 2.0 != 2.5", "modelV2Supercombo: 3 events, 2 events"]
