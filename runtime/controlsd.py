@@ -281,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
   controls = Controlsd(args)
   if args.lockstep:
     feed = LockstepFeed(args.model_latency, args.lockstep_timeout)
+    for service in controls.pm.sock:  # in lockstep nothing may be lost: the first step's outputs have a reader
+      controls.pm.wait_for_subscriber(service, 30.0)
     mark_ready(DAEMON)
     while True:
       if (step := feed.next()) is not None:

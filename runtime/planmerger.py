@@ -89,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
   args = parse_args(argv)
   merger = PlanMerger(args.mode, args.wait_budget, args.max_age, args.lockstep)
+  if args.lockstep:  # nothing may be lost: the first merged plan has a reader
+    for service in merger.pm.sock:
+      merger.pm.wait_for_subscriber(service, 30.0)
   mark_ready(DAEMON)
   while True:
     merger.step()

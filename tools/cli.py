@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
   "eval": ("tools.eval", "the paper's imitation and comfort metrics of a run's plans"),
   "render": ("tools.render", "a run's frames with both plans, lanes and a bird's-eye view, as MP4 or PNGs"),
   "logcat": ("tools.logcat", "print live messages of one service or all"),
+  "replay": ("tools.replay", "one process fed a log's recorded inputs, its outputs compared with the log's"),
   "models": ("tools.models", "build stand-in models, export OP-Deepdive, check a model file"),
   "synth-drive": ("tools.synth_drive", "render a comma2k19-layout segment whose video follows a drive's poses"),
 }

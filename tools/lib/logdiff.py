@@ -5,6 +5,7 @@ is loggerd's receiving order, not part of the run."""
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -12,9 +13,9 @@ from msgs.logreader import as_data, read_log
 from msgs.services import HOST, SERVICES
 
 
-def _by_service(log: Path) -> dict[str, list[Any]]:
+def _by_service(events: Iterable[Any]) -> dict[str, list[Any]]:
   out: dict[str, list[Any]] = defaultdict(list)
-  for ev in read_log(log):
+  for ev in events:
     which = ev.which()
     if SERVICES.get(which) is None or SERVICES[which].timing != HOST:
       out[which].append(ev)
@@ -47,7 +48,7 @@ def first_difference(a: Any, b: Any, path: str = "") -> str | None:
   return None if a == b else f"{path}: {a!r} != {b!r}"
 
 
-def diff_logs(a: Path, b: Path, limit: int = 10) -> list[str]:
+def diff_events(a: Iterable[Any], b: Iterable[Any], limit: int = 10) -> list[str]:
   """The first differences (at most `limit`): a service's count, or its first differing event's field."""
   ea, eb = _by_service(a), _by_service(b)
   problems = []
@@ -64,3 +65,7 @@ def diff_logs(a: Path, b: Path, limit: int = 10) -> list[str]:
     if len(problems) >= limit:
       break
   return problems
+
+
+def diff_logs(a: Path, b: Path, limit: int = 10) -> list[str]:
+  return diff_events(read_log(a), read_log(b), limit)

@@ -1,0 +1,44 @@
+"""Process replay: each process fed the recorded inputs of its checked-in reference log
+(tests/data/replay/PROCESS: 1 s of the bundled drive in lockstep, tiny models, engaged) gives
+the reference's outputs exactly; one constant changed in a copy of the code, and the replay fails
+naming the field. Update a reference with
+`dualpilot replay PROCESS RUN --update-ref tests/data/replay/PROCESS` (it prints what changed)."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO
+
+REFS = REPO / "tests" / "data" / "replay"
+
+
+def replay(cwd: Path, process: str) -> subprocess.CompletedProcess:
+  return subprocess.run([sys.executable, "-m", "tools.cli", "replay", process, str(REFS / process)], cwd=cwd,
+                        capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("process", ["controlsd", "planmerger"])
+def test_replay_matches_the_reference(process):
+  r = replay(REPO, process)
+  assert r.returncode == 0 and "every output identical" in r.stdout, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("process, module, old, new, field", [
+  ("controlsd", "runtime/lib/controls.py", "MAX_LAT_JERK = 5.0 ", "MAX_LAT_JERK = 5.5 ", "carControl"),
+  ("planmerger", "runtime/lib/merge.py", "STILL_SPEED = 0.1 ", "STILL_SPEED = 100.0 ", "modelV2"),
+])
+def test_replay_fails_naming_the_field_when_a_constant_changes(tmp_path, process, module, old, new, field):
+  for package in ("common", "msgs", "car", "runtime", "tools"):
+    shutil.copytree(REPO / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__", "data"))
+  source = (tmp_path / module).read_text()
+  assert old in source
+  (tmp_path / module).write_text(source.replace(old, new))
+  r = replay(tmp_path, process)
+  assert r.returncode == 1, r.stdout + r.stderr
+  first = r.stdout.splitlines()[1].strip()
+  assert first.startswith(f"{field} #") and "!=" in first, r.stdout  # e.g. controlsState #12.controlsState.desiredCurvature
