@@ -90,9 +90,10 @@ def test_controlsd_raises_modeld_lagging_above_20_percent_frame_drop(bus_namespa
   import argparse
 
   from runtime.controlsd import Controlsd
-  c = Controlsd(argparse.Namespace(car="TOYOTA_RAV4", engage=True, lockstep=True, plan_timeout=0.12, model_accel=False))
-  cs = c.car.state
-  names = lambda drop: [a.name for a in c.alerts(cs, True, True, drop, False)]  # noqa: E731
+  c = Controlsd(argparse.Namespace(car="TOYOTA_RAV4", engage=True, lockstep=True, plan_timeout=0.12, model_accel=False,
+                                   model_latency=0.035, lockstep_timeout=5.0))
+  cs, c.start = c.car.state, 0.0
+  names = lambda drop: [a.name for a in c.alerts(cs, 0.0, True, True, drop, False)]  # noqa: E731
   assert "modeldLagging" not in names(19.9) and "modeldLagging" not in names(5.0)  # 0.8.10 only warns past 20%
   assert "modeldLagging" in names(20.1)
 

@@ -3,6 +3,7 @@ from the fields that measure wall-clock cost (msgs/services.py `timing`), howeve
 process ran; controlsd steps once per 10 ms of drive time."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -12,6 +13,7 @@ from common.comma2k19 import Segment
 from msgs.logreader import read_log
 from runtime.manager import Manager
 from tests.test_run import make_config
+from tools.eval import evaluate
 from tools.lib.logdiff import diff_logs
 from tools.run import choose_can
 
@@ -45,6 +47,8 @@ def test_two_lockstep_runs_give_the_same_log_however_slow_a_model(tmp_path, synt
   a = lockstep_run(synth_drive_10s, tmp_path / "a", tiny_models)
   b = lockstep_run(synth_drive_10s, tmp_path / "b", tiny_models, slow="modeld_deepdive")
   assert diff_logs(a.log_dir, b.log_dir) == []
+  ea, eb = (evaluate(run.out, synth_drive_10s) | {"run": None} for run in (a, b))  # what eval --json prints
+  assert json.dumps(ea) == json.dumps(eb)
   events = list(read_log(a.log_dir))
   steps = sum(1 for e in events if e.which() == "carState")
   times = Segment(synth_drive_10s).frame_times

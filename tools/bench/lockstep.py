@@ -1,0 +1,60 @@
+"""Lockstep throughput: frames per second of a lockstep dual run against the bound the slower
+model sets (1 / its median execution + preprocessing time, measured in the same run).
+
+  python -m tools.bench.lockstep [--seconds 30] [--runs 3] [--size full|tiny]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.manager import Manager
+from runtime.process_config import RunConfig
+from tools.bench.common import machine
+from tools.lib.cache import default_drive, stand_in_models
+from tools.report import analyse
+from tools.run import choose_can
+
+
+def one_run(out: Path, seconds: float, size: str) -> dict[str, float]:
+  drive = default_drive()
+  models = stand_in_models(size)
+  from common.comma2k19 import Segment
+  seg = Segment(drive)
+  cfg = RunConfig(drive=drive, out=out, supercombo=models["supercombo"], deepdive=models["deepdive"], lockstep=True,
+                  seconds=seconds, drive_t0=float(seg.frame_times[0]), wait_budget=10.0)
+  cfg.drive_seconds = seconds
+  choose_can(cfg, "log", seg.has_can())
+  manager = Manager(cfg, quiet=True)
+  assert manager.run() == 0
+  wall = time.monotonic() - manager.drive_started  # the drive's start to the stack's stop (~0.3 s of it)
+  r = analyse(out)  # (its duration is the drive's: lockstep stamps drive time)
+  per_frame = max(m["execution_ms"]["p50"] + m["preprocess_ms"]["p50"] for m in r["models"].values())
+  return {"frames": r["frames"], "fps": r["frames"] / wall, "bound_fps": 1e3 / per_frame, "slower_model_ms": per_frame}
+
+
+def main() -> None:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--seconds", type=float, default=30.0)
+  ap.add_argument("--runs", type=int, default=3)
+  ap.add_argument("--size", choices=("full", "tiny"), default="full")
+  args = ap.parse_args()
+  print(f"machine: {machine()}")
+  results = []
+  with tempfile.TemporaryDirectory() as tmp:
+    for k in range(args.runs):
+      res = one_run(Path(tmp) / f"run{k}", args.seconds, args.size)
+      results.append(res)
+      print(f"run {k + 1}: {res['frames']} frames, {res['fps']:.1f} frames/s; the slower model "
+            f"{res['slower_model_ms']:.1f} ms a frame -> bound {res['bound_fps']:.1f} frames/s "
+            f"({100 * res['fps'] / res['bound_fps']:.0f}%)")
+  fps, bound = (float(np.median([r[k] for r in results])) for k in ("fps", "bound_fps"))
+  print(f"median of {args.runs}: {fps:.1f} frames/s against a bound of {bound:.1f} ({100 * fps / bound:.0f}%)")
+
+
+if __name__ == "__main__":
+  main()
