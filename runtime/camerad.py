@@ -194,9 +194,7 @@ class Replay:
             f"({self.skipped} undecodable; the video may be truncated)", file=sys.stderr)
     self.stop.set()
     end = self.stamp(float(times[min(self.last_frame_id, len(times) - 1)]))
-    for k in range(3):  # subscribers conflating or just connecting should not miss the end
-      self.publish_state(True, end + k + 1 if self.args.lockstep else None)
-      time.sleep(0.05)
+    self.publish_state(True, end + 1 if self.args.lockstep else None)  # its readers have been reading all along
 
 
 def main(argv: list[str] | None = None) -> int:

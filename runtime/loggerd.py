@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
   for sock in socks:
     poller.register(sock, zmq.POLLIN)
   logger = Logger(args.out, args.segment_seconds)
-  time.sleep(0.3)  # let the subscriptions connect before saying we are ready
+  # ready now: a subscription completes when its publisher binds, and the publishers that must not
+  # lose a message (camerad's frames; controlsd and planmerger in lockstep) wait for it themselves
   mark_ready(DAEMON)
 
   def record(sock: zmq.Socket) -> None:
