@@ -19,6 +19,7 @@ from collections import deque
 import zmq
 
 from car.interface import DEFAULT_CAR, CarError, CarInterface, Controls, fill_car_state
+from common.constants import LOCKSTEP_MODEL_LATENCY
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, sub_sock
 from runtime.lib.controls import (
   ALERTS,
@@ -46,7 +47,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state (replays)")
   p.add_argument("--plan-timeout", type=float, default=0.12, help="s without a modelV2 before the plan is stale")
   p.add_argument("--lockstep", action="store_true", help="step on the drive's clock: once per `can`, see above")
-  p.add_argument("--model-latency", type=float, default=0.035,
+  p.add_argument("--model-latency", type=float, default=LOCKSTEP_MODEL_LATENCY,
                  help="lockstep: s after its frame's EOF that a plan is stamped (and so used)")
   p.add_argument("--lockstep-timeout", type=float, default=5.0, help="lockstep: s to wait for a due plan")
   p.add_argument("--model-accel", action="store_true",
@@ -70,7 +71,7 @@ class LockstepFeed:
     self.due: dict[int, int] = {}   # frameId -> when its plan is due (ns), until it arrives
     self.planned: set[int] = set()  # frameIds whose plan came (maybe before their announcement: two sockets)
     self.plans: list = []           # modelV2 events not yet superseded, in arrival order
-    self.malformed = self.timeouts = 0
+    self.malformed = 0
 
   def receive(self, timeout_ms: int) -> None:
     self.poller.poll(timeout_ms)
@@ -102,7 +103,6 @@ class LockstepFeed:
       if time.monotonic() > deadline:
         late = sorted(f for f, t in self.due.items() if t <= now)
         print(f"{DAEMON}: lockstep: no modelV2 for frames {late} within {self.timeout_s} s", file=sys.stderr)
-        self.timeouts += len(late)
         for f in late:
           del self.due[f]
         break

@@ -88,10 +88,7 @@ class Logger:
     frame = self.compressor.compress(b"".join(self.buffer))  # one whole zstd frame
     start = os.lseek(self.fd, 0, os.SEEK_CUR)
     try:
-      written = 0
-      while written < len(frame):
-        written += os.write(self.fd, frame[written:])
-      os.fsync(self.fd)
+      write_all(self.fd, frame)
     except OSError as e:
       os.ftruncate(self.fd, start)  # a partial frame would only be skipped by readers: undo it
       os.lseek(self.fd, start, os.SEEK_SET)
@@ -125,7 +122,15 @@ class Logger:
       seal(self.out / log_segment_name(self.index), self.compressor)
 
 
-def seal(path: Path, compressor: zstd.ZstdCompressor) -> bool:
+def write_all(fd: int, data: bytes) -> None:
+  """All of `data`, on the disk (os.write may write less than asked)."""
+  written = 0
+  while written < len(data):
+    written += os.write(fd, data[written:])
+  os.fsync(fd)
+
+
+def seal(path: Path, compressor: zstd.ZstdCompressor) -> None:
   """Rewrite a finished segment as one zstd frame that states its size, as openpilot's rlog.zst:
   openpilot's LogReader (`zstd.decompress`) reads only a file's first frame, and only when its
   header holds the size. Atomic (a new file renamed over the old): a crash meanwhile leaves the
@@ -134,18 +139,14 @@ def seal(path: Path, compressor: zstd.ZstdCompressor) -> bool:
   try:
     raw = b"".join(decompress_frames(path.read_bytes(), damage))
   except OSError:
-    return False
+    return
   if damage:
-    return False
+    return
   tmp = path.with_name(path.name + ".sealing")
   try:
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
     try:
-      frame = compressor.compress(raw)
-      written = 0
-      while written < len(frame):
-        written += os.write(fd, frame[written:])
-      os.fsync(fd)
+      write_all(fd, compressor.compress(raw))
     finally:
       os.close(fd)
     os.replace(tmp, path)
@@ -153,8 +154,6 @@ def seal(path: Path, compressor: zstd.ZstdCompressor) -> bool:
     print(f"{DAEMON}: cannot seal {path.name} into one frame ({e.strerror}); left as flushed", file=sys.stderr, flush=True)
     with contextlib.suppress(OSError):
       tmp.unlink()
-    return False
-  return True
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,6 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.constants import LOCKSTEP_MODEL_LATENCY
+
 
 @dataclass
 class RunConfig:
@@ -40,9 +42,7 @@ class RunConfig:
   drive_seconds: float = 0.0          # of the drive that plays (after --seconds)
   deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
   lockstep_timeout: float = 5.0       # camerad's wait for each frame's plan in lockstep
-  # lockstep: a frame's plan is stamped, and used by controlsd, this long after its EOF: the dual
-  # stack's EOF -> merged modelV2 p50 in realtime here (32.8 ms, BENCHMARKS.md), rounded up
-  model_latency: float = 0.035
+  model_latency: float = LOCKSTEP_MODEL_LATENCY  # s after a frame's EOF its plan is stamped in lockstep
   hang_seconds: float = 3.0           # the shortest silence (or stop) that counts as a hang
 
   @property
@@ -52,6 +52,14 @@ class RunConfig:
   def to_json(self) -> str:
     """The run's configuration as the manager records it in OUT/run.json (what drive, which models)."""
     return json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(self).items()}, indent=1)
+
+  @classmethod
+  def from_dict(cls, d: dict) -> RunConfig:
+    """A run.json back (paths as paths; what it lacks keeps its default)."""
+    paths = {f.name for f in dataclasses.fields(cls) if f.type in ("Path", "Path | None")}
+    known = {f.name for f in dataclasses.fields(cls)}
+    kw = {k: Path(v) if k in paths and v is not None else v for k, v in d.items() if k in known}
+    return cls(**{"drive": Path(), "out": Path(), **kw})
 
   def drive_deadline(self) -> float:
     """How long the drive may take before the run is stopped as stuck: realtime, its length at

@@ -21,9 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import zmq
+
 from msgs.logreader import log_files, read_log
 from msgs.messaging import NAMESPACE_ENV, drain_sock, sub_sock
 from runtime.lib.daemon import ready_path
+from runtime.process_config import PROCS, RunConfig
 from tools.lib.logdiff import diff_events
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,11 +65,11 @@ def settings(log: Path) -> dict[str, Any]:
   raise FileNotFoundError(f"{log}: no run.json or replay.json: replay needs a dualpilot run folder or a reference")
 
 
-def process_args(process: str, cfg: dict[str, Any]) -> list[str]:
-  if process == "controlsd":
-    return ["--car", cfg["car"], *(["--engage"] if cfg.get("engage") else []), "--lockstep",
-            "--model-latency", repr(cfg.get("model_latency", 0.035)), "--lockstep-timeout", "10"]
-  return ["--mode", cfg.get("mode", "dual"), "--lockstep", "--wait-budget", "10"]
+def process_args(process: str, settings: dict[str, Any]) -> list[str]:
+  """The arguments the run gave the process (the process table's), in lockstep."""
+  cfg = RunConfig.from_dict(settings)
+  cfg.lockstep, cfg.wait_budget = True, cfg.wait_budget or 10.0
+  return next(p for p in PROCS if p.name == process).args(cfg)
 
 
 def run_process(process: str, cfg: dict[str, Any], inputs: list[Any], timeout: float = 30.0) -> dict[str, list[Any]]:
@@ -93,7 +96,7 @@ def run_process(process: str, cfg: dict[str, Any], inputs: list[Any], timeout: f
       steps += ev.which() == spec.step
       if k + 1 == len(inputs) or inputs[k + 1].logMonoTime != ev.logMonoTime:
         wait_for(outs, got, spec.answered_by, steps, proc, timeout)
-    wait_for(outs, got, spec.answered_by, len(got[spec.answered_by]), proc, 0.2)  # what is still in flight
+    wait_for(outs, got, spec.answered_by, 0, proc, 0.0)  # one more drain: what was sent before the last answer
   finally:
     proc.terminate()
     proc.wait(10)
@@ -106,6 +109,9 @@ def run_process(process: str, cfg: dict[str, Any], inputs: list[Any], timeout: f
 def wait_for(outs: dict, got: dict[str, list[Any]], service: str, count: int, proc: subprocess.Popen, timeout: float) -> None:
   """Collect outputs until `service` has `count` events (or the time is up)."""
   deadline = time.monotonic() + timeout
+  poller = zmq.Poller()
+  for sock in outs.values():
+    poller.register(sock, zmq.POLLIN)
   while True:
     for s, sock in outs.items():
       got[s] += drain_sock(sock, s)[0]
@@ -113,7 +119,7 @@ def wait_for(outs: dict, got: dict[str, list[Any]], service: str, count: int, pr
       return
     if proc.poll() is not None:
       raise RuntimeError(f"the replayed process exited ({proc.returncode}): {proc.stderr.read().strip()[-300:]}")
-    time.sleep(0.001)
+    poller.poll(10)
 
 
 def replay(process: str, log: Path, ref: Path | None = None) -> tuple[list[str], dict[str, list[Any]], list[Any]]:
@@ -137,7 +143,7 @@ def write_reference(ref: Path, cfg: dict[str, Any], inputs: list[Any], got: dict
   for ev in sorted(inputs + [e for evs in got.values() for e in evs], key=lambda e: e.logMonoTime):
     logger.write(ev.which(), ev.as_builder().to_bytes())
   logger.close()
-  keep = ("car", "engage", "mode", "model_latency")
+  keep = ("car", "engage", "mode", "model_latency", "wait_budget", "lockstep_timeout")
   (ref / "replay.json").write_text(json.dumps({k: cfg[k] for k in keep if k in cfg}, indent=1))
 
 

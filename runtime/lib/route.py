@@ -98,10 +98,6 @@ class Route:
     return self.video_path.exists()
 
   @property
-  def num_pose_frames(self) -> int:
-    return len(self.frame_times)
-
-  @property
   def car(self) -> str | None:
     """The opendbc platform the route's carParams names (None: the route did not log one)."""
     return self.log.fingerprint
