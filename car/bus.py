@@ -51,7 +51,7 @@ class CanBus:
   # python-can's udp_multicast hands a sender its own frames back (it cannot turn that off); a CAN
   # controller never receives what it sent, so those are recognised and dropped
   own: dict = field(default_factory=dict)  # (address, data, bus) -> send times still expecting their echo
-  lock: threading.Lock = field(default_factory=threading.Lock)  # pandad sends and receives in two threads
+  lock: threading.Lock = field(default_factory=threading.Lock)  # a sender and a receiver may be two threads
   sends: int = 0
 
   @property
@@ -85,22 +85,34 @@ class CanBus:
         return True
       return False
 
+  def _frame(self, msg: can.Message, index: int) -> tuple[int, bytes, int, float] | None:
+    """(address, data, bus, timestamp) of what bus `index` received; None for an error frame or,
+    on a shared bus, our own frame coming back."""
+    if msg.is_error_frame:
+      return None
+    if not self.shared:
+      return msg.arbitration_id, bytes(msg.data), index, msg.timestamp
+    bus = msg.channel if isinstance(msg.channel, int) else 0
+    if self._is_own((msg.arbitration_id, bytes(msg.data), bus)):
+      return None
+    return msg.arbitration_id, bytes(msg.data), bus, msg.timestamp
+
   def recv(self, timeout: float) -> tuple[int, bytes, int, float] | None:
-    """(address, data, bus, timestamp) of the next frame, or None."""
-    if self.shared or len(self.buses) == 1:
-      msg = self.buses[0].recv(timeout)
-      if msg is None or msg.is_error_frame:
-        return None
-      bus = msg.channel if isinstance(msg.channel, int) else 0
-      if self.shared and self._is_own((msg.arbitration_id, bytes(msg.data), bus)):
-        return None
-      return msg.arbitration_id, bytes(msg.data), bus, msg.timestamp
-    msg = None
-    for i, b in enumerate(self.buses):  # several socketcan channels: poll them in turn
-      msg = b.recv(timeout / len(self.buses))
-      if msg is not None and not msg.is_error_frame:
-        return msg.arbitration_id, bytes(msg.data), i, msg.timestamp
+    """The next frame, or None."""
+    share = timeout / len(self.buses)  # several socketcan channels: polled in turn
+    for i, b in enumerate(self.buses):
+      if (msg := b.recv(share)) is not None:
+        return self._frame(msg, i)
     return None
+
+  def drain(self) -> list[tuple[int, bytes, int, float]]:
+    """Every frame already received, without waiting."""
+    out = []
+    for i, b in enumerate(self.buses):
+      while (msg := b.recv(0)) is not None:
+        if (frame := self._frame(msg, i)) is not None:
+          out.append(frame)
+    return out
 
   def close(self) -> None:
     for b in self.buses:

@@ -16,6 +16,8 @@ is published as the drive reaches it (the models warp with it).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import queue
 import sys
 import threading
@@ -64,11 +66,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def prefetched(frames: Iterator[VideoFrame], depth: int = 2) -> Iterator[VideoFrame]:
   """The frames decoded ahead in a thread (PyAV decodes without the GIL): in lockstep frame N+1 is
-  ready when the models finish N, instead of being decoded after."""
+  ready when the models finish N, instead of being decoded after. The decoder stands for the
+  camera's sensor, not for camerad: it gives up camerad's realtime priority (for itself and the
+  codec threads it starts), so that decoding ahead never preempts the models or controlsd."""
   ready: queue.Queue = queue.Queue(maxsize=depth)
   end = object()
 
   def decode() -> None:
+    with contextlib.suppress(PermissionError):  # this thread only (Linux: pid 0 is the calling thread)
+      os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     try:
       for f in frames:
         ready.put(f)
@@ -260,6 +266,9 @@ class Replay:
 
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
+  # the decoder thread's Python holds the GIL in turns with the frame's publishing: by default the
+  # publisher could wait 5 ms for it at a frame's start
+  sys.setswitchinterval(0.0005)
   args = parse_args(argv)
   try:
     seg = open_drive(args.drive)

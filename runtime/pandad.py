@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import time
 from collections import deque
 
@@ -59,20 +58,18 @@ class Pandad:
     self.heartbeat = sub_sock("carControl")
     self.pm = PubMaster(["pandaStates", "pandaDebug", *(["pandaStep"] if args.lockstep else ["can", "canRecvTimes"])])
     self.poller = poller([self.sendcan, self.heartbeat])
-    self.stop = threading.Event()
 
   def read_bus(self) -> None:
-    while not self.stop.is_set():
-      try:
-        frame = self.bus.recv(0.05)
-      except Exception as e:  # a bus error must not kill RX: count it and go on
-        self.panda.rx_errors += 1
-        print(f"{DAEMON}: bus receive error: {e}", file=sys.stderr)
-        time.sleep(0.01)  # a backoff: a failing bus must not spin this thread
-        continue
-      if frame is not None:
-        address, dat, bus, _ = frame
-        self.rx.append((address, dat, bus, time.monotonic_ns()))
+    """What the bus has for us, stamped as we take it."""
+    try:
+      frames = self.bus.drain()
+    except Exception as e:  # a bus error must not kill RX: count it (pandaDebug) and go on
+      self.panda.rx_errors += 1
+      if self.panda.rx_errors == 1:  # once: a failing bus fails every tick
+        print(f"{DAEMON}: bus receive error: {e} (counted in pandaDebug.canRxErrs from now on)", file=sys.stderr)
+      return
+    now = time.monotonic_ns()
+    self.rx.extend((address, dat, bus, now) for address, dat, bus, _ in frames)
 
   def send(self, frames: list[Frame], echo: bool) -> int:
     """Onto the bus; how many went."""
@@ -94,6 +91,15 @@ class Pandad:
     sends, bad_sends = drain_sock(self.sendcan, "sendcan")
     self.panda.malformed += bad_beats + bad_sends  # counted, dropped: never raised into the loop
     return beats, sends
+
+  def handle_commands(self, beats: list, sends: list, now: int) -> None:
+    """The host's heartbeat, then its commands through the safety onto the bus."""
+    if beats:
+      self.panda.heartbeat(beats[-1].carControl.enabled, now)
+    for ev in sends:
+      allowed, refused = self.panda.commands(ev, now)
+      self.send(allowed, echo=True)
+      self.rx.extend((a, d, REJECTED_BUS + bus, now) for a, d, bus in refused)  # as the panda returns them
 
   def publish_can(self) -> None:
     frames = [self.rx.popleft() for _ in range(len(self.rx))]
@@ -120,33 +126,24 @@ class Pandad:
     self.pm.send("pandaDebug", debug)
 
   def run(self) -> None:
-    """Live: sendcan goes out as soon as it comes; RX is batched into `can` at 100 Hz."""
-    reader = threading.Thread(target=self.read_bus, daemon=True)
-    reader.start()
+    """Live, as boardd: sendcan goes onto the bus as soon as it comes; the bus is read every 10 ms
+    (boardd reads the panda's buffered CAN at 100 Hz) and published as that tick's `can`."""
     mark_ready(DAEMON)
     tick, interval = 0, 0.01
     next_tick = time.monotonic() + interval
     try:
       while True:
-        self.poller.poll(max(0, int((next_tick - time.monotonic()) * 1000)))
-        beats, sends = self.drain_commands()
-        now = time.monotonic_ns()
-        if beats:
-          self.panda.heartbeat(beats[-1].carControl.enabled, now)
-        for ev in sends:
-          allowed, refused = self.panda.commands(ev, now)
-          self.send(allowed, echo=True)
-          self.rx.extend((a, d, REJECTED_BUS + bus, now) for a, d, bus in refused)  # as the panda returns them
+        if self.poller.poll(max(0, int((next_tick - time.monotonic()) * 1000))):
+          self.handle_commands(*self.drain_commands(), time.monotonic_ns())
         if time.monotonic() >= next_tick:
+          self.read_bus()
           self.publish_can()
           tick += 1
           if tick % 10 == 0:
             self.publish_state()
           next_tick = max(next_tick + interval, time.monotonic() - interval)
-        self.panda.tick(time.monotonic_ns())
+          self.panda.tick(time.monotonic_ns())
     finally:
-      self.stop.set()
-      reader.join(1.0)
       self.bus.close()
 
   def run_lockstep(self, timeout_s: float) -> None:
@@ -202,9 +199,6 @@ class Pandad:
 
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON, realtime=True)
-  # the bus reader thread and the sendcan loop share the GIL: by default a thread waiting for it
-  # waits up to 5 ms, a commands' delay (and an echo's timestamp) the panda's C would not have
-  sys.setswitchinterval(0.0005)
   args = parse_args(argv)
   pandad = Pandad(args)
   if args.lockstep:
