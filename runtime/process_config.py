@@ -187,7 +187,7 @@ PROCS: list[ProcessConfig] = [
   ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5, reads_frames=True,
                 reads_logged_can=True, writes=lambda c: c.log_dir),
   ProcessConfig("pandad", "runtime.pandad", _pandad, enabled=lambda c: c.can_mode in ("bus", "log_tx"), netns=True,
-                nice=-10, realtime=54, reads_logged_can=True, publishes="pandaStates", fed_by="sendcan"),
+                nice=-10, reads_logged_can=True, publishes="pandaStates", fed_by="sendcan"),
   ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, realtime=53, reads_logged_can=True,
                 publishes="carState"),
   ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10, realtime=51, publishes="modelV2",
