@@ -1,15 +1,19 @@
 """camerad as a real process: frames through shared memory, announcements over ZeroMQ."""
+import contextlib
+import os
 import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+import pytest
 import zmq
 
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, sub_sock
 from msgs.visionipc import VisionIpcClient
-from tests.conftest import REPO
+from tests.conftest import REPO, wait_for_frame
 
 
 def _camerad(drive, *args):
@@ -95,3 +99,30 @@ def test_missing_video_fails_at_start_in_one_line(tmp_path, synth_drive_10s):
   assert p.returncode == 78  # EX_CONFIG: the manager does not restart it
   lines = err.strip().splitlines()
   assert len(lines) == 1 and "video.hevc: missing" in lines[0]
+
+
+def _policies(pid: int) -> dict[int, int]:
+  """Each of a process's threads' scheduling policy, by thread id."""
+  out = {}
+  for task in Path(f"/proc/{pid}/task").iterdir():
+    with contextlib.suppress(ProcessLookupError, FileNotFoundError):
+      out[int(task.name)] = os.sched_getscheduler(int(task.name))
+  return out
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root")
+def test_realtime_camerad_keeps_its_decoder_threads_off_realtime(synth_drive_10s, bus_namespace):
+  """Started SCHED_FIFO as the manager starts it, camerad publishes from a realtime thread while
+  the decoder (the emulated sensor) and the codec threads it starts run SCHED_OTHER: decoding ahead
+  must never preempt the models' frame handling."""
+  p = subprocess.Popen([sys.executable, "-m", "runtime.camerad", "--drive", str(synth_drive_10s), "--wait-subscriber", "0"],
+                       cwd=REPO, stderr=subprocess.PIPE, text=True,
+                       preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(53)))
+  try:
+    wait_for_frame(bus_namespace, 5, time.monotonic() + 30)
+    policies = _policies(p.pid)
+  finally:
+    p.terminate()
+    p.wait(10)
+  assert policies.pop(p.pid) == os.SCHED_FIFO  # the publishing thread
+  assert os.SCHED_OTHER in policies.values(), policies  # the decoder thread and its codec threads
