@@ -90,6 +90,10 @@ def test_each_hop_is_matched_through_the_logs_links():
   assert lat.hops["sendcan"] == [26.0, 34.0, 21.0]  # the one its step's trace names, not the next step's
   assert lat.hops["canBus"] == [27.0]  # the echo of its own frame: not an earlier one, not another frame's
   assert lat.overhead == [pytest.approx(27.0 - 9.0)]  # minus the slower model's execution (float32)
+  # where it went: EOF -> OP-Deepdive's output (the later) minus 9 ms, its output -> merged, -> sendcan, -> bus
+  assert {k: [pytest.approx(x) for x in v] for k, v in lat.stages.items()} == {
+    "models": [15.0 - 9.0], "planmerger": [5.0], "controlsd": [6.0], "pandad": [1.0]}
+  assert sum(v[0] for v in lat.stages.values()) == pytest.approx(lat.overhead[0])
   assert lat.missing["modelV2Supercombo"][DROPPED] == 4 and lat.missing["deepdivePlan"][DROPPED] == 5
   assert lat.missing["modelV2"][NOT_MERGED] == 0
   assert lat.missing["carControl"] == {SUPERSEDED: 1}

@@ -20,7 +20,7 @@ import numpy as np
 from msgs.logreader import read_log
 from msgs.services import SERVICES
 from runtime.process_config import MODELS
-from tools.lib.latency import HOPS, frame_latencies, pct
+from tools.lib.latency import HOPS, STAGES, frame_latencies, pct
 
 HOP_LABELS = {"modelV2Supercombo": "EOF -> modelV2Supercombo", "deepdivePlan": "EOF -> deepdivePlan",
               "modelV2": "EOF -> merged modelV2", "carControl": "EOF -> carControl", "sendcan": "EOF -> sendcan",
@@ -129,6 +129,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
     "latency_ms": {h: pct(v) for h, v in latency.hops.items()},
     "latency_missing": {h: {why: n for why, n in m.items() if n} for h, m in latency.missing.items()},
     "stack_overhead_ms": pct(latency.overhead),
+    "stack_overhead_stages_ms": {stage: pct(v) for stage, v in latency.stages.items()},
     "processes": processes,
     "_timeline": {"eof": eof, "supercombo": sorted({e.modelV2Supercombo.frameId for e in events["modelV2Supercombo"]}),
                   "deepdive": sorted({e.deepdivePlan.frameId for e in events["deepdivePlan"]}),
@@ -216,6 +217,9 @@ def summary_text(r: dict) -> str:
       lines.append(f"  {'':<28}{n:>5}  missing: {why}")
   lines.append(f"  {'stack overhead':<28}{_fmt_pct(r['stack_overhead_ms'])}  (EOF -> CAN bus minus the frame's slower "
                "model execution)")
+  for stage, p in r.get("stack_overhead_stages_ms", {}).items():
+    if p:
+      lines.append(f"    {stage:<26}{_fmt_pct(p)}  ({STAGES[stage]})")
   lines.append("\nservices (count, rate / table)")
   for name, s in r["services"].items():
     if s["count"]:

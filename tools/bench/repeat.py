@@ -63,8 +63,14 @@ def figures(report: dict, cpu: dict[str, float]) -> dict[str, Any]:
   for name, m in report["models"].items():
     out[f"{name}_dropped_pct"] = m["dropped_pct"]
     out[f"{name}_execution_p50_ms"] = m["execution_ms"]["p50"] if m["execution_ms"] else None
-  for hop in (*HOPS, "stack_overhead"):
-    p = report["stack_overhead_ms"] if hop == "stack_overhead" else report["latency_ms"].get(hop)
+  stages = report.get("stack_overhead_stages_ms", {})
+  for hop in (*HOPS, "stack_overhead", *(f"overhead_{s}" for s in stages)):
+    if hop == "stack_overhead":
+      p = report["stack_overhead_ms"]
+    elif hop.startswith("overhead_"):
+      p = stages[hop.removeprefix("overhead_")]
+    else:
+      p = report["latency_ms"].get(hop)
     out[f"{hop}_p50_ms"], out[f"{hop}_p99_ms"] = (p["p50"], p["p99"]) if p else (None, None)
   return out
 

@@ -2,7 +2,7 @@
 frame's EOF to the CAN bus, matched through the log's own links (frameId, the controlsd step's
 controlsTrace.modelMonoTime and sendcanMonoTime, pandad's TX echo of that sendcan's own frames), with why
 each frame that misses a hop misses it, and each frame's own overhead: EOF -> CAN bus minus the
-slower of its models' execution."""
+slower of its models' execution, split into the stages it is spent in (STAGES)."""
 from __future__ import annotations
 
 import bisect
@@ -14,6 +14,10 @@ import numpy as np
 from common.can import ECHO_BUS, REJECTED_BUS, is_echo
 
 HOPS = ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "canBus")
+# where a frame's overhead goes, in order; the four add up to it
+STAGES = {"models": "EOF -> the later model output before the merge, minus the slower execution",
+          "planmerger": "that output -> merged modelV2", "controlsd": "merged modelV2 -> its step's sendcan",
+          "pandad": "sendcan -> on the CAN bus"}
 ECHO_WINDOW_NS = 100_000_000  # a step's frames are echoed within this of its sendcan, or never
 
 # why a frame misses a hop, per hop
@@ -40,6 +44,7 @@ class FrameLatency:
   hops: dict[str, list[float]] = field(default_factory=lambda: {h: [] for h in HOPS})  # ms after EOF
   missing: dict[str, Counter] = field(default_factory=lambda: defaultdict(Counter))   # hop -> reason -> frames
   overhead: list[float] = field(default_factory=list)  # ms: EOF -> CAN bus minus the slower model's execution
+  stages: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})  # the overhead's parts, ms
 
 
 Echoes = dict[tuple[int, bytes, int], list[int]]
@@ -87,6 +92,7 @@ def frame_latencies(events: dict[str, list], eof: dict[int, int]) -> FrameLatenc
   out = FrameLatency()
   ms = lambda t, fid: (t - eof[fid]) / 1e6  # noqa: E731
   execution: dict[int, float] = defaultdict(float)  # frameId -> the slower model's execution, ms
+  outputs: dict[int, list[int]] = defaultdict(list)  # frameId -> its model outputs' times
   for hop in ("modelV2Supercombo", "deepdivePlan"):
     ran = set()
     for e in events[hop]:
@@ -94,6 +100,7 @@ def frame_latencies(events: dict[str, list], eof: dict[int, int]) -> FrameLatenc
       if f.frameId in eof:
         out.hops[hop].append(ms(e.logMonoTime, f.frameId))
         execution[f.frameId] = max(execution[f.frameId], f.modelExecutionTime * 1e3)
+        outputs[f.frameId].append(e.logMonoTime)
         ran.add(f.frameId)
     if events[hop]:  # a model this mode does not run misses nothing
       out.missing[hop][DROPPED] = len(set(eof) - ran)
@@ -125,6 +132,11 @@ def frame_latencies(events: dict[str, list], eof: dict[int, int]) -> FrameLatenc
     if t_bus is not None:
       out.hops["canBus"].append(ms(t_bus, fid))
       out.overhead.append(ms(t_bus, fid) - execution[fid])
+      # the merge waited for the outputs that came before it (the paper schedule does not wait for all)
+      t_in = max((t for t in outputs[fid] if t <= m), default=m)
+      for stage, value in zip(STAGES, (ms(t_in, fid) - execution[fid], (m - t_in) / 1e6,
+                                       (sendcan.logMonoTime - m) / 1e6, (t_bus - sendcan.logMonoTime) / 1e6), strict=True):
+        out.stages[stage].append(value)
     else:
       out.missing["canBus"][why_not_on_the_bus(sendcan, sent, refused)] += 1
   return out
