@@ -4,7 +4,6 @@ one process). On the two shared kinds the panda bus number travels in the frame'
 from __future__ import annotations
 
 import socket
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -51,7 +50,6 @@ class CanBus:
   # python-can's udp_multicast hands a sender its own frames back (it cannot turn that off); a CAN
   # controller never receives what it sent, so those are recognised and dropped
   own: dict = field(default_factory=dict)  # (address, data, bus) -> send times still expecting their echo
-  lock: threading.Lock = field(default_factory=threading.Lock)  # a sender and a receiver may be two threads
   sends: int = 0
 
   @property
@@ -61,14 +59,13 @@ class CanBus:
 
   def send(self, address: int, dat: bytes, bus: int) -> None:
     msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
-    if self.shared:  # expect the echo before sending: it can come back before send() returns
+    if self.shared:  # the echo to expect (every user sends and receives in one thread)
       now = time.monotonic()
-      with self.lock:
-        self.own.setdefault((address, bytes(dat), bus), deque()).append(now)
-        self.sends += 1
-        if self.sends % 1000 == 0:  # forget echoes that never came
-          for key in [k for k, times in self.own.items() if not times or now - times[-1] > OWN_ECHO_S]:
-            del self.own[key]
+      self.own.setdefault((address, bytes(dat), bus), deque()).append(now)
+      self.sends += 1
+      if self.sends % 1000 == 0:  # forget echoes that never came
+        for key in [k for k, times in self.own.items() if not times or now - times[-1] > OWN_ECHO_S]:
+          del self.own[key]
     if not self.shared and bus >= len(self.buses):
       raise BusError(f"{self.spec}: no channel for bus {bus} (it has {len(self.buses)}); name one per bus, "
                      f"e.g. socketcan:vcan0,vcan1,vcan2")
@@ -76,14 +73,13 @@ class CanBus:
 
   def _is_own(self, key: tuple[int, bytes, int]) -> bool:
     now = time.monotonic()
-    with self.lock:
-      times = self.own.get(key)
-      while times and now - times[0] > OWN_ECHO_S:
-        times.popleft()
-      if times:
-        times.popleft()
-        return True
-      return False
+    times = self.own.get(key)
+    while times and now - times[0] > OWN_ECHO_S:
+      times.popleft()
+    if times:
+      times.popleft()
+      return True
+    return False
 
   def _frame(self, msg: can.Message, index: int) -> tuple[int, bytes, int, float] | None:
     """(address, data, bus, timestamp) of what bus `index` received; None for an error frame or,

@@ -112,16 +112,16 @@ def test_killed_model_falls_back_restarts_and_the_run_finishes(tmp_path, synth_d
 
   def kill_later():
     wait_for_frame(manager.namespace, 60, time.monotonic() + 60)  # 3 s into the drive
-    for name in ("controlsd", "planmerger", "modeld_deepdive"):
-      pid = manager.process(name).proc.pid
+    for name in ("controlsd", "planmerger", "camerad", "modeld_deepdive"):
+      pid = manager.process(name).proc.pid  # a process's id is its main thread's
       priorities[name] = (os.sched_getscheduler(pid), os.sched_getparam(pid).sched_priority)
     manager.process("modeld_deepdive").proc.send_signal(signal.SIGKILL)
 
   rc = manager.run(on_ready=lambda m: threading.Thread(target=kill_later, daemon=True).start())
   assert rc == 0
-  if os.geteuid() == 0:  # openpilot's realtime priorities for the control loop and the plan (root only)
+  if os.geteuid() == 0:  # openpilot's realtime priorities for the control loop, the plan, the camera (root only)
     assert priorities == {"controlsd": (os.SCHED_FIFO, 53), "planmerger": (os.SCHED_FIFO, 51),
-                          "modeld_deepdive": (os.SCHED_OTHER, 0)}
+                          "camerad": (os.SCHED_FIFO, 53), "modeld_deepdive": (os.SCHED_OTHER, 0)}
   events = list(read_log(cfg.log_dir))
   sources = Counter(str(e.planProvenance.source) for e in events if e.which() == "planProvenance")
   assert sources["supercomboFallback"] + sources["deepdiveNewest"] >= 5  # the gap was bridged

@@ -63,15 +63,10 @@ def figures(report: dict, cpu: dict[str, float]) -> dict[str, Any]:
   for name, m in report["models"].items():
     out[f"{name}_dropped_pct"] = m["dropped_pct"]
     out[f"{name}_execution_p50_ms"] = m["execution_ms"]["p50"] if m["execution_ms"] else None
-  stages = report.get("stack_overhead_stages_ms", {})
-  for hop in (*HOPS, "stack_overhead", *(f"overhead_{s}" for s in stages)):
-    if hop == "stack_overhead":
-      p = report["stack_overhead_ms"]
-    elif hop.startswith("overhead_"):
-      p = stages[hop.removeprefix("overhead_")]
-    else:
-      p = report["latency_ms"].get(hop)
-    out[f"{hop}_p50_ms"], out[f"{hop}_p99_ms"] = (p["p50"], p["p99"]) if p else (None, None)
+  latencies = {**{h: report["latency_ms"].get(h) for h in HOPS}, "stack_overhead": report["stack_overhead_ms"],
+               **{f"overhead_{s}": p for s, p in report.get("stack_overhead_stages_ms", {}).items()}}
+  for name, p in latencies.items():
+    out[f"{name}_p50_ms"], out[f"{name}_p99_ms"] = (p["p50"], p["p99"]) if p else (None, None)
   return out
 
 
