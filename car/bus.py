@@ -38,6 +38,15 @@ def _iface_exists(name: str) -> bool:
     return False
 
 
+Received = tuple[int, bytes, int, int]  # address, data, panda bus, arrival (time.monotonic_ns)
+
+
+def _wall_to_mono_ns() -> int:
+  """What to add to a wall-clock time (ns) for the monotonic clock, read once per batch so that
+  frames keep their order whatever happens between the two reads."""
+  return time.monotonic_ns() - time.time_ns()
+
+
 OWN_ECHO_S = 0.5  # how long a frame we sent may take to come back to us on a shared bus
 
 
@@ -81,32 +90,36 @@ class CanBus:
       return True
     return False
 
-  def _frame(self, msg: can.Message, index: int) -> tuple[int, bytes, int, float] | None:
-    """(address, data, bus, timestamp) of what bus `index` received; None for an error frame or,
-    on a shared bus, our own frame coming back."""
+  def _frame(self, msg: can.Message, index: int, to_mono_ns: int) -> Received | None:
+    """What bus `index` received; None for an error frame or, on a shared bus, our own frame
+    coming back. python-can stamps each frame with the kernel's receive time (SO_TIMESTAMPNS on
+    socketcan and udp_multicast), on the wall clock: a reader that drains every 10 ms keeps each
+    frame's own arrival this way, as the panda stamps each frame it receives."""
     if msg.is_error_frame:
       return None
-    if not self.shared:
-      return msg.arbitration_id, bytes(msg.data), index, msg.timestamp
-    bus = msg.channel if isinstance(msg.channel, int) else 0
-    if self._is_own((msg.arbitration_id, bytes(msg.data), bus)):
-      return None
-    return msg.arbitration_id, bytes(msg.data), bus, msg.timestamp
+    bus = index
+    if self.shared:
+      bus = msg.channel if isinstance(msg.channel, int) else 0
+      if self._is_own((msg.arbitration_id, bytes(msg.data), bus)):
+        return None
+    now = time.monotonic_ns()
+    arrival = int(msg.timestamp * 1e9) + to_mono_ns if msg.timestamp > 0 else now
+    return msg.arbitration_id, bytes(msg.data), bus, min(arrival, now)  # never ahead: the wall clock may step
 
-  def recv(self, timeout: float) -> tuple[int, bytes, int, float] | None:
+  def recv(self, timeout: float) -> Received | None:
     """The next frame, or None."""
     share = timeout / len(self.buses)  # several socketcan channels: polled in turn
     for i, b in enumerate(self.buses):
       if (msg := b.recv(share)) is not None:
-        return self._frame(msg, i)
+        return self._frame(msg, i, _wall_to_mono_ns())
     return None
 
-  def drain(self) -> list[tuple[int, bytes, int, float]]:
-    """Every frame already received, without waiting."""
-    out = []
+  def drain(self) -> list[Received]:
+    """Every frame already received, without waiting, each with the time it arrived."""
+    out, to_mono_ns = [], _wall_to_mono_ns()
     for i, b in enumerate(self.buses):
       while (msg := b.recv(0)) is not None:
-        if (frame := self._frame(msg, i)) is not None:
+        if (frame := self._frame(msg, i, to_mono_ns)) is not None:
           out.append(frame)
     return out
 

@@ -153,8 +153,9 @@ struct ProcessStats {
   }
 }
 
-# When pandad took each frame of the `can` event with the same logMonoTime off the bus (or put it
-# on, for an echo), in the same order: cereal's CanData has no per-frame time.
+# When each frame of the `can` event with the same logMonoTime arrived from the bus (the kernel's
+# receive time, on the monotonic clock) or went onto it (an echo), in the same order: cereal's
+# CanData has no per-frame time.
 struct CanRecvTimes {
   recvMonoTime @0 :List(UInt64);
 }

@@ -60,7 +60,7 @@ class Pandad:
     self.poller = poller([self.sendcan, self.heartbeat])
 
   def read_bus(self) -> None:
-    """What the bus has for us, stamped as we take it."""
+    """What the bus has for us, each frame with the time it arrived."""
     try:
       frames = self.bus.drain()
     except Exception as e:  # a bus error must not kill RX: count it (pandaDebug) and go on
@@ -68,8 +68,7 @@ class Pandad:
       if self.panda.rx_errors == 1:  # once: a failing bus fails every tick
         print(f"{DAEMON}: bus receive error: {e} (counted in pandaDebug.canRxErrs from now on)", file=sys.stderr)
       return
-    now = time.monotonic_ns()
-    self.rx.extend((address, dat, bus, now) for address, dat, bus, _ in frames)
+    self.rx.extend(frames)
 
   def send(self, frames: list[Frame], echo: bool) -> int:
     """Onto the bus; how many went."""
@@ -102,7 +101,9 @@ class Pandad:
       self.rx.extend((a, d, REJECTED_BUS + bus, now) for a, d, bus in refused)  # as the panda returns them
 
   def publish_can(self) -> None:
-    frames = [self.rx.popleft() for _ in range(len(self.rx))]
+    # in the order they happened, as the panda's one RX queue: bus frames of the tick and the echoes
+    # of what was sent during it
+    frames = sorted((self.rx.popleft() for _ in range(len(self.rx))), key=lambda f: f[3])
     self.panda.receive(frames)
     msg = can_event([(address, dat, bus) for address, dat, bus, _ in frames])
     self.pm.send("can", msg)

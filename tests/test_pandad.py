@@ -453,3 +453,30 @@ a.close(); b.close()
   r = subprocess.run(in_netns(netns, sys.executable, "-c", code), cwd=REPO, capture_output=True, text=True, timeout=60)
   assert r.returncode == 0, r.stderr
   assert r.stdout.strip() == repr([(0x412, b"\x01" * 8, 0)])  # b's frame, not a's own two
+
+
+def test_a_drained_frame_keeps_the_time_it_arrived(netns):
+  """pandad reads the bus every 10 ms, as boardd: each frame must still carry its own arrival (the
+  kernel's receive time), not the time of the read that took it, or canRecvTimes would put every
+  frame of a tick at one instant."""
+  code = """
+import time
+from car.bus import open_bus
+a, b = open_bus("udp_multicast:239.74.163.2"), open_bus("udp_multicast:239.74.163.2")
+sent = []
+for i in range(2):
+  sent.append(time.monotonic_ns())
+  b.send(0x100 + i, bytes([i]), 0)
+  time.sleep(0.06)  # the gap under test
+got, deadline = [], time.monotonic() + 2
+while len(got) < 2 and time.monotonic() < deadline:
+  got += a.drain()
+print([(f[0], (f[3] - t) / 1e9) for f, t in zip(got, sent)])
+a.close(); b.close()
+"""
+  r = subprocess.run(in_netns(netns, sys.executable, "-c", code), cwd=REPO, capture_output=True, text=True, timeout=60)
+  assert r.returncode == 0, r.stderr
+  got = eval(r.stdout)
+  assert [a for a, _ in got] == [0x100, 0x101]
+  # loopback delivers within the send; read in one batch 60 and 120 ms later, a read-time stamp is late by those
+  assert all(0 <= late < 0.03 for _, late in got), got
