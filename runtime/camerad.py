@@ -266,9 +266,6 @@ class Replay:
 
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
-  # the decoder thread's Python holds the GIL in turns with the frame's publishing: by default the
-  # publisher could wait 5 ms for it at a frame's start
-  sys.setswitchinterval(0.0005)
   args = parse_args(argv)
   try:
     seg = open_drive(args.drive)
