@@ -116,6 +116,47 @@ def test_a_run_without_a_bus_says_so():
   assert frame_latencies(ev, EOF_NS).missing["canBus"] == {NO_BUS: 3}
 
 
+def test_a_step_whose_frame_never_came_back_is_not_echoed_even_with_nothing_refused():
+  ev = _log()
+  can, times = ev["can"][0], ev["canRecvTimes"][0]
+  keep = [i for i, f in enumerate(can.can) if f.src < 192]  # the run's only refusal taken out
+  ev["can"], ev["canRecvTimes"] = [_event("can", can.logMonoTime, len(keep))], [_event("canRecvTimes", times.logMonoTime)]
+  for f, i in zip(ev["can"][0].can, keep, strict=True):
+    f.address, f.dat, f.src = can.can[i].address, can.can[i].dat, can.can[i].src
+  ev["canRecvTimes"][0].canRecvTimes.recvMonoTime = [times.canRecvTimes.recvMonoTime[i] for i in keep]
+  assert frame_latencies(ev, EOF_NS).missing["canBus"] == {NOT_ECHOED: 1, SENT_NOTHING: 1}
+
+
+def test_a_sendcan_reaches_the_bus_with_the_first_of_its_frames_back_not_the_last():
+  ev = _log()
+  ev["sendcan"][0] = _sendcan(1026, ((0x2E4, b"\x01", 0), (0x343, b"\x05", 0)))
+  # the first frame's echo at 1027.0, the second's at 1029.0
+  add, add_t = _event("can", 1095 * MS, 1), _event("canRecvTimes", 1095 * MS)
+  add.can[0].address, add.can[0].dat, add.can[0].src = 0x343, b"\x05", 128
+  add_t.canRecvTimes.recvMonoTime = [1029 * MS]
+  ev["can"].append(add)
+  ev["canRecvTimes"].append(add_t)
+  assert frame_latencies(ev, EOF_NS).hops["canBus"] == [27.0]
+
+
+def test_a_can_event_whose_times_the_log_lost_is_left_out():
+  ev = _log()
+  ev["can"].append(_event("can", 1500 * MS, 2))  # the log ended before its canRecvTimes
+  assert frame_latencies(ev, EOF_NS).hops["canBus"] == [27.0]
+
+
+def test_a_merged_frame_whose_model_outputs_the_log_lost_puts_its_time_in_the_models_stage():
+  ev = _log()
+  ev["modelV2Supercombo"], ev["deepdivePlan"] = ev["modelV2Supercombo"][1:], []  # frame 1's outputs lost
+  lat = frame_latencies(ev, EOF_NS)
+  assert lat.stages == {"models": [20.0], "planmerger": [0.0], "controlsd": [6.0], "pandad": [1.0]}
+
+
+def test_a_frame_that_was_never_merged_is_counted():
+  lat = frame_latencies(_log(), {**EOF_NS, 7: 1450 * MS})
+  assert lat.missing["modelV2"] == {NOT_MERGED: 1}
+
+
 def _truth() -> np.ndarray:
   """One frame, 33 points at x = 0, 5, ..., 160 m: on every bucket bound."""
   x = 5.0 * np.arange(33)
