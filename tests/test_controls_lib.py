@@ -1,5 +1,4 @@
 """controlsd's logic without sockets: FCW, lane changes, engagement, curvature and accel limits."""
-import time
 
 import numpy as np
 import pytest
@@ -299,17 +298,71 @@ def test_engagement_blocked_after_a_fault_until_the_cruise_rises_again():
   assert e.update(True, False, []) == "enabled"
 
 
-def test_ratekeeper_restarts_its_schedule_from_an_input_that_came_early():
-  rk = Ratekeeper(100)
-  woke = []
+class _Clock:
+  """Simulated time for the Ratekeeper: inputs arrive at given instants, waits take no real time."""
 
-  def input_after_3_ms(seconds: float) -> bool:
-    time.sleep(0.003)
-    woke.append(time.monotonic())
-    return True
+  def __init__(self, inputs: list[float]):
+    self.now, self.inputs = 0.0, sorted(inputs)
 
-  assert not rk.keep_time(input_after_3_ms, lead=0.002)
-  assert rk.next_time == pytest.approx(woke[0] + 0.012, abs=0.0005)  # one interval + the lead from the input
-  planned = rk.next_time
-  rk.keep_time(lambda s: time.sleep(s) or False)  # nothing came: a full tick, on the new schedule
-  assert rk.next_time == pytest.approx(planned + 0.010, abs=1e-9)
+  def monotonic(self) -> float:
+    return self.now
+
+  def sleep(self, seconds: float) -> None:
+    self.now += seconds
+
+  def wait(self, seconds: float) -> bool:
+    """As controlsd's wait_for_plan: until the tick, or an input that comes first."""
+    while self.inputs and self.inputs[0] <= self.now:
+      self.inputs.pop(0)
+    if self.inputs and self.inputs[0] < self.now + seconds:
+      self.now = self.inputs.pop(0)
+      return True
+    self.now += seconds
+    return False
+
+
+def _steps(monkeypatch, inputs: list[float], seconds: float) -> list[float]:
+  import runtime.lib.ratekeeper as ratekeeper
+  clock = _Clock(inputs)
+  monkeypatch.setattr(ratekeeper, "time", clock)
+  rk, steps = Ratekeeper(100), []
+  while clock.now < seconds:
+    steps.append(clock.now)  # a step, then the wait for the next
+    rk.keep_time(clock.wait, lead=0.002)
+  return steps
+
+
+def test_ratekeeper_acts_on_each_input_at_once_and_keeps_its_rate_whatever_the_inputs_phase(monkeypatch):
+  """Plans at 20 Hz whose arrival wanders by up to 30 ms, as a loaded model's do: each is acted on
+  when it comes, and takes a tick's place instead of adding a step (an extra step after each plan
+  that came just after a tick ran the steps at ~104 Hz)."""
+  rng = np.random.default_rng(0)
+  plans = [0.05 * k + rng.uniform(0, 0.03) for k in range(1, 200)]
+  steps = _steps(monkeypatch, plans, 10.0)
+  assert set(plans) <= set(steps)  # every plan stepped on the instant it came
+  assert 995 <= len(steps) <= 1005  # 100 Hz over 10 s
+
+
+def test_ratekeeper_locks_to_a_steady_input_lead_after_it(monkeypatch):
+  plans = [0.0137 + 0.05 * k for k in range(200)]  # any phase
+  steps = np.array(_steps(monkeypatch, plans, 10.0))
+  later = steps[steps > 0.2]
+  assert 999 <= len(steps) <= 1001
+  # after the first plans, the ticks run 2 ms after the plans' phase: a plan's step moves a tick
+  # 2 ms earlier (8 ms after the tick before it, 12 before the next), never adds one
+  assert sorted({round(d, 6) for d in np.diff(later)}) == [0.008, 0.010, 0.012]
+
+
+def test_ratekeeper_restarts_its_schedule_from_an_input_that_came_early(monkeypatch):
+  import runtime.lib.ratekeeper as ratekeeper
+  clock = _Clock([0.005, 0.0175])
+  monkeypatch.setattr(ratekeeper, "time", clock)
+  rk = Ratekeeper(100)  # first tick at 10 ms
+  assert not rk.keep_time(clock.wait, lead=0.002)  # the input at 5 ms takes its place
+  assert rk.next_time == pytest.approx(0.005 + 0.012)  # one interval + the lead on from it
+  rk.keep_time(clock.wait, lead=0.002)  # nothing came: a full tick, at 17 ms
+  assert clock.now == pytest.approx(0.017) and rk.next_time == pytest.approx(0.027)
+  # an input 0.5 ms after that tick stands in for the one at 27 ms, and the tick nearest to the
+  # one after that (37 ms) in its phase is at 39.5 ms: not one at 29.5 ms, an extra step
+  rk.keep_time(clock.wait, lead=0.002)
+  assert clock.now == pytest.approx(0.0175) and rk.next_time == pytest.approx(0.0395)

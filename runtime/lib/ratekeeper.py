@@ -17,10 +17,11 @@ class Ratekeeper:
     """Wait until the next tick; True when this tick was missed (ran late by > one period).
 
     `wait(seconds)`, when given, does the waiting and returns True when something came that should
-    be acted on at once: the tick starts then, and the schedule restarts from it one interval plus
-    `lead` on. A steady input (a plan every 5 ticks) so pulls the ticks into its phase, `lead`
-    after it, so that its jitter lands it just before a tick (a step moved earlier) rather than
-    just after one (an extra step)."""
+    be acted on at once: its step runs then, in place of the pending tick, and the ticks move to
+    the input's phase, `lead` after it, the next being the one of that phase nearest to the
+    pending tick's successor. So each input takes one tick's place whatever its phase (the rate
+    stays `rate_hz`), and a steady input (a plan every 5 ticks) pulls the ticks into its phase:
+    its jitter then lands it just before a tick (a step moved earlier), not just after one."""
     self.frame += 1
     now = time.monotonic()
     remaining = self.next_time - now
@@ -33,7 +34,9 @@ class Ratekeeper:
         early = wait(remaining)
     missed = remaining < -self.interval
     if early:
-      self.next_time = time.monotonic() + self.interval + lead
+      now = time.monotonic()
+      ahead = self.next_time - now  # how long before the pending tick it came
+      self.next_time = now + lead + self.interval * (1 if ahead - lead <= self.interval / 2 else 2)
     else:  # after a long stall, restart the schedule instead of running a burst of late ticks
       self.next_time = max(self.next_time + self.interval, time.monotonic() - self.interval)
     return missed
