@@ -114,11 +114,14 @@ class CanBus:
         return self._frame(msg, i, _wall_to_mono_ns())
     return None
 
-  def drain(self) -> list[Received]:
-    """Every frame already received, without waiting, each with the time it arrived."""
+  def drain(self, limit: int) -> list[Received]:
+    """The frames already received, up to `limit` taken off each channel (a flood's rest waits in
+    its socket buffer for the next call), without waiting; each with the time it arrived."""
     out, to_mono_ns = [], _wall_to_mono_ns()
     for i, b in enumerate(self.buses):
-      while (msg := b.recv(0)) is not None:
+      taken = 0
+      while taken < limit and (msg := b.recv(0)) is not None:
+        taken += 1
         if (frame := self._frame(msg, i, to_mono_ns)) is not None:
           out.append(frame)
     return out

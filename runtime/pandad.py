@@ -27,6 +27,10 @@ from runtime.lib.frame_out import can_event
 from runtime.lib.panda import STATES_NS, Panda
 
 DAEMON = "pandad"
+# frames taken off each bus channel per 10 ms tick at most, as 0.8.10's boardd reads at most
+# RECV_SIZE (16 KiB: 1024 frames of 16 bytes) from the panda at a time: a flood cannot keep the
+# loop from the host's commands
+RX_PER_TICK = 1024
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -62,7 +66,7 @@ class Pandad:
   def read_bus(self) -> None:
     """What the bus has for us, each frame with the time it arrived."""
     try:
-      frames = self.bus.drain()
+      frames = self.bus.drain(RX_PER_TICK)
     except Exception as e:  # a bus error must not kill RX: count it (pandaDebug) and go on
       self.panda.rx_errors += 1
       if self.panda.rx_errors == 1:  # once: a failing bus fails every tick

@@ -470,7 +470,7 @@ for i in range(2):
   time.sleep(0.06)  # the gap under test
 got, deadline = [], time.monotonic() + 2
 while len(got) < 2 and time.monotonic() < deadline:
-  got += a.drain()
+  got += a.drain(1024)
 print([(f[0], (f[3] - t) / 1e9) for f, t in zip(got, sent)])
 a.close(); b.close()
 """
@@ -480,3 +480,22 @@ a.close(); b.close()
   assert [a for a, _ in got] == [0x100, 0x101]
   # loopback delivers within the send; read in one batch 60 and 120 ms later, a read-time stamp is late by those
   assert all(0 <= late < 0.03 for _, late in got), got
+
+
+def test_a_drain_takes_at_most_its_limit_and_leaves_the_rest_for_the_next():
+  """A flood must not keep pandad's loop reading: each tick takes at most RX_PER_TICK frames off a
+  channel; the rest wait in the bus's buffer, in order (python-can's virtual bus, in-process)."""
+  import can
+
+  from car.bus import CanBus
+  bus = CanBus("virtual:drain", [can.Bus(interface="virtual", channel="drain")], shared=True)
+  sender = can.Bus(interface="virtual", channel="drain")
+  try:
+    for i in range(1500):
+      sender.send(can.Message(arbitration_id=0x100 + i % 0x600, data=i.to_bytes(2, "big"), is_extended_id=False))
+    first, rest, after = bus.drain(1024), bus.drain(1024), bus.drain(1024)
+  finally:
+    sender.shutdown()
+    bus.close()
+  assert (len(first), len(rest), after) == (1024, 476, [])
+  assert [int.from_bytes(d, "big") for _, d, _, _ in first + rest] == list(range(1500))
