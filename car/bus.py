@@ -94,7 +94,8 @@ class CanBus:
     """What bus `index` received; None for an error frame or, on a shared bus, our own frame
     coming back. python-can stamps each frame with the kernel's receive time (SO_TIMESTAMPNS on
     socketcan and udp_multicast), on the wall clock: a reader that drains every 10 ms keeps each
-    frame's own arrival this way, as the panda stamps each frame it receives."""
+    frame's own arrival this way, as the panda stamps each frame it receives. (The kernel turns
+    the stamps on a moment after the first socket asks: a frame before that is stamped when read.)"""
     if msg.is_error_frame:
       return None
     bus = index

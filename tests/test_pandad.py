@@ -463,6 +463,15 @@ def test_a_drained_frame_keeps_the_time_it_arrived(netns):
 import time
 from car.bus import open_bus
 a, b = open_bus("udp_multicast:239.74.163.2"), open_bus("udp_multicast:239.74.163.2")
+# the kernel turns receive timestamps on a moment after a socket asks for them (deferred work;
+# until then a frame is stamped when read): a handshake until a probe read 50 ms late keeps its time
+deadline = time.monotonic() + 10
+while time.monotonic() < deadline:
+  b.send(0x7FF, b"", 0)
+  time.sleep(0.05)
+  probes = a.drain(1024)
+  if probes and time.monotonic_ns() - probes[-1][3] > 40e6:
+    break
 sent = []
 for i in range(2):
   sent.append(time.monotonic_ns())
