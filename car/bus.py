@@ -98,14 +98,14 @@ class CanBus:
     the stamps on a moment after the first socket asks: a frame before that is stamped when read.)"""
     if msg.is_error_frame:
       return None
-    bus = index
+    bus, dat = index, bytes(msg.data)
     if self.shared:
       bus = msg.channel if isinstance(msg.channel, int) else 0
-      if self._is_own((msg.arbitration_id, bytes(msg.data), bus)):
+      if self._is_own((msg.arbitration_id, dat, bus)):
         return None
     now = time.monotonic_ns()
     arrival = int(msg.timestamp * 1e9) + to_mono_ns if msg.timestamp > 0 else now
-    return msg.arbitration_id, bytes(msg.data), bus, min(arrival, now)  # never ahead: the wall clock may step
+    return msg.arbitration_id, dat, bus, min(arrival, now)  # never ahead: the wall clock may step
 
   def recv(self, timeout: float) -> Received | None:
     """The next frame, or None."""

@@ -487,8 +487,10 @@ a.close(); b.close()
   assert r.returncode == 0, r.stderr
   got = eval(r.stdout)
   assert [a for a, _ in got] == [0x100, 0x101]
-  # loopback delivers within the send; read in one batch 60 and 120 ms later, a read-time stamp is late by those
-  assert all(0 <= late < 0.03 for _, late in got), got
+  # loopback delivers within the send; read in one batch 60 and 120 ms later, a read-time stamp is late by those.
+  # The kernel stamps on the wall clock, which NTP may slew against the monotonic one between the
+  # frame and the read: the stamp moved to the monotonic clock may be off by a little either way
+  assert all(-0.005 <= late < 0.03 for _, late in got), got
 
 
 def test_a_drain_takes_at_most_its_limit_and_leaves_the_rest_for_the_next():
