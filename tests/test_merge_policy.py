@@ -139,3 +139,24 @@ def test_a_stopped_plan_keeps_its_heading():
   y = np.where(T_IDXS < 2.0, 0.0, 1e-4 * np.sin(40 * T_IDXS))
   plan = plan_from_points(np.stack([x, y, 0 * x], 1))
   assert np.abs(plan[:, 11]).max() < 0.05
+
+
+def test_a_learnt_plans_centimetres_of_noise_do_not_become_its_heading():
+  """A learnt plan is exact to a few cm, and its first points are 10-40 ms apart: their
+  differences make a yaw rate now of radians per second (5 rad/s median at 2 cm of noise), which
+  controlsd steers by. Fitted, it stays within a few hundredths, and the heading at 0.3 s within
+  a few mrad (as differencing there)."""
+  v, radius = 25.0, 400.0
+  x = v * T_IDXS
+  exact = np.stack([x, x**2 / (2 * radius), 0 * x], 1)
+  rng = np.random.default_rng(0)
+  want = plan_from_points(exact)
+  yaw_err, rate_err = [], []
+  for _ in range(50):
+    noisy = exact + np.stack([0 * x, rng.normal(0.0, 0.02, 33), 0 * x], 1)
+    plan = plan_from_points(noisy)
+    yaw_err.append(abs(np.interp(0.3, T_IDXS, plan[:, 11]) - np.interp(0.3, T_IDXS, want[:, 11])))
+    rate_err.append(abs(plan[0, 14] - want[0, 14]))
+  assert np.median(yaw_err) < 0.004   # rad
+  assert np.median(rate_err) < 0.15   # rad/s
+  assert want[0, 14] == pytest.approx(v / radius, rel=1e-3)  # and the exact plan's own derivatives are kept

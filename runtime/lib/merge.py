@@ -36,15 +36,42 @@ def heading(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
   return out
 
 
+NEAR_FIT_S = 2.0     # s: the plan's first points fitted by one polynomial ...
+NEAR_FIT_DEGREE = 3  # ... of this degree, each point weighed by the time it stands for, ...
+NEAR_USE_S = 1.2     # ... whose derivatives stand for the points up to here
+
+
+def near_derivatives(xyz: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Velocity and acceleration of the plan's first NEAR_USE_S, from one weighted least-squares
+  cubic over its first NEAR_FIT_S: (mask of those points, velocity, acceleration). The first
+  points are 10-40 ms apart, so differencing them turns a learnt plan's centimetres of noise into
+  metres per second, and controlsd's curvature (the heading 0.3 s ahead and the yaw rate now) into
+  nonsense. Each point weighs the time it stands for, so the six in the first 0.25 s do not pull
+  the fit to their noise; an exact plan keeps its derivatives (tests)."""
+  fit = t <= NEAR_FIT_S
+  use = t <= NEAR_USE_S
+  weight = np.sqrt(np.gradient(t[fit]))[:, None]
+  powers = np.arange(NEAR_FIT_DEGREE + 1)
+  coef, *_ = np.linalg.lstsq(t[fit, None] ** powers * weight, xyz[fit] * weight, rcond=None)  # (degree + 1, 3)
+  tu = t[use, None]
+  d1 = np.where(powers >= 1, powers * tu ** np.maximum(powers - 1, 0), 0.0)
+  d2 = np.where(powers >= 2, powers * (powers - 1) * tu ** np.maximum(powers - 2, 0), 0.0)
+  return use, d1 @ coef, d2 @ coef
+
+
 def plan_from_points(xyz: np.ndarray, t: np.ndarray = T_IDXS) -> np.ndarray:
   """A (33, 15) modelV2 plan from trajectory points alone: velocity and acceleration are the
-  derivatives of the points over t; yaw is the heading of the velocity (held while stopped), yaw
-  rate its derivative (device frame: x forward, y right, z down, so positive yaw turns right)."""
-  xyz = np.asarray(xyz, np.float64)
+  derivatives of the points over t (the first points' from a polynomial fit, near_derivatives);
+  yaw is the heading of the velocity (held while stopped), yaw rate the velocity's turning,
+  (vx ay - vy ax) / |v|^2 (device frame: x forward, y right, z down, so positive yaw turns right)."""
+  xyz, t = np.asarray(xyz, np.float64), np.asarray(t, np.float64)
   vel = np.gradient(xyz, t, axis=0, edge_order=2)
   acc = np.gradient(vel, t, axis=0, edge_order=2)
+  use, vel[use], acc[use] = near_derivatives(xyz, t)
   yaw = np.unwrap(heading(vel[:, 0], vel[:, 1]))
-  yaw_rate = np.gradient(yaw, t, edge_order=2)
+  speed2 = vel[:, 0] ** 2 + vel[:, 1] ** 2
+  moving = speed2 >= STILL_SPEED**2
+  yaw_rate = np.where(moving, (vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / np.maximum(speed2, STILL_SPEED**2), 0.0)
   plan = np.zeros((len(t), 15), np.float32)
   plan[:, 0:3], plan[:, 3:6], plan[:, 6:9] = xyz, vel, acc
   plan[:, 11], plan[:, 14] = yaw, yaw_rate
