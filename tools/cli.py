@@ -7,6 +7,7 @@ import os
 import sys
 
 DEBUG_ENV = "DUALPILOT_DEBUG"
+PYTHONS = ((3, 11), (3, 13))  # supported: 3.11 up to, not including, 3.13 (pyproject's requires-python)
 
 # name -> (module with add_arguments(parser) and run(args) -> int, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -24,10 +25,23 @@ COMMANDS: dict[str, tuple[str, str]] = {
   "replay": ("tools.replay", "one process fed a log's recorded inputs, its outputs compared with the log's"),
   "models": ("tools.models", "build stand-in models, export OP-Deepdive, check a model file"),
   "synth-drive": ("tools.synth_drive", "render a comma2k19-layout segment whose video follows a drive's poses"),
+  "synth-drives": ("tools.synth_drives", "training drives on generated roads, most recovering from off-centre starts"),
+  "train": ("tools.train.cli", "train OP-Deepdive on comma2k19-layout segments, as its repository does"),
 }
 
 
+def unsupported_python() -> str | None:
+  """One line when this interpreter is not one dualpilot runs on (a run from source, not installed)."""
+  if PYTHONS[0] <= sys.version_info[:2] < PYTHONS[1]:
+    return None
+  return (f"dualpilot: Python {sys.version.split()[0]} is not supported: dualpilot runs on Python 3.11 and 3.12 "
+          "(opendbc 0.3.1 needs one of them); get one with `uv venv --python 3.12` or `pyenv install 3.12`")
+
+
 def main(argv: list[str] | None = None) -> int:
+  if (msg := unsupported_python()) is not None:
+    print(msg, file=sys.stderr)
+    return 1
   parser = argparse.ArgumentParser(prog="dualpilot", description=__doc__)
   sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
   for name, (module, help_text) in COMMANDS.items():

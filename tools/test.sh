@@ -19,4 +19,7 @@ if [ "$rc" -eq 5 ]; then
   echo "pytest collected no tests: failing (exit code 5 is not a pass)" >&2
   exit 1
 fi
+if [ "$#" -eq 0 ]; then  # the whole suite: also the other Pythons dualpilot runs on (and refuses)
+  bash tools/pythons.sh || rc=1
+fi
 exit "$rc"
