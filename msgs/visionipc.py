@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from common.waiting import wait_until
-from msgs.messaging import namespace
+from msgs.messaging import ipc_dir, namespace
 
 SHM_DIR = Path(os.environ.get("DUALPILOT_SHM_DIR", "/dev/shm"))
 MAGIC = 0x3130435049565044  # "DPVIPC01"
@@ -32,6 +32,17 @@ HEADER_SIZE = 4096
 META_OFFSET = 64
 META_FIELDS = 4  # sequence, frameId, timestampSof, timestampEof
 PAGE = 4096
+
+
+def remove_namespace(ns: str) -> None:
+  """What a stack of namespace `ns` leaves: its frame segments and its folder of sockets and marks."""
+  for p in SHM_DIR.glob(f"dualpilot-{ns}-*"):
+    p.unlink(missing_ok=True)
+  d = ipc_dir(ns)
+  if d.exists():
+    for p in sorted(d.rglob("*"), reverse=True):
+      p.unlink(missing_ok=True) if not p.is_dir() else p.rmdir()
+    d.rmdir()
 
 
 def segment_path(stream: str, ns: str | None = None) -> Path:

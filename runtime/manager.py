@@ -37,7 +37,7 @@ from msgs.messaging import (
   sub_sock,
 )
 from msgs.services import SERVICES
-from msgs.visionipc import SHM_DIR
+from msgs.visionipc import SHM_DIR, remove_namespace
 from runtime.lib.cpu_budget import remove_stale
 from runtime.lib.daemon import EXIT_CONFIG, die_with_parent, ready_path
 from runtime.process_config import PROCS, ProcessConfig, RunConfig
@@ -343,14 +343,8 @@ class Manager:
         m.proc.wait()
 
   def cleanup(self) -> None:
-    for p in SHM_DIR.glob(f"dualpilot-{self.namespace}-*"):
-      p.unlink(missing_ok=True)
+    remove_namespace(self.namespace)
     remove_stale()  # the model daemons' CPU caps (a budget by quota): empty once they exited
-    d = ipc_dir(self.namespace)
-    if d.exists():
-      for p in sorted(d.rglob("*"), reverse=True):
-        p.unlink() if not p.is_dir() else p.rmdir()
-      d.rmdir()
 
   def start_reaper(self) -> None:
     self.reaper = subprocess.Popen(

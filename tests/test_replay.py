@@ -30,10 +30,16 @@ def replay(cwd: Path, process: str, request) -> subprocess.CompletedProcess:
                         capture_output=True, text=True, timeout=300)
 
 
+def bus_leftovers() -> set[Path]:
+  return set(Path("/tmp").glob("dualpilot-replay*")) | set(Path("/dev/shm").glob("dualpilot-replay*"))
+
+
 @pytest.mark.parametrize("process", ["controlsd", "planmerger", "modeld_supercombo", "modeld_deepdive"])
 def test_replay_matches_the_reference(process, request):
+  before = bus_leftovers()
   r = replay(REPO, process, request)
   assert r.returncode == 0 and "every output identical" in r.stdout, r.stdout + r.stderr
+  assert bus_leftovers() <= before  # the replay's bus namespace (sockets, marks, frames) is gone
 
 
 def test_a_model_replay_without_its_drive_says_so_in_one_line():

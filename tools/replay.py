@@ -24,6 +24,7 @@ from typing import Any
 from common.waiting import wait_until
 from msgs.logreader import log_files, read_log
 from msgs.messaging import NAMESPACE_ENV, drain_sock, poller, sub_sock
+from msgs.visionipc import remove_namespace
 from runtime.lib.daemon import ready_path
 from runtime.process_config import PROCS, RunConfig
 from tools.lib.logdiff import diff_events
@@ -120,7 +121,19 @@ def run_process(process: str, cfg: dict[str, Any], inputs: list[Any], timeout: f
   spec = PROCESSES[process]
   ns = f"replay{uuid.uuid4().hex[:8]}"
   env = {**os.environ, NAMESPACE_ENV: ns}
-  os.environ[NAMESPACE_ENV] = ns  # our sockets live in its namespace too
+  previous = os.environ.get(NAMESPACE_ENV)
+  os.environ[NAMESPACE_ENV] = ns  # our sockets live in its namespace too, until the replay ends
+  try:
+    return _run_in(process, spec, cfg, inputs, timeout, env)
+  finally:
+    if previous is None:
+      os.environ.pop(NAMESPACE_ENV, None)
+    else:
+      os.environ[NAMESPACE_ENV] = previous
+    remove_namespace(ns)
+
+
+def _run_in(process: str, spec: Any, cfg: dict[str, Any], inputs: list[Any], timeout: float, env: dict[str, str]) -> dict[str, list[Any]]:
   from msgs.messaging import PubMaster
   outs = {s: sub_sock(s) for s in spec.outputs}
   pm = PubMaster(spec.inputs)
