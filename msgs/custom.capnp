@@ -61,6 +61,7 @@ struct DeepdivePlan {
   t @8 :List(Float32);             # s, the time of each point (T_IDXS)
   standIn @9 :Bool;
   executionBudget @10 :Float32;    # s a run is padded to (a device's model time, --model-ms); 0: none
+  weights @11 :Text;               # where trained weights came from, as the model file says; empty: not said
 
   struct Trajectory {
     prob @0 :Float32;              # softmax over the 5 class logits

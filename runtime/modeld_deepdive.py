@@ -47,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     dp = msg.deepdivePlan
     loop.fill_header(dp, frame, t_exec)
     dp.preprocessTime, dp.standIn, dp.executionBudget = t_pre, model.stand_in, loop.budget_s
+    if model.weights:  # stand-ins say so in standIn alone
+      dp.weights = model.weights
     fill_plan(dp, parsed)
     pm.send("deepdivePlan", msg)
   return 0

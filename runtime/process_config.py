@@ -53,7 +53,7 @@ class RunConfig:
   budget_by: str = "quota"            # ... by a CPU quota, or by waiting (runtime/lib/modeld_loop.py)
   device: str = ""                    # the device profile those came from (tools/lib/devices.py), reported
   inject_steer: str | None = None     # controlsd's fault injection, T:TORQUE[:SECONDS] (car/faults.py)
-  oracle: bool = False                # the models answer with the simulator's truth (`dualpilot sim --oracle`)
+  oracle: list[str] = field(default_factory=list)  # the models (MODELS) that answer with the simulator's truth (`sim --oracle`)
   drive_seconds: float = 0.0          # of the drive that plays (after --seconds)
   deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
   lockstep_timeout: float = 5.0       # camerad's wait for each frame's plan in lockstep
@@ -79,6 +79,8 @@ class RunConfig:
     kw = {k: Path(v) if k in paths and v is not None else v for k, v in d.items() if k in known}
     if isinstance(kw.get("model_ms"), (int, float)):  # a run.json from before per-model budgets
       kw["model_ms"] = one_budget(kw["model_ms"])
+    if isinstance(kw.get("oracle"), bool):  # a run.json from before per-model oracles: both or neither
+      kw["oracle"] = list(MODELS) if kw["oracle"] else []
     return cls(**{"drive": Path(), "out": Path(), **kw})
 
   def make_absolute(self) -> None:
@@ -179,7 +181,7 @@ def _model(name: str) -> Callable[[RunConfig], list[str]]:
   def args(c: RunConfig) -> list[str]:
     return ["--model", str(getattr(c, name)), "--threads", str(c.threads), "--model-ms", repr(c.model_ms.get(name, 0.0)),
             "--budget-by", c.budget_by,
-            *(["--lockstep-latency", repr(c.model_latency)] if c.lockstep else []), *(["--oracle"] if c.oracle else [])]
+            *(["--lockstep-latency", repr(c.model_latency)] if c.lockstep else []), *(["--oracle"] if name in c.oracle else [])]
   return args
 
 

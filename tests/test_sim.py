@@ -19,6 +19,7 @@ from runtime.lib.oracle import encode_deepdive, encode_supercombo
 from runtime.lib.parse_deepdive import parse as parse_deepdive
 from runtime.lib.parse_supercombo import parse as parse_supercombo
 from tests.conftest import REPO
+from tools.lib.shipped import SHIPPED_DEEPDIVE
 from tools.sim.car_can import CarCan
 from tools.sim.road import curvy, from_file, straight
 from tools.sim.vehicle import Vehicle
@@ -136,6 +137,24 @@ def test_off_centre_on_a_curvy_road_the_oracle_loop_comes_back_and_keeps_its_lan
   assert not any(e.pandaStep.refused for e in read_log(run / "log", services={"pandaStep"}))  # a sane controller
   assert m["lane_center_deviation_p95_m"] < 0.3 and m["lane_departures"] == 0 and m["disengagements"] == 0, m
   assert m["commands_missing"] == 0
+
+
+@pytest.mark.skipif(not SHIPPED_DEEPDIVE.is_file(), reason="no trained OP-Deepdive is shipped yet (issue 31)")
+def test_the_shipped_op_deepdive_drives_a_road_it_never_saw(tmp_path):
+  """`dualpilot sim --oracle supercombo` without --deepdive: OP-Deepdive's plan is the shipped
+  model's (trained on road seeds 1000-1063), started 0.5 m off the centre of another curvy road;
+  lockstep, so the same on every run."""
+  run = tmp_path / "run"
+  p = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--curvy", "--seed", "11", "--seconds", "40", "--offset", "0.5",
+                      "--oracle", "supercombo", "--out", str(run), "--quiet", "--json"], cwd=REPO, capture_output=True, text=True,
+                     timeout=600)
+  assert p.returncode == 0, p.stderr[-2000:]
+  m = json.loads(p.stdout)
+  assert m["models"]["deepdive"].startswith("trained on synthetic drives"), m["models"]
+  assert m["models"]["supercombo"].startswith("oracle")
+  report = (run / "report.txt").read_text()
+  assert "deepdive weights: trained on synthetic drives" in report and "stand-in weights" not in report
+  assert m["lane_departures"] == 0 and m["disengagements"] == 0 and m["lane_center_deviation_p95_m"] < 0.5, m
 
 
 def test_the_eps_holds_a_missing_command_briefly_then_faults_until_the_request_is_cut():

@@ -13,7 +13,17 @@ import numpy as np
 
 from common.comma2k19 import DriveError, Segment, paper_future_trajectory
 from msgs.logreader import read_log
-from tools.lib.metrics import AP_THRESHOLDS, RANGES, comfort, imitation, imitation_paper, plan_distance, range_name
+from tools.lib.metrics import (
+  AP_THRESHOLDS,
+  RANGES,
+  comfort,
+  imitation,
+  imitation_paper,
+  mean_displacement,
+  plan_distance,
+  range_name,
+  straight_ahead,
+)
 
 SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merged": "modelV2"}
 
@@ -42,21 +52,25 @@ def plan_points(ev) -> np.ndarray | None:
   return pts if pts.shape == (33, 3) and np.isfinite(pts).all() else None
 
 
-def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], bool]:
-  """Plans by source and frameId, and whether any came from stand-in weights."""
+def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], bool, str]:
+  """Plans by source and frameId, whether any came from stand-in weights, and where OP-Deepdive's
+  weights came from (as its model file says)."""
   plans: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
   wanted = {v: k for k, v in SOURCES.items()}
   stand_in = False
+  weights = ""
   for ev in read_log(run_dir / "log", services=set(wanted) | {"supercomboRun"}):
     msg = getattr(ev, ev.which())
     if ev.which() in ("supercomboRun", "deepdivePlan"):  # where the models say what weights they ran
       stand_in |= msg.standIn
+    if ev.which() == "deepdivePlan":
+      weights = weights or str(msg.weights)
     if ev.which() == "supercomboRun":
       continue
     pts = plan_points(ev)
     if pts is not None:
       plans[wanted[ev.which()]][msg.frameId] = pts
-  return plans, stand_in
+  return plans, stand_in, weights
 
 
 METHODS = {
@@ -68,7 +82,7 @@ METHODS = {
 
 def evaluate(run_dir: Path, drive: Path, paper: bool = False) -> dict:
   seg = Segment(drive)
-  plans, stand_in = collect(run_dir)
+  plans, stand_in, weights = collect(run_dir)
   frame_ids = {fid for fids in plans.values() for fid in fids if fid < seg.num_pose_frames}
   truth = {}
   for fid in frame_ids:
@@ -81,13 +95,14 @@ def evaluate(run_dir: Path, drive: Path, paper: bool = False) -> dict:
       if (gt := paper_future_trajectory(seg.positions, seg.orientations, fid)) is not None:
         paper_truth[fid] = gt
   out = {"run": str(run_dir), "drive": str(drive), "frames_with_truth": len(truth), "stand_in_weights": stand_in,
-         "methods": {k: v for k, v in METHODS.items() if paper or k == "imitation"}, "sources": {}}
+         "deepdive_weights": weights or None, "methods": {k: v for k, v in METHODS.items() if paper or k == "imitation"}, "sources": {}}
   for name in SOURCES:
     fids = sorted(f for f in plans.get(name, {}) if f in truth)
     p = np.array([plans[name][f] for f in fids]).reshape(-1, 33, 3)
     t = np.array([truth[f] for f in fids]).reshape(-1, 33, 3)
-    out["sources"][name] = {"frames": len(fids), "imitation": imitation(p, t) if len(fids) else None,
-                            "comfort": comfort(p)}
+    out["sources"][name] = {"frames": len(fids), "de_mean": mean_displacement(p, t),
+                            "straight_de_mean": mean_displacement(straight_ahead(t), t),
+                            "imitation": imitation(p, t) if len(fids) else None, "comfort": comfort(p)}
     if paper:
       pf = sorted(f for f in plans.get(name, {}) if f in paper_truth)
       out["sources"][name]["imitation_paper"] = imitation_paper(
@@ -109,6 +124,8 @@ def tables(r: dict) -> str:
   lines = [f"eval {r['run']} against {r['drive']} ({r['frames_with_truth']} frames with 10 s of human trajectory)"]
   if r["stand_in_weights"]:
     lines.append("NOTE: stand-in weights: these plans come from untrained models; the metrics show the pipeline works")
+  if r.get("deepdive_weights"):
+    lines.append(f"OP-Deepdive weights: {r['deepdive_weights']}")
   lines.append("")
   for method, about in r["methods"].items():
     lines.append(f"{method}: {about}")
@@ -124,6 +141,9 @@ def tables(r: dict) -> str:
   for name, c in rows:
     lines.append(f"  {name:<10}{_f(c['jerk_mean']):>11}{_f(c['jerk_max']):>10}{_f(c['lat_accel_mean']):>14}"
                  f"{_f(c['lat_accel_max']):>13}")
+  lines.append("\nmean D.E. over every point, against a straight-ahead constant-speed path of the same frames:")
+  for name, s in r["sources"].items():
+    lines.append(f"  {name:<10}{_f(s.get('de_mean')):>8} m   straight ahead {_f(s.get('straight_de_mean'))} m")
   d = r["supercombo_vs_deepdive"]
   lines.append(f"\nSupercombo vs OP-Deepdive plan distance over {d['frames']} frames: mean {_f(d.get('mean'))} m"
                + "".join(f", {k.removeprefix('at_')} {_f(v)}" for k, v in d.items() if k.startswith("at_")))

@@ -22,7 +22,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       "conv stack of the same FLOPs, ~1.4x faster; tiny: same I/O, fast, for tests")
   e = sub.add_parser("export-deepdive", help="OP-Deepdive's SequencePlanningNetwork to ONNX (extra `models`)")
   e.add_argument("out", type=Path)
-  e.add_argument("--checkpoint", type=Path, default=None, help="the repo's .pth state_dict; random weights without")
+  e.add_argument("--checkpoint", type=Path, default=None, help="the repo's .pth state_dict (or `dualpilot train`'s "
+                 "epoch_N.pth); random weights without")
+  e.add_argument("--weights", default=None, metavar="TEXT", help="where the weights came from, as reports show it "
+                 "(default: the checkpoint's path)")
   c = sub.add_parser("check", help="which contract a file matches, its I/O, FLOPs and latency here")
   c.add_argument("file", type=Path)
   c.add_argument("--threads", type=int, default=1)
@@ -67,7 +70,8 @@ def export_deepdive(args: argparse.Namespace) -> int:
     print(f"export-deepdive: {args.checkpoint}: not an OP-Deepdive checkpoint: {detail}", file=sys.stderr)
     return 1
   args.out.parent.mkdir(parents=True, exist_ok=True)
-  export_onnx(net, args.out, stand_in=args.checkpoint is None)
+  export_onnx(net, args.out, stand_in=args.checkpoint is None,
+              weights=args.weights or (f"trained: {args.checkpoint}" if args.checkpoint else None))
   weights = f"weights from {args.checkpoint}" if args.checkpoint else "random weights (stand-in: no checkpoint given)"
   print(f"{args.out}: OP-Deepdive SequencePlanningNetwork, {weights}")
   return 0
@@ -76,7 +80,7 @@ def export_deepdive(args: argparse.Namespace) -> int:
 def check(args: argparse.Namespace) -> int:
   import onnxruntime as ort
 
-  from runtime.lib.model_contract import CONTRACTS, STAND_IN_KEY, matches, session_io
+  from runtime.lib.model_contract import CONTRACTS, matches, session_io, weights_note
   from tools.lib.onnx_flops import estimate_flops
   opts = ort.SessionOptions()
   opts.intra_op_num_threads, opts.inter_op_num_threads, opts.log_severity_level = args.threads, 1, 3
@@ -87,10 +91,10 @@ def check(args: argparse.Namespace) -> int:
     return 1
   ins, outs = session_io(sess)
   found = [c.name for c in CONTRACTS.values() if matches(sess, c)]
-  stand_in = sess.get_modelmeta().custom_metadata_map.get(STAND_IN_KEY) == "true"
+  meta = sess.get_modelmeta().custom_metadata_map
   print(f"file:      {args.file}")
   print(f"contract:  {', '.join(found) if found else 'none (matches neither supercombo-0.8 nor deepdive)'}")
-  print(f"weights:   {'stand-in weights' if stand_in else 'as shipped in the file'}")
+  print(f"weights:   {weights_note(meta)}")
   print("inputs:    " + "  ".join(f"{n}{s}" for n, s in ins.items()))
   print("outputs:   " + "  ".join(f"{n}{s}" for n, s in outs.items()))
   print(f"compute:   {estimate_flops(args.file) / 1e9:.3f} GFLOPs (Conv/Gemm/MatMul/GRU)")

@@ -65,6 +65,7 @@ def model_stats(events: dict[str, list], eof: dict[int, int]) -> tuple[dict[str,
     models[name] = {"frames_in": len(eof), "processed": len(done & set(eof)), "dropped": len(set(eof) - done),
                     "dropped_pct": 100.0 * len(set(eof) - done) / len(eof),
                     "budget_ms": budget * 1e3 if budget else None,
+                    "weights": next((str(r.weights) for r in runs if getattr(r, "weights", "")), None),
                     "execution_ms": pct(o.modelExecutionTime * 1e3 for o in outs),
                     "preprocess_ms": pct(r.preprocessTime * 1e3 for r in runs)}
   return models, stand_in
@@ -189,6 +190,7 @@ def summary_text(r: dict) -> str:
            + (f", device {r['device']}" if r.get("device") else "")]
   if r["stand_in_weights"]:
     lines.append("NOTE: stand-in weights (no trained model here): compute and timing are real, plans are not")
+  lines += [f"{name} weights: {m['weights']}" for name, m in r["models"].items() if m.get("weights")]
   lines.append("")
   lines.append(f"{'model':<12}{'in':>7}{'processed':>11}{'dropped':>9}{'drop %':>8}   execution time")
   for name, m in r["models"].items():

@@ -53,11 +53,17 @@ def trim_segment(src: Path, out: Path, seconds: float | None) -> Segment:
   n = seg.num_pose_frames if seconds is None else int(np.searchsorted(seg.frame_times, t0 + seconds - 1e-6))
   if n < 2:
     raise DriveError(f"{src}: fewer than 2 frames in the first {seconds} s")
-  t_end = seg.frame_times[n - 1] + 0.05
   for name in POSE_FILES:
     p = src / "global_pose" / name
     if p.exists():
       _save(out / "global_pose" / name, np.load(p)[:n])
+  copy_can(src, out, seg.frame_times[n - 1] + 0.05)
+  return Segment(out)
+
+
+def copy_can(src: Path, out: Path, t_end: float) -> None:
+  """The CAN of `src` before `t_end` (its clock) into `out`, and its car (a CAR file, or what its
+  CAN fingerprints as)."""
   for name in CAN_DIRS:
     d = src / "processed_log/CAN" / name
     if not (d / "t").exists():
@@ -75,7 +81,6 @@ def trim_segment(src: Path, out: Path, seconds: float | None) -> Segment:
     from msgs.can_logs import read_can_log
     with contextlib.suppress(CarError):
       (out / "CAR").write_text(identify(((r.t, r.address, r.data, r.bus) for r in read_can_log(src)), str(src)) + "\n")
-  return Segment(out)
 
 
 _worker: tuple[Segment, RoadRenderer, np.ndarray] | None = None

@@ -7,6 +7,14 @@ from pathlib import Path
 
 STAND_IN_KEY = "dualpilot_stand_in"
 CONTRACT_KEY = "dualpilot_contract"
+WEIGHTS_KEY = "dualpilot_weights"  # where trained weights came from, e.g. "trained on synthetic drives"
+
+
+def weights_note(meta: dict[str, str]) -> str:
+  """What a model file says of its weights, in a report's words."""
+  if meta.get(STAND_IN_KEY) == "true":
+    return "stand-in weights"
+  return meta.get(WEIGHTS_KEY) or "as shipped in the file"
 
 
 @dataclass(frozen=True)

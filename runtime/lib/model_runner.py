@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.lib.model_contract import STAND_IN_KEY, Contract, ContractError, check
+from runtime.lib.model_contract import STAND_IN_KEY, WEIGHTS_KEY, Contract, ContractError, check
 
 
 class ModelRunner:
@@ -27,6 +27,7 @@ class ModelRunner:
     check(self.session, contract, self.path)
     meta = self.session.get_modelmeta().custom_metadata_map
     self.stand_in = meta.get(STAND_IN_KEY, "false") == "true"
+    self.weights = meta.get(WEIGHTS_KEY, "")
     self.output_names = [o.name for o in self.session.get_outputs()]
 
   def warm_up(self, runs: int = 3) -> None:

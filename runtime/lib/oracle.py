@@ -61,6 +61,7 @@ def encode_deepdive(points: np.ndarray) -> np.ndarray:
 class OracleModel:
   """Where a ModelRunner would be: `run(feed, frame_id)` answers from that frame's simState."""
   stand_in = False  # its plans are the truth, not untrained weights
+  weights = "the simulator's truth (oracle)"
 
   def __init__(self, contract: Contract, timeout_s: float = 5.0):
     self.contract, self.timeout_s = contract, timeout_s

@@ -57,17 +57,27 @@ def nv12_to_bgr(y: np.ndarray, uv: np.ndarray) -> np.ndarray:
   return cv2.cvtColor(np.concatenate([y, uv], axis=0), cv2.COLOR_YUV2BGR_NV12)
 
 
-def deepdive_frame(bgr: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
-  """(3, 128, 256) normalised RGB of one camera image, as the OP-Deepdive loader makes it: its
-  warp (`flags=cv2.WARP_INVERSE_MAP` alone, i.e. nearest-neighbour, black outside the image),
-  then torchvision's Resize((128, 256)) on a PIL image, which is PIL's antialiased bilinear
-  resize (an exact 2x downscale weighs 4 pixels 1,3,3,1 / 8; cv2's linear resize weighs 2). PIL
-  itself does it, ~1 ms: faster than a numpy copy."""
+def deepdive_pixels(bgr: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
+  """(128, 256, 3) uint8 RGB of one camera image, as the OP-Deepdive loader makes it before its
+  ToTensor: its warp (`flags=cv2.WARP_INVERSE_MAP` alone, i.e. nearest-neighbour, black outside
+  the image), then torchvision's Resize((128, 256)) on a PIL image, which is PIL's antialiased
+  bilinear resize (an exact 2x downscale weighs 4 pixels 1,3,3,1 / 8; cv2's linear resize weighs
+  2). PIL itself does it, ~1 ms: faster than a numpy copy. Training keeps these bytes."""
   warped = cv2.warpPerspective(bgr, cam_from_model, (MODEL_W, MODEL_H), flags=DEEPDIVE_WARP_FLAGS)
   rgb = cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
-  small = np.asarray(Image.fromarray(rgb).resize((MODEL_W // 2, MODEL_H // 2), Image.BILINEAR))
-  norm = (small.astype(np.float32) / 255.0 - DEEPDIVE_MEAN) / DEEPDIVE_STD
-  return norm.transpose(2, 0, 1)
+  return np.asarray(Image.fromarray(rgb).resize((MODEL_W // 2, MODEL_H // 2), Image.BILINEAR))
+
+
+def deepdive_normalize(pixels: np.ndarray) -> np.ndarray:
+  """(..., 3, 128, 256) float32 of (..., 128, 256, 3) uint8 pixels: ToTensor's [0, 1], then
+  Normalize with the repo's mean and std."""
+  norm = (pixels.astype(np.float32) / 255.0 - DEEPDIVE_MEAN) / DEEPDIVE_STD
+  return np.moveaxis(norm, -1, -3)
+
+
+def deepdive_frame(bgr: np.ndarray, cam_from_model: np.ndarray) -> np.ndarray:
+  """(3, 128, 256) normalised RGB of one camera image, as the OP-Deepdive loader makes it."""
+  return deepdive_normalize(deepdive_pixels(bgr, cam_from_model))
 
 
 MAX_PAIR_GAP = 10  # frames (0.5 s): a longer gap starts a new sequence

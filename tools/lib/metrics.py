@@ -68,6 +68,23 @@ def imitation_paper(plans: np.ndarray, truths: np.ndarray) -> dict[str, dict[str
   return out
 
 
+def straight_ahead(truths: np.ndarray) -> np.ndarray:
+  """The baseline plan of each human trajectory (N, 33, 3): straight on at the speed it starts
+  with (over its first 39 ms)."""
+  truths = np.asarray(truths, np.float64).reshape(-1, 33, 3)
+  speed = np.linalg.norm(truths[:, 2] - truths[:, 0], axis=1) / (T_IDXS[2] - T_IDXS[0])
+  out = np.zeros_like(truths)
+  out[:, :, 0] = speed[:, None] * T_IDXS[None, :]
+  return out
+
+
+def mean_displacement(plans: np.ndarray, truths: np.ndarray) -> float | None:
+  """D.E. over every point of every frame (all ranges together)."""
+  if len(plans) == 0:
+    return None
+  return float(np.linalg.norm(np.asarray(plans, np.float64) - np.asarray(truths, np.float64), axis=-1).mean())
+
+
 def derivatives(points: np.ndarray, t: np.ndarray = T_IDXS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   v = np.gradient(points, t, axis=0, edge_order=2)
   a = np.gradient(v, t, axis=0, edge_order=2)

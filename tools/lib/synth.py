@@ -5,8 +5,14 @@ driven path (the car keeps the middle lane), seen by the EON road camera (1164x8
 Markings: lane lines 0.15 m wide at ±LANE_WIDTH/2 (dashed: 3 m paint, 9 m gap) and solid road
 edges at ±1.5·LANE_WIDTH. The asphalt carries a fixed grain pattern in road coordinates, so the
 image moves with the car as a real road does.
+
+A `Look` varies what a training set needs varied (lane width, paint, asphalt, verge, sky, the
+grain and its seed, the dash pattern); the default look is the one every drive and the closed
+loop have always used.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,9 +28,38 @@ ROAD_EDGES = (-1.5 * LANE_WIDTH, 1.5 * LANE_WIDTH)
 Y_ASPHALT, Y_PAINT, Y_GRASS, Y_SKY, Y_HAZE = 85.0, 215.0, 95.0, 185.0, 150.0
 
 
+@dataclass(frozen=True)
+class Look:
+  lane_width: float = LANE_WIDTH
+  asphalt: float = Y_ASPHALT
+  paint: float = Y_PAINT
+  grass: float = Y_GRASS
+  sky: float = Y_SKY
+  haze: float = Y_HAZE
+  grain: float = 6.0          # the asphalt's grain, +- this much luma
+  texture_seed: int = 2019
+  dash: float = DASH
+  gap: float = GAP
+  grass_uv: tuple[int, int] = (105, 110)
+
+  @classmethod
+  def random(cls, rng: np.random.Generator) -> Look:
+    """A plausible other road: lane width 3.0-4.2 m, darker or lighter asphalt, worn or fresh
+    paint, dusk to noon (everything scaled), another grain and dash pattern."""
+    light = rng.uniform(0.55, 1.25)
+    return cls(lane_width=float(rng.uniform(3.0, 4.2)), asphalt=float(rng.uniform(60, 115) * light),
+               paint=float(min(250.0, rng.uniform(150, 235) * light)), grass=float(rng.uniform(60, 130) * light),
+               sky=float(min(250.0, rng.uniform(140, 220) * light)), haze=float(rng.uniform(110, 190) * light),
+               grain=float(rng.uniform(2.0, 12.0)), texture_seed=int(rng.integers(1 << 30)),
+               dash=float(rng.uniform(2.0, 4.0)), gap=float(rng.uniform(6.0, 12.0)),
+               grass_uv=(int(rng.integers(95, 120)), int(rng.integers(100, 135))))
+
+
 class RoadRenderer:
-  def __init__(self, width: int = FULL_W, height: int = FULL_H):
-    self.w, self.h = width, height
+  def __init__(self, width: int = FULL_W, height: int = FULL_H, look: Look = Look()):
+    self.w, self.h, self.look = width, height, look
+    self.lane_lines = (-look.lane_width / 2, look.lane_width / 2)
+    self.road_edges = (-1.5 * look.lane_width, 1.5 * look.lane_width)
     gx, gy = ground_from_pixels(width, height)
     self.rows = np.nonzero(np.isfinite(gx).any(axis=1) & (np.nanmax(np.nan_to_num(gx, nan=np.inf), axis=1) > 0))[0]
     self.top = int(self.rows[0])  # first row below the horizon
@@ -32,11 +67,11 @@ class RoadRenderer:
     self.gx = np.minimum(gx, MAX_RANGE).astype(np.float32)
     assert (self.gx == self.gx[:, :1]).all(), "render() takes one distance per row"
     self.gy = gy.astype(np.float32)
-    self.texture = np.random.default_rng(2019).uniform(-6.0, 6.0, (4096, 256)).astype(np.float32)
+    self.texture = np.random.default_rng(look.texture_seed).uniform(-look.grain, look.grain, (4096, 256)).astype(np.float32)
     self.footprint = (self.gx / EON_FOCAL).astype(np.float32)  # metres one pixel spans across, at that range
     self.haze = np.clip((gx - 120.0) / (MAX_RANGE - 120.0), 0.0, 1.0).astype(np.float32)
     sky_rows = np.arange(self.top, dtype=np.float64)
-    self.sky = (Y_SKY + 40.0 * (1 - sky_rows / max(self.top, 1)))[:, None] * np.ones((1, width))
+    self.sky = (look.sky + 40.0 * (1 - sky_rows / max(self.top, 1)))[:, None] * np.ones((1, width))
 
   def render(self, path_xy: np.ndarray, s0: float) -> np.ndarray:
     """One frame as yuv420p (H*3/2, W) uint8. `path_xy`: (N,2) driven path ahead in this frame's
@@ -51,17 +86,18 @@ class RoadRenderer:
 
     grain = self.texture[(s * 6.0).astype(np.int32) & (self.texture.shape[0] - 1),
                          (d * 6.0).astype(np.int32) & (self.texture.shape[1] - 1)]
-    lum = Y_ASPHALT + grain
-    on_road = abs_d < ROAD_EDGES[1] + 0.3
-    lum = np.where(on_road, lum, Y_GRASS + 0.5 * grain)
+    look = self.look
+    lum = look.asphalt + grain
+    on_road = abs_d < self.road_edges[1] + 0.3
+    lum = np.where(on_road, lum, look.grass + 0.5 * grain)
 
     # the road is symmetric about its centre line: one distance per kind of marking
-    dashed = np.fmod(s, DASH + GAP) < DASH
-    lines = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - LANE_LINES[1])) / self.footprint, 0.0, 1.0)
-    edges = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - ROAD_EDGES[1])) / self.footprint, 0.0, 1.0)
+    dashed = np.fmod(s, look.dash + look.gap) < look.dash
+    lines = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - self.lane_lines[1])) / self.footprint, 0.0, 1.0)
+    edges = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - self.road_edges[1])) / self.footprint, 0.0, 1.0)
     paint = np.maximum(lines * dashed, edges)
-    lum = lum * (1 - paint) + Y_PAINT * paint
-    lum = lum * (1 - self.haze) + Y_HAZE * self.haze
+    lum = lum * (1 - paint) + look.paint * paint
+    lum = lum * (1 - self.haze) + look.haze * self.haze
 
     y = np.empty((self.h, self.w), np.uint8)
     y[:self.top] = self.sky.astype(np.uint8)
@@ -73,7 +109,7 @@ class RoadRenderer:
     grass = np.zeros((self.h, self.w), bool)
     grass[self.top:] = ~on_road & (self.haze < 0.5)
     grass_half = grass[::2, ::2]
-    u[grass_half], v[grass_half] = 105, 110
+    u[grass_half], v[grass_half] = look.grass_uv
     u[: self.top // 2] = 140
     return np.concatenate([y, np.concatenate([u.ravel(), v.ravel()]).reshape(-1, self.w)], axis=0)
 

@@ -35,11 +35,10 @@ from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
 from runtime.lib.frame_out import ModelAnswers, can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES
-from tools.lib.synth import RoadRenderer
 from tools.sim.car_can import CarCan
-from tools.sim.road import from_file
+from tools.sim.road import from_file, return_path
 from tools.sim.vehicle import Vehicle
-from tools.sim.view import camera_frame, centre_ahead
+from tools.sim.view import camera_frame, centre_ahead, renderer_for
 
 DAEMON = "simulator"
 STREAM = "road"
@@ -62,19 +61,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   return p.parse_args(argv)
 
 
-def return_path(t: np.ndarray, e0: float, e1: float, horizon: float = RETURN_S) -> np.ndarray:
-  """The plan's lateral distance from the lane centre over time: it starts where the car is (e0 m,
-  moving sideways at e1 m/s relative to the centre — the plan leaves along the car's heading, as
-  a driver's path does) and joins the centre by `horizon` with no lateral speed or acceleration
-  left: the minimum-jerk (quintic) return."""
-  T = horizon
-  a = np.linalg.solve([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]],
-                      [-(e0 + e1 * T), -e1, 0.0])
-  tt = np.minimum(t, T)
-  e = e0 + e1 * tt + a[0] * tt**3 + a[1] * tt**4 + a[2] * tt**5
-  return np.where(t < T, e, 0.0)
-
-
 class Simulator:
   def __init__(self, args: argparse.Namespace, realtime: bool = False):
     self.args, self.realtime = args, realtime
@@ -90,7 +76,7 @@ class Simulator:
     self.vehicle.x, self.vehicle.y = float(self.road.x[0] - off * math.sin(h)), float(self.road.y[0] + off * math.cos(h))
     self.vehicle.yaw = h
     self.can_out = CarCan(car, Segment(Path(self.cfg["template_drive"])), self.cfg.get("engaged_at_s", 12.0))
-    self.renderer = RoadRenderer() if not realtime else None  # realtime: the camera process has its own
+    self.renderer = renderer_for(self.road) if not realtime else None  # realtime: the camera process has its own
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
     self.pm = PubMaster(["roadCameraBuffer", "roadCameraState", "cameraReplayState", "simState"])
     self.can_pm = PubMaster(["can"]) if not realtime else None
@@ -123,7 +109,7 @@ class Simulator:
     # the centre relative to the car, device frame: where (y0) and its slope (per m); the plan
     # bends with the road from the start
     y0, y1 = np.interp([0.0, 2.0], ahead[:, 0], ahead[:, 1])
-    plan[:, 1] += return_path(T_IDXS, -y0, -(y1 - y0) / 2.0 * speed)
+    plan[:, 1] += return_path(T_IDXS, -y0, -(y1 - y0) / 2.0 * speed, RETURN_S)
     i = min(int(s), len(self.road.heading) - 1)
     msg = new_message("simState")
     msg.logMonoTime = stamp_ns

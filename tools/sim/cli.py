@@ -2,8 +2,11 @@
 realtime (tools/sim/realtime.py):
 frames -> both models -> merger -> controlsd -> the panda's safety -> CAN bus -> the car -> the
 next frame (tools/sim/bridge.py). --oracle puts models in the exact contracts whose plans are the
-road's true centre line in the models' place, to check the loop without trained weights; with the
-stand-in weights the loop runs honestly and drifts. Writes OUT/sim.json and the run's report."""
+road's true centre line in the models' place, to check the loop without trained weights;
+`--oracle supercombo` gives only Supercombo the truth (perception, as the paper kept the real
+Supercombo), so OP-Deepdive's own plan drives. Without a file, OP-Deepdive is the model dualpilot
+ships when it ships one (tools/lib/shipped.py; none yet), else the stand-in, whose untrained plan
+drifts. Writes OUT/sim.json and the run's report."""
 from __future__ import annotations
 
 import argparse
@@ -20,6 +23,7 @@ from tools.lib.argtypes import non_negative_float, positive_float
 from tools.sim.road import Road, curvy, from_file, from_points, straight
 
 DEFAULT_CAR = "TOYOTA_RAV4"  # the bundled drive's car: its CAN is the simulator's template
+ORACLES = {"both": ("supercombo", "deepdive"), "supercombo": ("supercombo",)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--seconds", type=positive_float, default=20.0)
   p.add_argument("--speed-kph", type=positive_float, default=90.0)
   p.add_argument("--offset", type=float, default=0.0, help="m left of the lane centre at the start")
-  p.add_argument("--oracle", action="store_true", help="models that answer with the road's true centre line")
+  p.add_argument("--oracle", nargs="?", const="both", default=None, choices=ORACLES,
+                 help="models that answer with the road's true centre line: both (the flag alone), or supercombo only")
   clock = p.add_mutually_exclusive_group()
   clock.add_argument("--lockstep", dest="realtime", action="store_false",
                      help="on the simulation's clock: every frame waits for both models (default; deterministic)")
@@ -90,12 +95,15 @@ def simulator(config: Path, realtime: bool) -> ProcessConfig:
 
 def configure(args: argparse.Namespace, road_file: Path) -> tuple[RunConfig, Path]:
   from tools.lib.cache import stand_in_models
+  from tools.lib.shipped import SHIPPED_DEEPDIVE
   from tools.run import UDP_GROUP
   from tools.synth_drive import DEFAULT_DRIVE
+  oracle = list(ORACLES[args.oracle]) if args.oracle else []
   models = {"supercombo": args.supercombo, "deepdive": args.deepdive}
-  if not args.oracle and (args.supercombo is None or args.deepdive is None):
-    built = stand_in_models("full")
-    models = {k: v or built[k] for k, v in models.items()}
+  for name in ("supercombo", "deepdive"):
+    if name not in oracle and models[name] is None:
+      trained = name == "deepdive" and SHIPPED_DEEPDIVE.is_file()  # the shipped model, once there is one
+      models[name] = SHIPPED_DEEPDIVE if trained else stand_in_models("full")[name]
   sim = {"road": str(road_file), "speed": args.speed_kph / 3.6, "seconds": args.seconds, "car": DEFAULT_CAR,
          "offset": args.offset, "template_drive": str(DEFAULT_DRIVE)}
   config = args.out / "sim.config.json"
@@ -105,13 +113,33 @@ def configure(args: argparse.Namespace, road_file: Path) -> tuple[RunConfig, Pat
   cfg = RunConfig(drive=DEFAULT_DRIVE, out=args.out, mode=args.mode, lockstep=not args.realtime,
                   can_mode="bus" if args.realtime else "log_tx", can=UDP_GROUP, car=DEFAULT_CAR,
                   supercombo=models["supercombo"] or Path("oracle"), deepdive=models["deepdive"] or Path("oracle"),
-                  seconds=args.seconds, oracle=args.oracle, drive_seconds=args.seconds, deadline=args.deadline,
+                  seconds=args.seconds, oracle=oracle, drive_seconds=args.seconds, deadline=args.deadline,
                   inject_steer=args.inject_steer, schedule=args.schedule)
   if not args.realtime:
     cfg.wait_budget = 10.0  # lockstep: the merger waits for the pair whatever the machine's speed
   if args.slow != 1.0:
     cfg.slowed(args.slow)
   return cfg, config
+
+
+def model_weights(cfg: RunConfig) -> dict[str, str]:
+  """Per model of the run: an oracle, or what its file says of its weights."""
+  import onnxruntime as ort
+
+  from runtime.lib.model_contract import weights_note
+  from runtime.process_config import MODELS
+  out = {}
+  for name in MODELS:
+    if name == "deepdive" and cfg.mode == "supercombo":
+      continue
+    if name in cfg.oracle:
+      out[name] = "oracle (the road's true centre line)"
+    else:
+      opts = ort.SessionOptions()
+      opts.log_severity_level = 3
+      sess = ort.InferenceSession(str(getattr(cfg, name)), opts, providers=["CPUExecutionProvider"])
+      out[name] = weights_note(sess.get_modelmeta().custom_metadata_map)
+  return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -147,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
   except ValueError as e:
     print(f"sim: {e}", file=sys.stderr)
     return rc or 1
+  m["models"] = model_weights(cfg)
   report = write_report(cfg.out)
   if report is not None:
     m["frames_dropped_pct"] = {k: v["dropped_pct"] for k, v in report["models"].items()}

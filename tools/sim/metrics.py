@@ -67,4 +67,4 @@ def metrics_text(m: dict) -> str:
     f"{100 * m['engaged_fraction']:.0f}% of steps, steering commands the car never got {m['commands_missing']}",
     f"  |lateral accel| p90 {m['lateral_accel_ms2']['p90']:.2f} / max {m['lateral_accel_ms2']['max']:.2f} m/s², "
     f"lateral jerk p90 {m['lateral_jerk_ms3']['p90']:.2f} m/s³",
-  ])
+  ] + [f"  {name}: {what}" for name, what in m.get("models", {}).items()])

@@ -22,7 +22,7 @@ import numpy as np
 from runtime.lib.daemon import daemon_setup
 from runtime.lib.frame_out import frame_buffer, frame_state
 from runtime.lib.frame_schedule import PairedOffer
-from tools.lib.synth import RoadRenderer
+from tools.lib.synth import Look, RoadRenderer
 from tools.sim.bridge import DAEMON, STEP_NS, Simulator, parse_args
 from tools.sim.view import camera_frame
 
@@ -34,9 +34,9 @@ WAIT_S = 0.001       # the longest the loop sleeps on the bus before it looks at
 _renderer: RoadRenderer | None = None  # the camera process's own
 
 
-def _start_camera() -> None:
+def _start_camera(lane_width: float) -> None:
   global _renderer
-  _renderer = RoadRenderer()
+  _renderer = RoadRenderer(look=Look(lane_width=lane_width))
 
 
 def _draw(ahead: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -48,7 +48,8 @@ class Realtime:
     self.sim = sim
     self.paired = PairedOffer(sim.answers.services) if sim.args.schedule == "paired" else None
     # spawned, not forked: the camera process must not inherit this one's ZeroMQ sockets
-    self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_start_camera)
+    self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_start_camera,
+                                    initargs=(sim.road.lane_width,))
     self.pool.submit(int).result()  # started before the drive
     self.drawing: deque[tuple[int, int, float, Future]] = deque()  # frameId, SOF, sim time, the picture
     self.received: list[tuple[int, bytes, int]] = []

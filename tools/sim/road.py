@@ -38,9 +38,9 @@ class Road:
     left = -(px - self.x[i]) * np.sin(h) + (py - self.y[i]) * np.cos(h)
     return float(i * STEP_M + along), float(left), i
 
-  def points(self, s: np.ndarray, left: float = 0.0) -> np.ndarray:
+  def points(self, s: np.ndarray, left: float | np.ndarray = 0.0) -> np.ndarray:
     """(N, 2) world points at distances `s` along the road (extended straight past the end),
-    `left` m to the left of its centre line."""
+    `left` m to the left of its centre line (one offset, or one per point)."""
     s = np.asarray(s, np.float64)
     k = np.clip(s / STEP_M, 0, len(self.x) - 1)
     i = np.arange(len(self.x))
@@ -111,3 +111,16 @@ def from_file(path: Path) -> Road:
     return from_points(np.asarray(d["x"]), np.asarray(d["y"]), width)
   except (OSError, ValueError, KeyError, TypeError) as e:
     raise ValueError(f"{path}: not a road file ({e}): give {{\"x\": [...], \"y\": [...]}} or {{\"curvature\": [...]}}") from None
+
+
+def return_path(t: np.ndarray, e0: float, e1: float, horizon: float) -> np.ndarray:
+  """The plan's lateral distance from the lane centre over time: it starts where the car is (e0 m,
+  moving sideways at e1 m/s relative to the centre — the plan leaves along the car's heading, as
+  a driver's path does) and joins the centre by `horizon` with no lateral speed or acceleration
+  left: the minimum-jerk (quintic) return."""
+  T = horizon
+  a = np.linalg.solve([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]],
+                      [-(e0 + e1 * T), -e1, 0.0])
+  tt = np.minimum(t, T)
+  e = e0 + e1 * tt + a[0] * tt**3 + a[1] * tt**4 + a[2] * tt**5
+  return np.where(t < T, e, 0.0)

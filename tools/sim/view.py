@@ -4,13 +4,14 @@ device frame, drawn by tools/lib/synth's renderer, as the NV12 the frame ring ca
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from msgs.logreader import read_log
 from runtime.lib.camera import FULL_H, FULL_W
-from tools.lib.synth import RoadRenderer
+from tools.lib.synth import Look, RoadRenderer
 from tools.sim.road import Road, from_file
 
 AHEAD_M = 250.0
@@ -22,10 +23,20 @@ def centre_ahead(road: Road, s: float, x: float, y: float, yaw: float) -> np.nda
   return road.to_device(road.points(s + np.linspace(0.0, AHEAD_M, 501)), x, y, yaw)
 
 
+def renderer_for(road: Road, look: Look | None = None) -> RoadRenderer:
+  """The renderer of this road: its lane width, in the default look unless given another."""
+  return RoadRenderer(look=replace(look or Look(), lane_width=road.lane_width))
+
+
+def picture(renderer: RoadRenderer, ahead: np.ndarray, s: float) -> np.ndarray:
+  """The frame as the renderer's yuv420p (I420), what a video writer takes."""
+  path = np.vstack([[-50.0, float(np.interp(0.0, ahead[:, 0], ahead[:, 1]))], ahead[ahead[:, 0] > 0]])
+  return renderer.render(path, s)
+
+
 def camera_frame(renderer: RoadRenderer, ahead: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
   """(y, uv): the frame as NV12 (the renderer's I420 chroma planes interleaved)."""
-  path = np.vstack([[-50.0, float(np.interp(0.0, ahead[:, 0], ahead[:, 1]))], ahead[ahead[:, 0] > 0]])
-  yuv = renderer.render(path, s)
+  yuv = picture(renderer, ahead, s)
   quarter = (FULL_H // 2) * (FULL_W // 2)
   chroma = yuv[FULL_H:].ravel()
   uv = np.stack([chroma[:quarter], chroma[quarter:]], axis=1).reshape(FULL_H // 2, FULL_W)
@@ -42,7 +53,7 @@ def logged_frames(run_dir: Path) -> Iterator[tuple[int, np.ndarray, np.ndarray, 
   road = from_file(run_dir / "road.json")
   states = [e.simState for e in read_log(run_dir / "log", services={"simState"})]
   xy = np.array([[st.x, st.y] for st in states])
-  renderer = RoadRenderer()
+  renderer = renderer_for(road)
   shown = -1
   for k, st in enumerate(states):
     if st.frameId <= shown:  # the frame's own step comes first; the next four carry its id on

@@ -1,0 +1,220 @@
+"""`dualpilot train`, on drives `dualpilot synth-drives` renders here (real HEVC, real torch): the
+loop learns, its checkpoints are the repo's layout and export to an ONNX file that reproduces
+torch, its inputs are the daemon's, its loss is the repo's, resume and DDP work, and bad input
+gets one line."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from common.comma2k19 import Segment, paper_future_trajectory, rot_from_quat  # noqa: E402
+from runtime.lib.camera import camera_frame_from_model_frame  # noqa: E402
+from runtime.lib.preprocess import DeepdiveInput  # noqa: E402
+from tools.sim.drives import DriveSpec, drive_poses, quat_from_rot  # noqa: E402
+from tools.sim.road import straight  # noqa: E402
+from tools.train.data import Window, batches, labels_of, load_drives, step_inputs, windows  # noqa: E402
+from tools.train.loss import MTPLoss  # noqa: E402
+
+SMALL = ["--backbone", "convnet", "--tip-width", "64", "--optimizer", "adamw", "--lr", "2e-3", "--batch-size", "2",
+         "--optimize-per-n-step", "5", "--seq-len", "20", "--sampling", "all", "--labels", "exact", "--threads", "2", "--quiet"]
+
+
+def dualpilot(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+  return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory) -> Path:
+  """Three 11 s training drives (20 labelled frames each) at one speed, rendered once for the
+  module: two drives cannot teach a network speeds, roads, looks and recoveries all at once."""
+  out = tmp_path_factory.mktemp("drives")
+  p = dualpilot("synth-drives", str(out), "--count", "3", "--seconds", "11", "--seed", "31", "--speed", "25", "--quiet")
+  assert p.returncode == 0, p.stderr
+  return out
+
+
+@pytest.fixture(scope="module")
+def trained(drives: Path, tmp_path_factory) -> Path:
+  """A few hundred optimiser steps on two drives, validated on them: the test checks that the loop
+  learns. Two drives cannot teach what generalises (speeds, roads, looks); the shipped model's
+  card measures that, on drives and roads it never saw."""
+  out = tmp_path_factory.mktemp("train")
+  names = [str(d) for d in sorted(d for d in drives.iterdir() if d.is_dir())[:2]]
+  p = dualpilot("train", *names, "--val", *names, "--out", str(out), "--epochs", "100", "--max-steps", "240", *SMALL)
+  assert p.returncode == 0, p.stderr
+  return out
+
+
+def test_a_few_hundred_steps_bring_the_validation_error_well_below_the_untrained_networks(trained: Path, drives: Path):
+  r = json.loads((trained / "train.json").read_text())
+  assert r["steps"] >= 240
+  # the untrained network as train made it: its plan bias at the labels' mean, so what falls is
+  # what the network learnt from the pictures
+  before, last = r["untrained_val"]["de_mean"], r["history"][-1]["val"]
+  assert last["de_mean"] < 0.5 * before, (before, last["de_mean"])
+  assert r["history"][-1]["loss"] < r["history"][0]["loss"]
+  assert set(last["imitation"]) == {"0-10", "10-20", "20-30", "30-50", "50+"}  # the paper's ranges, from tools/lib/metrics
+  assert (trained / "train.png").stat().st_size > 0
+  assert (trained / f"epoch_{r['epochs_done'] - 1}.pth").exists()
+
+
+def test_a_checkpoint_from_train_exports_and_onnxruntime_reproduces_torch_over_three_recurrent_steps(trained: Path, tmp_path):
+  import onnxruntime as ort
+
+  from tools.lib.deepdive_torch import load_network
+  ckpt = sorted(trained.glob("epoch_*.pth"), key=lambda p: int(p.stem.split("_")[1]))[-1]
+  state = torch.load(ckpt, weights_only=False)
+  assert all(k.startswith("net.") for k in state)  # main.py's layout: SequenceBaselineV1's state_dict
+  onnx_path = tmp_path / "dd.onnx"
+  p = dualpilot("models", "export-deepdive", str(onnx_path), "--checkpoint", str(ckpt), "--weights", "trained in a test")
+  assert p.returncode == 0, p.stderr
+  check = dualpilot("models", "check", str(onnx_path), "--runs", "3")
+  assert "contract:  deepdive" in check.stdout and "trained in a test" in check.stdout, check.stdout
+  net = load_network(ckpt)
+  sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+  rng = np.random.default_rng(3)
+  h_torch = torch.zeros(2, 1, 512)
+  h_onnx = np.zeros((2, 1, 512), np.float32)
+  for _ in range(3):
+    x = rng.standard_normal((1, 6, 128, 256)).astype(np.float32)
+    with torch.no_grad():
+      raw, h_torch = net.raw(torch.from_numpy(x), h_torch)
+    plan, h_onnx = sess.run(None, {"input_imgs": x, "hidden_state": h_onnx})
+    np.testing.assert_allclose(plan, raw.numpy(), atol=1e-4)
+    np.testing.assert_allclose(h_onnx, h_torch.numpy(), atol=1e-4)
+
+
+def test_training_inputs_are_what_modeld_deepdive_feeds_the_network(drives: Path):
+  seg_path = sorted(d for d in drives.iterdir() if d.is_dir())[0]
+  drive = load_drives([seg_path], "exact")[0]
+  daemon = DeepdiveInput()
+  cam_from_model = camera_frame_from_model_frame()
+  for k, frame in enumerate(Segment(seg_path).frames()):
+    if k == 4:
+      break
+    expected, _ = daemon.update(k, frame.y, frame.uv, cam_from_model)
+    got, _ = step_inputs([drive], [Window(0, k, 1)], 0)
+    np.testing.assert_array_equal(got, expected)  # frame 0 paired with itself, frame k with k - 1
+
+
+def test_repo_labels_are_its_time_axis_and_exact_labels_the_drives_timestamps(drives: Path):
+  seg = Segment(sorted(d for d in drives.iterdir() if d.is_dir())[0])
+  repo, exact = labels_of(seg, "repo"), labels_of(seg, "exact")
+  assert len(repo) == seg.num_pose_frames - 199  # a label takes the next 200 frames
+  np.testing.assert_allclose(repo[5], paper_future_trajectory(seg.positions, seg.orientations, 5), atol=1e-5)
+  n, times = len(exact), seg.frame_times  # exact: the frames with 10 s of drive after them, by their own times
+  assert times[-1] - times[n - 1] >= 10.0 - 1e-6 and times[-1] - times[n] < 10.0
+  np.testing.assert_allclose(exact[5], seg.ground_truth(5)[0], atol=1e-5)
+
+
+def test_all_sampling_steps_every_labelled_frame_once_and_random_one_window_per_segment():
+  from tools.train.data import Drive
+  fake = [Drive(Path(f"d{i}"), np.zeros((n, 1, 1, 3), np.uint8), np.zeros((n, 33, 3), np.float32)) for i, n in enumerate((45, 20))]
+  rng = np.random.default_rng(0)
+  wins = windows(fake, 20, "all", rng)
+  covered = sorted((w.drive, w.start + t) for w in wins for t in range(w.length))
+  assert covered == [(0, i) for i in range(45)] + [(1, i) for i in range(20)]
+  for batch in batches(wins, 2, rng):
+    assert len({w.length for w in batch}) == 1  # a batch steps its windows together
+  rand = windows(fake, 20, "random", rng)
+  assert [w.drive for w in rand] == [0, 1] and all(w.length == 20 and w.start + 20 <= len(fake[w.drive].labels) for w in rand)
+
+
+def test_the_mtp_loss_takes_the_mode_pointing_where_the_label_ends():
+  gt = torch.zeros(1, 33, 3)
+  gt[0, :, 0] = torch.linspace(0, 100, 33)
+  gt[0, :, 1] = torch.linspace(0, 30, 33)  # ends to the right
+  traj = torch.zeros(1, 3, 33, 3)
+  traj[0, 0, :, 0] = torch.linspace(0, 100, 33)                    # straight on
+  traj[0, 1, :, 0], traj[0, 1, :, 1] = torch.linspace(0, 50, 33), torch.linspace(0, 14, 33)  # right, half as far
+  traj[0, 2, :, 1] = -torch.linspace(0, 30, 33)                     # left
+  cls = torch.tensor([[5.0, 0.0, 0.0]])
+  cls_loss, reg = MTPLoss()(cls, traj, gt)
+  assert cls_loss.item() == pytest.approx(torch.nn.functional.cross_entropy(cls, torch.tensor([1])).item())
+  expected = torch.nn.functional.smooth_l1_loss(traj[0, 1], gt[0], reduction="none").mean(dim=0)
+  torch.testing.assert_close(reg, expected)
+
+
+def test_a_recovery_drive_starts_off_centre_and_its_label_is_the_way_back():
+  spec = DriveSpec(seed=1, seconds=12, speed=20.0, min_radius=0.0, start_s=0.0, offset=1.0, heading=0.0, return_s=3.0)
+  road = straight(600)
+  poses = drive_poses(spec, road, 240)
+  assert poses.y[0] == pytest.approx(1.0) and abs(poses.y[-1]) < 1e-6  # 1 m left, then on the centre line
+  r = np.stack([np.cos(poses.yaw), np.sin(poses.yaw), np.zeros_like(poses.yaw)], 1)
+  assert np.all(np.abs(r[:, 1]) < 0.1)
+  rots = rot_from_quat(np.array([[0.9, 0.1, -0.3, 0.2], [0.1, 0.0, 0.99, 0.0]]))
+  np.testing.assert_allclose(rot_from_quat(quat_from_rot(rots)), rots, atol=1e-12)
+
+
+def test_the_recovery_label_from_global_pose_returns_to_the_lane_centre(drives: Path, tmp_path):
+  from tools.sim.drives import make_drive
+  from tools.synth_drive import DEFAULT_DRIVE
+  out = tmp_path / "straight"
+  spec = make_drive(out, 3, 11.0, DEFAULT_DRIVE, default_look=True, spec=DriveSpec(
+    seed=3, seconds=11.0, speed=25.0, min_radius=0.0, start_s=0.0, offset=0.8, heading=0.0, return_s=2.5))
+  label = Segment(out).ground_truth(0)[0]
+  assert label[-1, 1] == pytest.approx(spec.offset, abs=0.02)  # 0.8 m to the right: back on the centre line
+  assert label[-1, 0] == pytest.approx(250.0, abs=0.5)
+
+
+def test_resume_goes_on_from_the_last_epoch(drives: Path, tmp_path):
+  seg = str(sorted(d for d in drives.iterdir() if d.is_dir())[0])
+  out = tmp_path / "r"
+  assert dualpilot("train", seg, "--out", str(out), "--epochs", "1", *SMALL).returncode == 0
+  first = json.loads((out / "train.json").read_text())["history"]
+  p = dualpilot("train", seg, "--out", str(out), "--epochs", "2", "--resume", *SMALL)
+  assert p.returncode == 0, p.stderr
+  history = json.loads((out / "train.json").read_text())["history"]
+  assert [h["epoch"] for h in history] == [1, 2] and history[0] == first[0]
+  assert (out / "epoch_1.pth").exists()
+
+
+def test_two_ddp_workers_train_and_rank_zero_writes_the_checkpoint(drives: Path, tmp_path):
+  segs = [str(d) for d in sorted(d for d in drives.iterdir() if d.is_dir())[:2]]
+  out = tmp_path / "ddp"
+  p = dualpilot("train", *segs, "--out", str(out), "--epochs", "1", "--workers", "2", *SMALL, "--batch-size", "1", timeout=300)
+  assert p.returncode == 0, p.stderr
+  r = json.loads((out / "train.json").read_text())
+  assert r["world_size"] == 2 and np.isfinite(r["history"][0]["loss"])
+  assert r["history"][0]["samples"] >= 2 * 19  # a drive's window (19-20 labelled frames) on each rank
+  assert (out / "epoch_0.pth").exists()
+
+
+@pytest.mark.parametrize("bad", ["no_poses", "short_video", "too_short"])
+def test_bad_training_input_gets_one_line(drives: Path, tmp_path, bad: str):
+  import shutil
+  src = sorted(d for d in drives.iterdir() if d.is_dir())[0]
+  seg = tmp_path / "seg"
+  shutil.copytree(src, seg)
+  if bad == "no_poses":
+    (seg / "global_pose" / "frame_positions").unlink()
+  elif bad == "short_video":
+    data = (seg / "video.hevc").read_bytes()
+    (seg / "video.hevc").write_bytes(data[: len(data) // 3])
+  else:
+    p = dualpilot("synth-drives", str(tmp_path / "short"), "--count", "1", "--seconds", "4", "--quiet")
+    assert p.returncode == 0, p.stderr
+    seg = tmp_path / "short" / "drive-00000"
+  p = dualpilot("train", str(seg), "--out", str(tmp_path / "o"), *SMALL)
+  assert p.returncode == 1
+  lines = p.stderr.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith("train: ") and "Traceback" not in p.stderr, p.stderr
+  expected = {"no_poses": ["frame_positions"], "short_video": ["shorter than its poses", "needs every frame"],
+              "too_short": ["10 s"]}[bad]
+  assert any(e in lines[0] for e in expected), lines[0]
+
+
+def test_train_without_torch_says_how_to_install_it(tmp_path):
+  code = ("import sys; sys.modules['torch'] = None\n"
+          "from tools.cli import main\n"
+          f"sys.exit(main(['train', {str(tmp_path)!r}, '--out', {str(tmp_path / 'o')!r}]))")
+  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+  assert p.returncode == 1
+  assert p.stderr.strip() == "train: needs PyTorch (not installed): pip install -e '.[models]'"

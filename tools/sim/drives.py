@@ -1,0 +1,161 @@
+"""Training drives for OP-Deepdive: comma2k19-layout segments rendered on the simulator's roads.
+
+Each drive is one car on one road (generated curves and S-bends, or straight) at one speed, in
+one `Look` (lane width, paint, asphalt, light, grain). Most drives start off the lane centre and
+yawed, and return to the centre along a minimum-jerk path: the car's own future path is then the
+way back, so a model trained open-loop on these labels learns to recover, not only to hold the
+centre it always saw. The poses are written as comma2k19's global_pose (ECEF, device -> ECEF
+quaternions), so the labels come from global_pose as for any comma2k19 segment; the CAN and the
+drive clock are the bundled drive's, so a drive also runs through the whole stack.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.comma2k19 import Segment
+from common.video import HevcWriter
+from runtime.lib.camera import FULL_H, FULL_W
+from tools.lib.synth import Look
+from tools.sim.road import Road, curvy, return_path, straight
+from tools.sim.view import centre_ahead, picture, renderer_for
+
+FPS = 20
+DEFAULT_LOOK_SHARE = 0.25  # drives in the closed loop's own look; the rest in a random one
+
+
+@dataclass(frozen=True)
+class DriveSpec:
+  seed: int
+  seconds: float
+  speed: float          # m/s
+  min_radius: float     # m; 0: a straight road
+  start_s: float        # m along the road where the drive starts
+  offset: float         # m left of the lane centre at the start
+  heading: float        # rad off the road's direction at the start (left positive)
+  return_s: float       # s the car takes back to the centre
+
+  @classmethod
+  def random(cls, seed: int, seconds: float, recover: float = 0.75, speed: float | None = None,
+             max_offset: float = 1.3, max_heading: float = 4.0) -> DriveSpec:
+    """A drive of this seed: speed 15-33 m/s (unless given), bends down to 250 m radius (a
+    straight road one time in seven), and with probability `recover` a start up to `max_offset`
+    m off centre and `max_heading` degrees off the road's heading, back within 1.5-3.5 s."""
+    rng = np.random.default_rng(seed)
+    off = rng.random() < recover
+    drawn = float(rng.uniform(15.0, 33.0))
+    return cls(seed=seed, seconds=seconds, speed=drawn if speed is None else float(speed),
+               min_radius=0.0 if rng.random() < 1 / 7 else float(rng.uniform(250.0, 700.0)),
+               start_s=float(rng.uniform(0.0, 1500.0)),
+               offset=float(rng.uniform(-max_offset, max_offset)) if off else 0.0,
+               heading=float(np.radians(rng.uniform(-max_heading, max_heading))) if off else 0.0,
+               return_s=float(rng.uniform(1.5, 3.5)))
+
+  def road(self, look: Look) -> Road:
+    length = self.start_s + self.speed * self.seconds + 500.0
+    road = curvy(length, self.min_radius, self.seed) if self.min_radius > 0 else straight(length)
+    road.lane_width = look.lane_width
+    return road
+
+
+def quat_from_rot(r: np.ndarray) -> np.ndarray:
+  """(N, 4) w, x, y, z of rotation matrices (N, 3, 3): the inverse of comma2k19.rot_from_quat."""
+  r = np.asarray(r, np.float64)
+  w = np.sqrt(np.maximum(0.0, 1.0 + r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2])) / 2
+  x = np.sqrt(np.maximum(0.0, 1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2])) / 2
+  y = np.sqrt(np.maximum(0.0, 1.0 - r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2])) / 2
+  z = np.sqrt(np.maximum(0.0, 1.0 - r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2])) / 2
+  x = np.copysign(x, r[:, 2, 1] - r[:, 1, 2])
+  y = np.copysign(y, r[:, 0, 2] - r[:, 2, 0])
+  z = np.copysign(z, r[:, 1, 0] - r[:, 0, 1])
+  return np.stack([w, x, y, z], axis=1)
+
+
+def enu_basis(ecef0: np.ndarray) -> np.ndarray:
+  """Columns east, north, up at an ECEF point (geocentric latitude, as tools/sim/cli's local plane)."""
+  x, y, z = ecef0
+  lon, lat = np.arctan2(y, x), np.arctan2(z, np.hypot(x, y))
+  east = [-np.sin(lon), np.cos(lon), 0.0]
+  north = [-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)]
+  up = [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)]
+  return np.array([east, north, up]).T
+
+
+@dataclass
+class Poses:
+  x: np.ndarray       # m east on the road plane
+  y: np.ndarray       # m north
+  yaw: np.ndarray     # rad, counter-clockwise from east
+  s: np.ndarray       # m along the road
+
+
+def drive_poses(spec: DriveSpec, road: Road, n: int) -> Poses:
+  """The car's pose at each frame: along the road at its speed, its offset from the centre the
+  minimum-jerk return from the start's offset and heading; yaw along the path it drives."""
+  t = np.arange(n) / FPS
+  s = spec.start_s + spec.speed * t
+  left = return_path(t, spec.offset, spec.speed * np.sin(spec.heading), spec.return_s)
+  # the path is drawn finely, so its heading at each frame is its own tangent
+  fine_t = np.arange(n * 10 + 1) / (FPS * 10)
+  fine_left = np.interp(fine_t, t, left)
+  x, y = road.points(spec.start_s + spec.speed * fine_t, fine_left).T
+  yaw = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
+  return Poses(x[::10][:n], y[::10][:n], yaw[::10][:n], s)
+
+
+def write_poses(out: Path, poses: Poses, times: np.ndarray, ecef0: np.ndarray) -> None:
+  basis = enu_basis(ecef0)
+  local = np.stack([poses.x, poses.y, np.zeros_like(poses.x)], axis=1)
+  positions = ecef0 + local @ basis.T
+  c, s = np.cos(poses.yaw), np.sin(poses.yaw)
+  zero = np.zeros_like(c)
+  # device axes in east/north/up: forward along the yaw, right, down
+  device = np.stack([np.stack([c, s, zero], 1), np.stack([s, -c, zero], 1), np.stack([zero, zero, zero - 1], 1)], axis=2)
+  ecef_from_device = np.einsum("ij,njk->nik", basis, device)
+  velocities = np.gradient(positions, times, axis=0)
+  pose_dir = out / "global_pose"
+  pose_dir.mkdir(parents=True, exist_ok=True)
+  for name, arr in (("frame_times", times), ("frame_positions", positions), ("frame_orientations", quat_from_rot(ecef_from_device)),
+                    ("frame_velocities", velocities)):
+    with open(pose_dir / name, "wb") as f:
+      np.save(f, arr)
+
+
+def render(out: Path, spec: DriveSpec, road: Road, look: Look, poses: Poses) -> None:
+  renderer = renderer_for(road, look)
+  writer = HevcWriter(out / "video.hevc", FULL_W, FULL_H)
+  try:
+    for k in range(len(poses.s)):
+      ahead = centre_ahead(road, float(poses.s[k]), float(poses.x[k]), float(poses.y[k]), float(poses.yaw[k]))
+      writer.write(picture(renderer, ahead, float(poses.s[k])))
+  finally:
+    writer.close()
+
+
+def make_drive(out: Path, seed: int, seconds: float, template: Path, default_look: bool = False,
+               spec: DriveSpec | None = None, speed: float | None = None, recover: float = 0.75,
+               max_offset: float = 1.3, max_heading: float = 4.0) -> DriveSpec:
+  """One training drive into `out` (a comma2k19 segment folder); the spec and look in drive.json.
+  A quarter of the drives (all with `default_look`) keep the closed loop's look; `spec` is this
+  seed's random one unless given."""
+  from tools.synth_drive import copy_can
+  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading)
+  rng = np.random.default_rng([seed, 1])
+  look = Look() if default_look or rng.random() < DEFAULT_LOOK_SHARE else Look.random(rng)
+  road = spec.road(look)
+  src = Segment(template)
+  n = int(round(seconds * FPS))
+  if n > src.num_pose_frames:
+    raise ValueError(f"a drive of {seconds} s is longer than its template {template} ({src.num_pose_frames / FPS:.0f} s)")
+  out.mkdir(parents=True, exist_ok=True)
+  times = src.frame_times[:n]
+  poses = drive_poses(spec, road, n)
+  write_poses(out, poses, times, src.positions[0])
+  copy_can(template, out, float(times[-1]) + 0.05)
+  (out / "drive.json").write_text(json.dumps({"spec": asdict(spec), "look": asdict(look)}, indent=1))
+  (out / "road.json").write_text(road.to_json())
+  render(out, spec, road, look, poses)
+  return spec

@@ -1,0 +1,65 @@
+"""`dualpilot synth-drives OUT --count N [--seed S]`: training drives for OP-Deepdive, each a
+comma2k19-layout segment on a generated road, most starting off centre and recovering
+(tools/sim/drives.py). Writes OUT/<name>/ per drive and OUT/index.txt listing them, the file
+`dualpilot train` takes as a split."""
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+from tools.lib.argtypes import positive_float
+
+INDEX = "index.txt"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("out", type=Path, help="folder of the drives")
+  p.add_argument("--count", type=int, default=8, help="how many drives")
+  p.add_argument("--seed", type=int, default=0, help="the first drive's seed; drive k has seed + k")
+  p.add_argument("--seconds", type=positive_float, default=25.0, help="each drive's length (at most the bundled drive's 30 s)")
+  p.add_argument("--speed", type=positive_float, default=None, help="m/s of every drive (default: each its own, 15-33)")
+  p.add_argument("--recover", type=float, default=0.75, help="the share of drives that start off centre and recover")
+  p.add_argument("--max-offset", type=positive_float, default=1.3, help="m: the furthest off centre a drive starts")
+  p.add_argument("--max-heading", type=positive_float, default=4.0, help="degrees: the furthest off the road's heading")
+  p.add_argument("--workers", type=int, default=2, help="drives rendered at once")
+  p.add_argument("--default-look", action="store_true", help="every drive in the closed loop's own look (no lighting or "
+                 "texture variety)")
+  p.add_argument("--quiet", action="store_true")
+
+
+def _one(job: tuple[Path, int, float, bool, float | None, float, float, float]) -> str:
+  from tools.sim.drives import make_drive
+  from tools.synth_drive import DEFAULT_DRIVE
+  out, seed, seconds, default_look, speed, recover, max_offset, max_heading = job
+  make_drive(out, seed, seconds, DEFAULT_DRIVE, default_look, speed=speed, recover=recover, max_offset=max_offset,
+             max_heading=max_heading)
+  return out.name
+
+
+def run(args: argparse.Namespace) -> int:
+  if args.count < 1 or args.workers < 1:
+    print("synth-drives: --count and --workers must be at least 1", file=sys.stderr)
+    return 1
+  if args.seconds > 30.0:
+    print("synth-drives: --seconds is at most 30 (the bundled drive's CAN and clock)", file=sys.stderr)
+    return 1
+  args.out.mkdir(parents=True, exist_ok=True)
+  jobs = [(args.out / f"drive-{args.seed + k:05d}", args.seed + k, args.seconds, args.default_look, args.speed, args.recover,
+           args.max_offset, args.max_heading) for k in range(args.count)]
+  done: list[str] = []
+  t0 = time.monotonic()
+  with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:
+    for name in pool.imap(_one, jobs):
+      done.append(name)
+      if not args.quiet:
+        print(f"\rsynth-drives: {len(done)}/{len(jobs)} drives ({time.monotonic() - t0:.0f} s)", end="", file=sys.stderr, flush=True)
+  if not args.quiet:
+    print(file=sys.stderr)
+  index = args.out / INDEX
+  names = sorted(set(done) | (set(index.read_text().split()) if index.exists() else set()))
+  index.write_text("".join(f"{n}\n" for n in names))
+  print(f"{args.out}: {len(done)} drives ({args.seconds:g} s each); the split file {index} lists {len(names)}")
+  return 0

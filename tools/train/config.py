@@ -1,0 +1,34 @@
+"""What a training run is set to, with the repository's defaults (main.py's get_hyperparameters,
+SequenceBaselineV1). Free of torch, so that `dualpilot --help` needs none."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+OPTIMIZERS = ("sgd", "adam", "adamw")
+LABELS = ("repo", "exact")
+SAMPLING = ("random", "all")
+BACKBONES = ("efficientnet-b2", "convnet")
+INIT_BIAS = ("labels", "torch")
+LOSS_SPACES = ("metres", "raw")  # as tools/train/loss.py
+
+
+@dataclass
+class Config:
+  epochs: int = 100
+  batch_size: int = 1
+  lr: float = 1e-4
+  optimizer: str = "sgd"
+  mtp_alpha: float = 1.0
+  loss_space: str = "metres"  # the SmoothL1 in metres (the repo's) or in the network's raw output space
+  smooth_l1_beta: float = 1.0  # where SmoothL1 turns from quadratic to linear (torch's and the repo's 1.0)
+  optimize_per_n_step: int = 40
+  seq_len: int = 800          # the repo's fix_seq_length
+  sampling: str = "random"
+  flip: bool = False          # the repo's random left-right flip (its `enable_aug`, off by default)
+  labels: str = "repo"
+  backbone: str = "efficientnet-b2"
+  tip_width: int = 4096
+  init_bias: str = "labels"   # the plan's output bias: the training labels' mean (fanned out per mode), or torch's
+  seed: int = 0
+  threads: int = 2            # torch threads of each worker
+  max_steps: int = 0          # stop after this many optimiser steps (0: run every epoch)

@@ -1,0 +1,39 @@
+"""OP-Deepdive's MTP loss (model.py, MultipleTrajectoryPredictionLoss, distance_type "angle"):
+the mode whose end point points most nearly where the label's does (cosine similarity) is the
+target; cross-entropy on its index, SmoothL1 between its trajectory and the label, per axis.
+
+`space="raw"` takes the SmoothL1 in the network's own output space instead of metres (log x with x
+floored at 1 m, asinh y, z): in metres the far points' x (hundreds of metres, the speed) carry
+nearly all of the gradient, and a network trained from scratch learns the near lateral path (what
+steers the car) last. In the raw space every error is below 1, SmoothL1's quadratic part with
+torch's beta of 1.0: a smaller `beta` keeps the near-linear part, so a 10% speed error (0.1 in
+log x) pulls as hard as 0.1 m of lateral error."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def to_raw(xyz: torch.Tensor) -> torch.Tensor:
+  """Points in the network's output space: log x (x floored at 1 m), asinh y, z."""
+  return torch.stack((torch.log(xyz[..., 0].clamp(min=1.0)), torch.asinh(xyz[..., 1]), xyz[..., 2]), dim=-1)
+
+
+class MTPLoss(nn.Module):
+  def __init__(self, space: str = "metres", beta: float = 1.0):
+    super().__init__()
+    self.space = space
+    self.cosine = nn.CosineSimilarity(dim=2)
+    self.cls_loss = nn.CrossEntropyLoss()
+    self.reg_loss = nn.SmoothL1Loss(reduction="none", beta=beta)
+
+  def forward(self, pred_cls: torch.Tensor, pred_traj: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """pred_cls (B, M), pred_traj (B, M, 33, 3), gt (B, 33, 3) -> (cls loss, reg loss per axis (3,))."""
+    with torch.no_grad():
+      ends = pred_traj[:, :, -1, :]                         # (B, M, 3)
+      gt_end = gt[:, -1:, :].expand(-1, ends.shape[1], -1)  # (B, M, 3)
+      best = (1 - self.cosine(ends, gt_end)).argmin(dim=1)  # (B,)
+    chosen = pred_traj[torch.arange(len(best), device=best.device), best]  # (B, 33, 3)
+    if self.space == "raw":
+      chosen, gt = to_raw(chosen), to_raw(gt)
+    return self.cls_loss(pred_cls, best), self.reg_loss(chosen, gt).mean(dim=(0, 1))
