@@ -93,7 +93,9 @@ class Feeder:
         f.address, f.dat, f.src = a, d, b
       self.pm.send("can", m)
       if k % 5 == 0 and (pts := self.plan_fn(time.monotonic() - t0)) is not None:
-        self.pm.send("modelV2", model_msg(k // 5, pts))
+        msg = model_msg(k // 5, pts)
+        msg.logMonoTime = time.monotonic_ns()  # when it goes out: building the plan is not controlsd's wait
+        self.pm.send("modelV2", msg)
         self.last_plan_sent = time.monotonic()
       k += 1
       time.sleep(max(0.0, t0 + k * 0.01 - time.monotonic()))
