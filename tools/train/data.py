@@ -123,14 +123,14 @@ class Drive:
 def load_drives(paths: list[Path], labels: str, workers: int = 1, progress=None) -> list[Drive]:
   """Every segment's pixels (decoded once, `workers` at a time) and labels; one line for a
   segment that cannot be used."""
-  for p in paths:
-    seg = Segment(p)  # poses checked before any decoding
+  segs = [Segment(p) for p in paths]  # poses checked before any decoding
+  for seg in segs:
     if seg.frame_times[-1] - seg.frame_times[0] < HORIZON_S:
-      raise DriveError(f"{p}: {seg.frame_times[-1] - seg.frame_times[0]:.1f} s long; a label needs {HORIZON_S:g} s of "
+      raise DriveError(f"{seg.path}: {seg.frame_times[-1] - seg.frame_times[0]:.1f} s long; a label needs {HORIZON_S:g} s of "
                        f"drive after its frame")
     if not seg.has_video():
       raise DriveError(f"{seg.video_path}: missing; a training segment needs its video")
-  todo = [p for p in paths if not frames_path(Segment(p)).exists()]
+  todo = [seg.path for seg in segs if not frames_path(seg).exists()]
   if todo:
     if workers > 1 and len(todo) > 1:
       with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
@@ -142,11 +142,7 @@ def load_drives(paths: list[Path], labels: str, workers: int = 1, progress=None)
         decode_pixels(p)
         if progress:
           progress(k + 1, len(todo))
-  drives = []
-  for p in paths:
-    seg = Segment(p)
-    drives.append(Drive(p, np.load(decode_pixels(p), mmap_mode="r"), labels_of(seg, labels)))
-  return drives
+  return [Drive(seg.path, np.load(frames_path(seg), mmap_mode="r"), labels_of(seg, labels)) for seg in segs]
 
 
 @dataclass(frozen=True)
