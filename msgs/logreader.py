@@ -2,10 +2,10 @@
 Events in the order they were recorded. Both are cereal on the wire (msgs/log.capnp).
 
 A segment is one or more zstd frames (common/zstd_frames.py), each holding whole Events and carrying a
-checksum. The reader is tolerant of what a crash or a bad disk leaves: a damaged frame is
-skipped and reading resynchronises at the next intact one; a cut-off last frame is read up to
-its last whole frame; events that fail validation are skipped. Each is reported on stderr, once
-per segment, with what was skipped.
+checksum. The reader is tolerant of what a crash or a bad disk leaves. A damaged frame is
+skipped and reading resynchronises at the next intact one. A file cut inside a frame (a sealed
+segment is one frame) gives every whole event of the frame's complete blocks. Events that fail
+validation are skipped. Each is reported on stderr in one line per segment, with what was lost.
 """
 from __future__ import annotations
 
@@ -61,6 +61,8 @@ def split_events(raw: bytes, damage: Damage) -> Iterator[Any]:
   while pos < len(raw):
     n = message_length(view, pos)
     if n is None:
+      if damage.cut:  # the cut frame's last event: the cut took its end, as the line on the cut says
+        return
       damage.events_skipped += 1
       damage.notes.append(f"{len(raw) - pos} bytes at the end of a frame are not a whole event")
       return
@@ -72,9 +74,10 @@ def split_events(raw: bytes, damage: Damage) -> Iterator[Any]:
     pos += n
 
 
-def read_segment(path: Path, damage: Damage | None = None) -> Iterator[Any]:
+def read_segment(path: Path, damage: Damage | None = None, damaged: list[str] | None = None) -> Iterator[Any]:
   """One log file's Events: zstd frames (dualpilot's segments, openpilot's rlog.zst), bzip2
-  (older openpilot routes) or raw (openpilot's uncompressed rlog)."""
+  (older openpilot routes) or raw (openpilot's uncompressed rlog). What was lost is said in one
+  line: added to `damaged` when given (the caller shows it), else on stderr."""
   damage = Damage() if damage is None else damage
   data = path.read_bytes()
   if data.startswith(b"BZh"):
@@ -83,22 +86,41 @@ def read_segment(path: Path, damage: Damage | None = None) -> Iterator[Any]:
     except (OSError, ValueError) as e:
       damage.bytes_skipped, damage.notes = len(data), [f"not readable bzip2 ({e})"]
       data = b""
-  if data.startswith(ZSTD_MAGIC):
-    for raw in decompress_frames(data, damage):
-      yield from split_events(raw, damage)
-  else:
-    yield from split_events(data, damage)
+  read = 0
+  frames = decompress_frames(data, damage) if data.startswith(ZSTD_MAGIC) else iter([data])
+  for raw in frames:
+    for ev in split_events(raw, damage):
+      read += 1
+      yield ev
   if damage:
-    first = damage.notes[0] if damage.notes else ""
-    print(f"logreader: {path.name}: skipped {damage.bytes_skipped} damaged bytes ({damage.frames_skipped} frames) and "
-          f"{damage.events_skipped} events; read the rest (first: {first})", file=sys.stderr)
+    line = f"{path.name}: {damage_line(damage, read)}"
+    if damaged is not None:
+      damaged.append(line)
+    else:
+      print(f"logreader: {line}", file=sys.stderr)
 
 
-def read_log(log_dir: str | Path, services: Iterable[str] | None = None) -> Iterator[Any]:
-  """Every Event of a log (see log_files for what `log_dir` may be), of `services` when given."""
+def damage_line(damage: Damage, read: int) -> str:
+  """One line on what reading a segment lost: the cut, the damaged stretches, the bad events."""
+  parts = []
+  cut = [n for n in damage.notes if n.startswith("cut at byte")]
+  if cut:
+    parts.append(f"the log was cut ({cut[0]})")
+  if damage.bytes_skipped:
+    parts.append(f"skipped {damage.bytes_skipped} damaged bytes ({damage.frames_skipped} frames)")
+  if damage.events_skipped:
+    first = next((n for n in damage.notes if n not in cut), "")
+    parts.append(f"skipped {damage.events_skipped} events ({first})")
+  other = "the other " if damage.bytes_skipped or damage.events_skipped else ""
+  return "; ".join(parts) + f"; read {other}{read} events" + (", up to the cut" if cut else "")
+
+
+def read_log(log_dir: str | Path, services: Iterable[str] | None = None, damaged: list[str] | None = None) -> Iterator[Any]:
+  """Every Event of a log (see log_files for what `log_dir` may be), of `services` when given;
+  a line per damaged or cut segment into `damaged` when given."""
   wanted = set(services) if services is not None else None
   for seg in log_files(log_dir):
-    for ev in read_segment(seg):
+    for ev in read_segment(seg, damaged=damaged):
       if wanted is None or ev.which() in wanted:
         yield ev
 

@@ -130,4 +130,5 @@ def test_dualpilot_reads_a_log_written_with_cerealS_schema(tmp_path, capsys):
     next(w[2]["carFingerprint"] for w in written if w[0] == "carParams")]
   out = subprocess.run([*cli, "report", str(route), "--json"], cwd=REPO, capture_output=True, text=True)
   assert out.returncode == 0, out.stderr
-  assert {s: v["count"] for s, v in json.loads(out.stdout)["services"].items() if v["count"]} == dict.fromkeys(SHARED, 1)
+  got = {s: v["count"] + v["outside_drive"] for s, v in json.loads(out.stdout)["services"].items()}
+  assert {s: n for s, n in got.items() if n} == dict.fromkeys(SHARED, 1)

@@ -54,8 +54,11 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
   # log's CAN, no calibrationd (the models warp with the default calibration), no simulator
   assert {name for name in SERVICES if by.get(name, 0) == 0} == {"pandaStates", "pandaDebug", "pandaStep", "canRecvTimes",
                                                                  "liveCalibration", "simState"}
-  for name in SERVICES:
-    assert report["services"][name]["count"] == by.get(name, 0), name
+  cam_times = [e.logMonoTime for e in events if e.which() == "roadCameraState"]
+  for name in SERVICES:  # over the drive, and apart what came before its first frame and after its last
+    s = report["services"][name]
+    assert s["count"] + s["outside_drive"] == by.get(name, 0), name
+    assert s["count"] == sum(e.which() == name and cam_times[0] <= e.logMonoTime <= max(cam_times) for e in events), name
   for model, service in (("supercombo", "modelV2Supercombo"), ("deepdive", "deepdivePlan")):
     assert report["models"][model]["frames_in"] == 201
     assert report["models"][model]["processed"] == by[service] == 201

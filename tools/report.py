@@ -39,13 +39,14 @@ def add_compare_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def service_rates(events: dict[str, list], t_first: int, t_last: int, duration: float) -> dict[str, dict]:
-  """Each service's count and its rate over the drive's span, against the services table's."""
+  """Each service's count and rate over the drive (first frame to last), against the services
+  table's; what came before and after the drive apart."""
   services = {}
   for name, svc in SERVICES.items():
     evs = [e for e in events[name] if t_first <= e.logMonoTime <= t_last]
     rate = (len(evs) - 1) / duration if len(evs) > 1 else 0.0
-    services[name] = {"count": len(events[name]), "rate_hz": rate, "expected_hz": svc.frequency,
-                      "rate_ratio": rate / svc.frequency if svc.frequency else None}
+    services[name] = {"count": len(evs), "outside_drive": len(events[name]) - len(evs), "rate_hz": rate,
+                      "expected_hz": svc.frequency, "rate_ratio": rate / svc.frequency if svc.frequency else None}
   return services
 
 
@@ -71,9 +72,21 @@ def model_stats(events: dict[str, list], eof: dict[int, int]) -> tuple[dict[str,
   return models, stand_in
 
 
-def alert_counts(events: dict[str, list]) -> dict[str, int]:
-  """Each alert controlsd raised: in how many of its steps (all of them, not only the top one)."""
-  return dict(Counter(a for e in events["controlsTrace"] for a in e.controlsTrace.alerts))
+def alert_counts(events: dict[str, list], t_first: int, t_last: int) -> dict[str, dict[str, int]]:
+  """Each alert controlsd raised: in how many of its steps (all of them, not only the top one),
+  over the drive (first frame to last), and before and after it apart: controlsd runs before
+  the first frame and after the last, when no plan or CAN can come yet."""
+  out: dict[str, Counter] = {"drive": Counter(), "before": Counter(), "after": Counter()}
+  for e in events["controlsTrace"]:
+    when = "before" if e.logMonoTime < t_first else "after" if e.logMonoTime > t_last else "drive"
+    out[when].update(e.controlsTrace.alerts)
+  return {k: dict(v) for k, v in out.items()}
+
+
+def engaged_share(events: dict[str, list], t_first: int, t_last: int) -> float | None:
+  """The share of selfdriveState over the drive that was engaged."""
+  states = [e.selfdriveState.enabled for e in events["selfdriveState"] if t_first <= e.logMonoTime <= t_last]
+  return sum(states) / len(states) if states else None
 
 
 def merge_stats(events: dict[str, list]) -> dict[str, Any]:
@@ -100,7 +113,8 @@ def process_stats(events: dict[str, list], duration: float) -> dict[str, dict]:
 
 def analyse(run_dir: Path) -> dict[str, Any]:
   events = defaultdict(list)
-  for ev in read_log(run_dir):  # a run's log, or an openpilot route's segment folder
+  damaged: list[str] = []
+  for ev in read_log(run_dir, damaged=damaged):  # a run's log, or an openpilot route's segment folder
     events[ev.which()].append(ev)
   cam = events["roadCameraState"]
   if not cam:
@@ -120,11 +134,14 @@ def analyse(run_dir: Path) -> dict[str, Any]:
   replay = events["cameraReplayState"][-1].cameraReplayState if events["cameraReplayState"] else None
   return {
     "run": str(run_dir), "duration_s": duration, "frames": len(eof), "stand_in_weights": stand_in,
+    "log_damage": damaged,
     "mode": str(provenance[-1].mode) if provenance else None,
     "lockstep": bool(replay.lockstep) if replay else None,
     "schedule": str(replay.schedule) if replay and not replay.lockstep else None,
     "device": settings.get("device") or None,
-    "alerts": alert_counts(events),
+    "alerts": (alerts := alert_counts(events, t_first, t_last))["drive"],
+    "alerts_outside_drive": {"before": alerts["before"], "after": alerts["after"]},
+    "engaged_fraction": engaged_share(events, t_first, t_last),
     "frames_skipped_undecodable": int(replay.framesSkipped) if replay else None,
     "services": services, "models": models, "merge": merge, "logged_model": logged,
     "latency_ms": {h: pct(v) for h, v in latency.hops.items()},
@@ -191,6 +208,7 @@ def summary_text(r: dict) -> str:
   if r["stand_in_weights"]:
     lines.append("NOTE: stand-in weights (no trained model here): compute and timing are real, plans are not")
   lines += [f"{name} weights: {m['weights']}" for name, m in r["models"].items() if m.get("weights")]
+  lines += [f"NOTE: log damaged, figures are of what was left: {line}" for line in r.get("log_damage") or []]
   lines.append("")
   lines.append(f"{'model':<12}{'in':>7}{'processed':>11}{'dropped':>9}{'drop %':>8}   execution time")
   for name, m in r["models"].items():
@@ -205,8 +223,13 @@ def summary_text(r: dict) -> str:
       lines.append(f"\nmerged plans: {mg['count']} ({src}): one model, nothing paired")
     else:
       lines.append(f"\nmerged plans: {mg['count']} ({src}); same frame as Supercombo: {100 * mg['same_frame_fraction']:.1f}%")
-  if r.get("alerts"):
-    lines.append("\nalerts (controlsd steps): " + ", ".join(f"{k} {v}" for k, v in sorted(r["alerts"].items())))
+  if r.get("engaged_fraction") is not None:
+    lines.append(f"\nengaged: {100 * r['engaged_fraction']:.1f}% of the drive")
+  lines.append("\nalerts over the drive (controlsd steps): " + (", ".join(f"{k} {v}" for k, v in sorted(r["alerts"].items()))
+                                                               or "none"))
+  for when, label in (("before", "before the first frame"), ("after", "after the last frame")):
+    if counts := (r.get("alerts_outside_drive") or {}).get(when):
+      lines.append(f"  {label}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
   lg = r.get("logged_model")
   if lg and lg["frames"]:
     lines.append(f"\nSupercombo vs the route's logged modelV2 ({lg['frames']} frames): mean distance "
@@ -222,11 +245,12 @@ def summary_text(r: dict) -> str:
   for stage, p in r.get("stack_overhead_stages_ms", {}).items():
     if p:
       lines.append(f"    {stage:<26}{_fmt_pct(p)}  ({STAGES[stage]})")
-  lines.append("\nservices (count, rate / table)")
+  lines.append("\nservices over the drive (count, rate / table; count outside it)")
   for name, s in r["services"].items():
     if s["count"]:
       ratio = f"{100 * s['rate_ratio']:.0f}%" if s["rate_ratio"] is not None else ""
-      lines.append(f"  {name:<20}{s['count']:>7}{s['rate_hz']:>9.1f} Hz / {s['expected_hz']:g} Hz  {ratio}")
+      outside = f"  (+{s['outside_drive']} outside)" if s.get("outside_drive") else ""
+      lines.append(f"  {name:<20}{s['count']:>7}{s['rate_hz']:>9.1f} Hz / {s['expected_hz']:g} Hz  {ratio}{outside}")
   if r["processes"]:
     lines.append("\nprocesses (CPU % of one core, restarts)")
     for name, p in r["processes"].items():
