@@ -24,9 +24,10 @@ from common.paths import log_segment_index, log_segment_name
 from common.zstd_frames import Damage, decompress_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, poller, sub_sock
 from msgs.services import SERVICES
-from runtime.lib.daemon import daemon_setup, mark_ready
+from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready
 
 DAEMON = "loggerd"
+BEAT_S = 0.5  # the loop tells the manager it turns this often (the manager's hang limit is seconds)
 QUIET_MS = 100  # the final drain ends after this long without a message ...
 FINAL_DRAIN_S = 2.0  # ... or after this long
 MAX_BUFFER_BYTES = 512 << 20  # events kept in memory while the disk refuses them; beyond, the oldest go
@@ -183,11 +184,15 @@ def main(argv: list[str] | None = None) -> int:
         continue
       logger.write(service, dat)  # the bytes as received
 
+  beat = 0.0
   try:
     while True:
       for sock, _ in inputs.poll(100):
         record(sock)
       logger.tick()
+      if (now := time.monotonic()) - beat >= BEAT_S:
+        heartbeat(DAEMON)
+        beat = now
   finally:  # stopped (last, after the others): keep what reached us and what is still on its way
     deadline = time.monotonic() + FINAL_DRAIN_S
     while time.monotonic() < deadline and (ready := inputs.poll(QUIET_MS)):

@@ -47,6 +47,7 @@ MAX_RESTARTS = 5
 BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 START_MARGIN_S = 0.2  # from the start time being written to the first frame: the drive processes read it
 HANG_PERIODS = 20
+HUNG_TERM_S = 2.0  # a hung process this long to end on SIGTERM (and flush) before SIGKILL
 QUIET_S = 0.5  # after the last frame, this long without the awaited output: the stack is through
 DRAIN_S = 10.0
 EXIT_DEADLINE = 3
@@ -290,12 +291,13 @@ class Manager:
       if now - waiting > timeout:
         after = f" after its {m.cfg.fed_by} came" if m.cfg.fed_by else ""
         return f"published no {m.cfg.publishes} for {now - waiting:.1f} s{after}"
-    if m.cfg.writes is not None:
-      folder = m.cfg.writes(self.cfg)
-      newest = max((p.stat().st_mtime for p in folder.glob("*")), default=0.0) if folder.is_dir() else 0.0
-      idle = time.time() - max(newest, time.time() - (now - since))
+    if m.cfg.heartbeat:  # both times on the wall clock: the mark's mtime and now
+      try:
+        idle = min(time.time() - ready_path(m.cfg.name).stat().st_mtime, now - since)
+      except FileNotFoundError:
+        idle = 0.0  # not ready yet: the start handshake's own deadline covers it
       if idle > timeout:
-        return f"wrote nothing into {folder} for {idle:.1f} s"
+        return f"its loop stopped: no heartbeat for {idle:.1f} s"
     return None
 
   def check_liveness(self) -> None:
@@ -307,10 +309,23 @@ class Manager:
       reason = self.hang_reason(m, now)
       if reason:
         m.hangs += 1
-        self.say(f"{m.cfg.name} hangs ({reason}): killed, to be restarted")
-        with contextlib.suppress(ProcessLookupError):
-          os.killpg(m.proc.pid, signal.SIGKILL)
-        m.proc.wait()
+        self.say(f"{m.cfg.name} hangs ({reason}): stopped, to be restarted")
+        self.end_hung(m)
+
+  def end_hung(self, m: Managed) -> None:
+    """SIGTERM (and SIGCONT, should it be stopped) first, so that it can flush what it holds
+    (loggerd its last second); SIGKILL when it does not end within HUNG_TERM_S."""
+    with contextlib.suppress(ProcessLookupError):
+      os.killpg(m.proc.pid, signal.SIGTERM)
+      os.killpg(m.proc.pid, signal.SIGCONT)
+    try:
+      m.proc.wait(HUNG_TERM_S)
+      return
+    except subprocess.TimeoutExpired:
+      pass
+    with contextlib.suppress(ProcessLookupError):
+      os.killpg(m.proc.pid, signal.SIGKILL)
+    m.proc.wait()
 
   # --- state and stopping ---
 

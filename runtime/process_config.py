@@ -6,9 +6,11 @@ CAN bus and run inside the run's network namespace when it has one.
 
 Liveness: a process that `publishes` a service is hung when that service stays silent for
 HANG_PERIODS of its rate in the services table (at least `hang_seconds`, plus the waits its own
-logic may add) while its input `fed_by` keeps coming; one that `writes` a folder is hung when
-nothing in it changes for that long; any process stopped (SIGSTOP) that long is hung. The
-manager kills a hung process and restarts it.
+logic may add) while its input `fed_by` keeps coming; one with a `heartbeat` is hung when its
+loop stops touching its ready mark for that long (loggerd: it publishes nothing, and a quiet
+stack gives it nothing to write, so what it wrote says nothing of whether it is alive); any
+process stopped (SIGSTOP) that long is hung. The manager stops a hung process (SIGTERM first,
+so that it can flush, then SIGKILL) and restarts it.
 """
 from __future__ import annotations
 
@@ -126,7 +128,7 @@ class ProcessConfig:
   reads_logged_can: bool = False  # subscribes to the `can` camerad publishes: camerad waits for it too
   publishes: str | None = None  # the service whose silence means it hangs
   fed_by: str | None = None     # ... judged only while this service keeps coming
-  writes: Callable[[RunConfig], Path] | None = None  # the folder whose stillness means it hangs
+  heartbeat: bool = False  # its loop touches its ready mark (runtime.lib.daemon.heartbeat): stillness means it hangs
   may_wait: Callable[[RunConfig], float] = lambda c: 0.0  # s its logic may legitimately stay silent
   ends_drive: bool = False  # its exit 0 means the drive is over
   # extra arguments of a restart, given the last frame camerad published: the drive goes on
@@ -187,7 +189,7 @@ def _model(name: str) -> Callable[[RunConfig], list[str]]:
 
 PROCS: list[ProcessConfig] = [
   ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5, reads_frames=True,
-                reads_logged_can=True, writes=lambda c: c.log_dir),
+                reads_logged_can=True, heartbeat=True),
   ProcessConfig("pandad", "runtime.pandad", _pandad, enabled=lambda c: c.can_mode in ("bus", "log_tx"), netns=True,
                 nice=-10, reads_logged_can=True, publishes="pandaStates", fed_by="sendcan"),
   ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, realtime=53, reads_logged_can=True,

@@ -21,6 +21,7 @@ import av
 import numpy as np
 import pytest
 
+from common.hevc import PocCounter, nal_units
 from common.video import decode_nv12
 from common.waiting import wait_until
 from msgs.logreader import read_log
@@ -215,6 +216,52 @@ def test_silence_counts_only_while_the_input_is_unanswered(tmp_path, synth_drive
     sleeper.wait()
 
 
+def test_a_quiet_loggerd_is_kept_and_a_hung_one_flushes_before_it_is_killed(tmp_path, synth_drive_10s, tiny_models):
+  """loggerd on a quiet bus writes nothing for longer than the hang limit and is not hung: its loop
+  beats. A loggerd stopped with events it has not flushed yet is ended with SIGTERM first, and
+  those events reach the log."""
+  from runtime.lib.daemon import ready_path
+  from runtime.manager import Managed
+  from runtime.process_config import PROCS
+  cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models, hang_seconds=1.0)
+  manager = Manager(cfg, quiet=True)
+  manager.heard = type("Heard", (), {"last": {}})()
+  pc = next(p for p in PROCS if p.name == "loggerd")
+  log = tmp_path / "log"
+  p = subprocess.Popen([sys.executable, "-m", "runtime.loggerd", "--out", str(log)], cwd=REPO,
+                       start_new_session=True)  # its own process group, as the manager starts it
+  try:
+    assert wait_until(lambda: ready_path("loggerd").exists(), 20)
+    m = Managed(pc, [], proc=p, started_at=time.monotonic() - 100)
+    time.sleep(2.5)  # nothing published: nothing to write
+    assert manager.hang_reason(m, time.monotonic()) is None
+    pm = PubMaster(["carState"])
+    assert pm.wait_for_subscriber("carState", 10)
+    for k in range(20):
+      msg = new_message("carState")
+      msg.carState.vEgo = float(k)
+      pm.send("carState", msg)
+    time.sleep(0.3)  # received, not flushed yet (every second)
+    os.kill(p.pid, signal.SIGSTOP)
+    manager.end_hung(m)
+    assert p.returncode == 0  # it ended on SIGTERM, not SIGKILL
+    assert [e.carState.vEgo for e in read_log(log)] == [float(k) for k in range(20)]
+    pm.close()
+  finally:
+    if p.poll() is None:
+      p.kill()
+      p.wait()
+  sleeper = subprocess.Popen(["sleep", "30"])  # a loop that no longer turns, in a running process
+  try:
+    old = time.time() - 5
+    os.utime(ready_path("loggerd"), (old, old))
+    reason = manager.hang_reason(Managed(pc, [], proc=sleeper, started_at=time.monotonic() - 100), time.monotonic())
+    assert reason is not None and "no heartbeat for" in reason
+  finally:
+    sleeper.kill()
+    sleeper.wait()
+
+
 def test_a_drive_past_its_deadline_is_stopped_and_its_log_kept(tmp_path, synth_drive_10s, tiny_models):
   r = cli("run", "--drive", str(synth_drive_10s), "--out", str(tmp_path / "run"), "--supercombo",
           str(tiny_models["supercombo"]), "--deepdive", str(tiny_models["deepdive"]), "--can", "log", "--deadline", "3")
@@ -350,6 +397,32 @@ def test_the_log_reader_resynchronises_after_damaged_bytes(tmp_path, capsys):
   assert "rlog.000.zst: skipped" in err and "1 frames" in err
   seg.write_bytes(bytes(data[: len(data) - 7]))  # a cut-off tail as well
   assert [e.carState.vEgo for e in read_log(out)] == [float(k) for k in range(100)]
+
+
+def test_a_sealed_segment_cut_anywhere_keeps_the_events_before_the_cut(tmp_path):
+  logger = Logger(tmp_path / "log", 60.0)
+  _car_states(logger, range(3000))
+  logger.close()  # sealed: one zstd frame of ~400 KB decompressed, a few blocks
+  seg = tmp_path / "log" / "rlog.000.zst"
+  data = seg.read_bytes()
+  assert data.count(b"\x28\xb5\x2f\xfd") == 1
+  for share, least in ((1 / 3, 0.3), (2 / 3, 0.6)):
+    seg.write_bytes(data[:int(len(data) * share)])
+    damaged: list[str] = []
+    got = [e.carState.vEgo for e in read_log(tmp_path / "log", damaged=damaged)]
+    assert len(got) >= least * 3000 and got == [float(k) for k in range(len(got))]  # a prefix, in order
+    assert len(damaged) == 1 and "the log was cut (cut at byte" in damaged[0] and f"read {len(got)} events" in damaged[0]
+
+
+def test_report_on_a_cut_run_works_on_what_is_left_and_says_the_log_was_cut(tmp_path):
+  run = tmp_path / "run"
+  (run / "log").mkdir(parents=True)
+  data = (REPO / "tests" / "data" / "replay" / "controlsd" / "rlog.000.zst").read_bytes()  # 1 s of a lockstep run
+  (run / "log" / "rlog.000.zst").write_bytes(data[:len(data) * 2 // 3])
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "report", str(run)], capture_output=True, text=True, cwd=REPO)
+  assert r.returncode == 0, r.stderr
+  assert "NOTE: log damaged" in r.stdout and "the log was cut" in r.stdout and "Traceback" not in r.stderr
+  assert json.loads((run / "report.json").read_text())["frames"] > 0
 
 
 # --- bounded decoding ------------------------------------------------------------------------------
@@ -498,6 +571,32 @@ def corrupt_one_picture(src: Path, dst: Path) -> int:
   data[packets[k][0] + 6: packets[k][0] + 10] = b"\x5a\xa5\x5a\xa5"
   dst.write_bytes(bytes(data))
   return order[k]
+
+
+def test_a_gop_longer_than_the_poc_wrap_keeps_every_frames_id_and_pixels(tmp_path):
+  # as the device's encoder: one IDR, then more pictures than the POC LSB counts (x265 writes 64 here)
+  path, n = tmp_path / "long_gop.hevc", 200
+  with av.open(str(path), mode="w", format="hevc") as c:
+    s = c.add_stream("libx265", rate=20)
+    s.width, s.height, s.pix_fmt = 64, 64, "yuv420p"
+    s.options = {"preset": "ultrafast", "x265-params": f"log-level=error:keyint={2 * n}:min-keyint={2 * n}:scenecut=0:"
+                 "bframes=3:log2-max-poc-lsb=4:lossless=1"}
+    for k in range(n):
+      img = np.full((96, 64), 128, np.uint8)
+      img[:64] = 20 + k  # frame k's brightness says which it is
+      for packet in s.encode(av.VideoFrame.from_ndarray(img, format="yuv420p")):
+        c.mux(packet)
+    for packet in s.encode():
+      c.mux(packet)
+  with av.open(str(path), format="hevc") as c:
+    units = [bytes(p) for p in c.demux(c.streams.video[0]) if p.size]
+  counter = PocCounter()
+  counter.display_key(units[0])
+  assert (1 << counter.sps[0].log2_max_poc_lsb) < n # it wraps:
+  assert sum(any((nal[0] >> 1) & 0x3F in (19, 20) for nal in nal_units(u)) for u in units) == 1  # one IDR
+  got = list(decode_nv12(path))
+  assert [f.index for f in got] == list(range(n))
+  assert [int(f.y[0, 0]) - 20 for f in got] == list(range(n))
 
 
 def test_a_damaged_picture_is_reported_lost_and_the_others_keep_their_frame_ids(tmp_path, synth_drive_10s):

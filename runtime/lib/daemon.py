@@ -2,6 +2,7 @@
 that tells the manager whether a restart can help, ready marks and the drive start handshake."""
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import os
@@ -60,6 +61,13 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> None:
 def ready_path(daemon: str) -> Path:
   from msgs.messaging import ipc_dir
   return ipc_dir() / "ready" / daemon
+
+
+def heartbeat(daemon: str) -> None:
+  """Tell the manager this daemon's loop still turns (a ProcessConfig with `heartbeat`): its
+  ready mark's time is the last turn."""
+  with contextlib.suppress(FileNotFoundError):
+    os.utime(ready_path(daemon), follow_symlinks=False)
 
 
 def mark_ready(daemon: str, pm: Any = None, lockstep: bool = False) -> None:
