@@ -58,6 +58,19 @@ def test_a_model_that_never_answers_does_not_hold_the_other_back():
   assert s.captured(11, "f11", 600 * MS) is None
 
 
+def test_a_model_that_answers_again_after_timing_out_is_paired_again():
+  s = PairedOffer(MODELS, timeout_ns=500 * MS)
+  s.captured(0, "f0", 0)
+  s.answer("deepdivePlan", 0, 30 * MS)
+  assert s.offer(501 * MS) is None and s.captured(1, "f1", 510 * MS) == "f1"  # Supercombo timed out
+  assert s.answer("modelV2Supercombo", 1, 520 * MS) is None  # restarted, it answers the frame offered
+  assert s.captured(2, "f2", 530 * MS) is None  # OP-Deepdive is still on frame 1
+  assert s.answer("deepdivePlan", 1, 540 * MS) == "f2"
+  assert s.captured(3, "f3", 550 * MS) is None
+  assert s.answer("deepdivePlan", 2, 560 * MS) is None  # Supercombo is waited for again: no frame without its pair
+  assert s.answer("modelV2Supercombo", 2, 570 * MS) == "f3"
+
+
 def simulate(paired: bool, exec_ms: dict[str, int], seconds: float = 30.0) -> float:
   """A 20 Hz camera and two models of fixed execution times, on a 1 ms clock: the fraction of
   Supercombo's frames OP-Deepdive also ran (what the merger can pair)."""

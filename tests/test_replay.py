@@ -6,6 +6,7 @@ the field. Update a reference with
 `dualpilot replay PROCESS RUN --update-ref tests/data/replay/PROCESS` (it prints what changed)."""
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -46,6 +47,17 @@ def test_a_model_replay_without_its_drive_says_so_in_one_line():
   r = subprocess.run([sys.executable, "-m", "tools.cli", "replay", "modeld_deepdive", str(REFS / "modeld_deepdive")],
                      cwd=REPO, capture_output=True, text=True, timeout=120)
   assert r.returncode != 0 and "needs --drive and --model" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_replay_of_a_realtime_run_says_at_once_that_it_cannot(tmp_path):
+  run = tmp_path / "run"
+  shutil.copytree(REFS / "controlsd", run / "log")
+  settings = json.loads((REFS / "controlsd" / "replay.json").read_text())
+  (run / "run.json").write_text(json.dumps({**settings, "lockstep": False}))  # as `dualpilot run` without --lockstep
+  r = subprocess.run([sys.executable, "-m", "tools.cli", "replay", "controlsd", str(run)], cwd=REPO, capture_output=True,
+                     text=True, timeout=60)
+  assert r.returncode == 1 and "a realtime run" in r.stderr and "--lockstep" in r.stderr, r.stderr
+  assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
 
 @pytest.mark.parametrize("process, module, old, new, field", [

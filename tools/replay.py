@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.frames import DriveError
 from common.waiting import wait_until
 from msgs.logreader import log_files, read_log
 from msgs.messaging import NAMESPACE_ENV, drain_sock, poller, sub_sock
@@ -185,6 +186,9 @@ def replay(process: str, log: Path, ref: Path | None = None, drive: Path | None 
   """(differences, replayed outputs, the inputs fed)."""
   spec = PROCESSES[process]
   cfg = settings(log)
+  if cfg.get("lockstep") is False:  # a reference's replay.json does not say: it is always lockstep
+    raise DriveError(f"{log}: a realtime run, which replay cannot reproduce: its daemons stepped on the wall clock, not "
+                     f"on their inputs. Record the drive with `dualpilot run --lockstep` and replay that run")
   if spec.model:  # a reference keeps neither: they are named on the command line
     cfg |= {k: str(v) for k, v in (("drive", drive), (spec.model, model)) if v is not None}
     missing = [f"--{k}" for k, flag in (("drive", "drive"), ("model", spec.model)) if not cfg.get(flag)]
