@@ -153,6 +153,20 @@ def test_a_recovery_drive_starts_off_centre_and_its_label_is_the_way_back():
   np.testing.assert_allclose(rot_from_quat(quat_from_rot(rots)), rots, atol=1e-12)
 
 
+def test_a_wandering_drive_spreads_as_asked_and_turns_back_towards_the_centre():
+  from tools.sim.drives import wander_path
+  base = dict(seconds=600, speed=20.0, min_radius=0.0, start_s=0.0, offset=0.0, heading=0.0, return_s=2.0)
+  spec = DriveSpec(seed=4, wander=0.5, wander_rate=1.2, **base)
+  y = wander_path(spec, 12000)
+  assert y[0] == 0.0 and 0.4 < y[100:].std() < 0.6
+  np.testing.assert_array_equal(wander_path(spec, 12000), y)  # the drive's seed fixes it
+  assert not wander_path(DriveSpec(seed=4, **base), 100).any()  # no wander: the centre
+  # where the car is 2 s later, on average, is nearer the centre: the labels teach the way back
+  far = np.abs(y[:-40]) > 0.5
+  later = y[40:][far] * np.sign(y[:-40][far])
+  assert far.sum() > 500 and later.mean() < 0.6 * np.abs(y[:-40][far]).mean()
+
+
 def test_the_recovery_label_from_global_pose_returns_to_the_lane_centre(drives: Path, tmp_path):
   from tools.sim.drives import make_drive
   from tools.synth_drive import DEFAULT_DRIVE

@@ -37,13 +37,17 @@ class DriveSpec:
   offset: float         # m left of the lane centre at the start
   heading: float        # rad off the road's direction at the start (left positive)
   return_s: float       # s the car takes back to the centre
+  wander: float = 0.0   # m: the spread (std) of the car's wandering in its lane; 0 holds the centre
+  wander_rate: float = 1.0  # rad/s: how fast the wandering turns back (its natural frequency)
 
   @classmethod
   def random(cls, seed: int, seconds: float, recover: float = 0.75, speed: float | None = None,
-             max_offset: float = 1.3, max_heading: float = 4.0) -> DriveSpec:
+             max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0) -> DriveSpec:
     """A drive of this seed: speed 15-33 m/s (unless given), bends down to 250 m radius (a
     straight road one time in seven), and with probability `recover` a start up to `max_offset`
-    m off centre and `max_heading` degrees off the road's heading, back within 1.5-3.5 s."""
+    m off centre and `max_heading` degrees off the road's heading, back within 1.5-3.5 s. With
+    `wander`, the car then drifts about the centre all drive long (`wander_path`), turning back
+    within 4-8 s."""
     rng = np.random.default_rng(seed)
     off = rng.random() < recover
     drawn = float(rng.uniform(15.0, 33.0))
@@ -52,7 +56,8 @@ class DriveSpec:
                start_s=float(rng.uniform(0.0, 1500.0)),
                offset=float(rng.uniform(-max_offset, max_offset)) if off else 0.0,
                heading=float(np.radians(rng.uniform(-max_heading, max_heading))) if off else 0.0,
-               return_s=float(rng.uniform(1.5, 3.5)))
+               return_s=float(rng.uniform(1.5, 3.5)),
+               wander=float(wander), wander_rate=float(2 * np.pi / rng.uniform(4.0, 8.0)))
 
   def road(self, look: Look) -> Road:
     length = self.start_s + self.speed * self.seconds + 500.0
@@ -92,12 +97,34 @@ class Poses:
   s: np.ndarray       # m along the road
 
 
+def wander_path(spec: DriveSpec, n: int) -> np.ndarray:
+  """(n,) m left of the centre: a critically damped drift driven by white noise, whose spread is
+  `spec.wander`. Where the car goes next is unforeseeable, but on average it turns back to the
+  centre from wherever it is: so the labels of such a drive, the car's own future, teach the way
+  back from every offset and heading a drive passes through, not only from its start."""
+  out = np.zeros(n)
+  if spec.wander <= 0 or n == 0:
+    return out
+  rng = np.random.default_rng([spec.seed, 2])
+  w, dt, sub = spec.wander_rate, 1.0 / FPS, 10
+  h = dt / sub
+  sigma = spec.wander * np.sqrt(4 * w**3)  # the stationary std of y'' = -w^2 y - 2w y' + sigma noise is sigma / sqrt(4 w^3)
+  y = v = 0.0
+  for k in range(1, n):
+    for _ in range(sub):
+      v += (-w * w * y - 2 * w * v) * h + sigma * np.sqrt(h) * rng.standard_normal()
+      y += v * h
+    out[k] = y
+  return out
+
+
 def drive_poses(spec: DriveSpec, road: Road, n: int) -> Poses:
   """The car's pose at each frame: along the road at its speed, its offset from the centre the
-  minimum-jerk return from the start's offset and heading; yaw along the path it drives."""
+  minimum-jerk return from the start's offset and heading, plus its wandering; yaw along the
+  path it drives."""
   t = np.arange(n) / FPS
   s = spec.start_s + spec.speed * t
-  left = return_path(t, spec.offset, spec.speed * np.sin(spec.heading), spec.return_s)
+  left = return_path(t, spec.offset, spec.speed * np.sin(spec.heading), spec.return_s) + wander_path(spec, n)
   # the path is drawn finely, so its heading at each frame is its own tangent
   fine_t = np.arange(n * 10 + 1) / (FPS * 10)
   fine_left = np.interp(fine_t, t, left)
@@ -137,12 +164,12 @@ def render(out: Path, spec: DriveSpec, road: Road, look: Look, poses: Poses) -> 
 
 def make_drive(out: Path, seed: int, seconds: float, template: Path, default_look: bool = False,
                spec: DriveSpec | None = None, speed: float | None = None, recover: float = 0.75,
-               max_offset: float = 1.3, max_heading: float = 4.0) -> DriveSpec:
+               max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0) -> DriveSpec:
   """One training drive into `out` (a comma2k19 segment folder); the spec and look in drive.json.
   A quarter of the drives (all with `default_look`) keep the closed loop's look; `spec` is this
   seed's random one unless given."""
   from tools.synth_drive import copy_can
-  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading)
+  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander)
   rng = np.random.default_rng([seed, 1])
   look = Look() if default_look or rng.random() < DEFAULT_LOOK_SHARE else Look.random(rng)
   road = spec.road(look)
