@@ -160,3 +160,15 @@ def test_a_learnt_plans_centimetres_of_noise_do_not_become_its_heading():
   assert np.median(yaw_err) < 0.004   # rad
   assert np.median(rate_err) < 0.15   # rad/s
   assert want[0, 14] == pytest.approx(v / radius, rel=1e-3)  # and the exact plan's own derivatives are kept
+
+
+def test_a_few_centimetres_of_wiggle_near_the_car_do_not_turn_it_the_other_way():
+  """A learnt plan bending right (400 m radius) whose first half second wiggles 4 cm left, as
+  trained networks' plans do: its path still leaves the car along its heading and bends right, so
+  the heading controlsd steers by (0.3 s ahead) and the yaw rate now both turn right."""
+  v, radius = 25.0, 400.0
+  x = v * T_IDXS
+  y = x**2 / (2 * radius) - 0.04 * np.exp(-((T_IDXS - 0.6) / 0.25) ** 2)
+  plan = plan_from_points(np.stack([x, y, 0 * x], 1))
+  assert plan[0, 11] == 0.0 and plan[0, 4] == 0.0  # along its heading at the car
+  assert np.interp(0.3, T_IDXS, plan[:, 11]) > 0 and plan[0, 14] > 0

@@ -47,16 +47,22 @@ def near_derivatives(xyz: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.nda
   points are 10-40 ms apart, so differencing them turns a learnt plan's centimetres of noise into
   metres per second, and controlsd's curvature (the heading 0.3 s ahead and the yaw rate now) into
   nonsense. Each point weighs the time it stands for, so the six in the first 0.25 s do not pull
-  the fit to their noise; an exact plan keeps its derivatives (tests)."""
+  the fit to their noise. The lateral cubic starts at the car along its heading (no constant or
+  linear term): a path in the car's own frame does, and a learnt plan's few centimetres of wiggle
+  in its first half second would otherwise set the heading controlsd steers by. An exact plan
+  keeps its derivatives (tests)."""
   fit = t <= NEAR_FIT_S
   use = t <= NEAR_USE_S
   weight = np.sqrt(np.gradient(t[fit]))[:, None]
-  powers = np.arange(NEAR_FIT_DEGREE + 1)
-  coef, *_ = np.linalg.lstsq(t[fit, None] ** powers * weight, xyz[fit] * weight, rcond=None)  # (degree + 1, 3)
-  tu = t[use, None]
-  d1 = np.where(powers >= 1, powers * tu ** np.maximum(powers - 1, 0), 0.0)
-  d2 = np.where(powers >= 2, powers * (powers - 1) * tu ** np.maximum(powers - 2, 0), 0.0)
-  return use, d1 @ coef, d2 @ coef
+  vel, acc = np.zeros((int(use.sum()), 3)), np.zeros((int(use.sum()), 3))
+  for axis, powers in ((0, np.arange(NEAR_FIT_DEGREE + 1)), (1, np.arange(2, NEAR_FIT_DEGREE + 1)),
+                       (2, np.arange(NEAR_FIT_DEGREE + 1))):
+    coef, *_ = np.linalg.lstsq(t[fit, None] ** powers * weight, xyz[fit, axis:axis + 1] * weight, rcond=None)
+    tu = t[use, None]
+    d1 = np.where(powers >= 1, powers * tu ** np.maximum(powers - 1, 0), 0.0)
+    d2 = np.where(powers >= 2, powers * (powers - 1) * tu ** np.maximum(powers - 2, 0), 0.0)
+    vel[:, axis], acc[:, axis] = (d1 @ coef)[:, 0], (d2 @ coef)[:, 0]
+  return use, vel, acc
 
 
 def plan_from_points(xyz: np.ndarray, t: np.ndarray = T_IDXS) -> np.ndarray:
