@@ -167,6 +167,23 @@ def test_a_wandering_drive_spreads_as_asked_and_turns_back_towards_the_centre():
   assert far.sum() > 500 and later.mean() < 0.6 * np.abs(y[:-40][far]).mean()
 
 
+def test_a_nudged_drive_turns_off_its_heading_and_returns_each_time():
+  from tools.sim.drives import FPS, kicks, lateral_path
+  spec = DriveSpec(seed=5, seconds=30, speed=25.0, min_radius=0.0, start_s=0.0, offset=0.0, heading=0.0, return_s=2.0,
+                   kick_every=4.0)
+  t = np.arange(30 * FPS * 10 + 1) / (FPS * 10)
+  e = lateral_path(spec, t)
+  nudges = kicks(spec, 30.0)
+  assert 4 <= len(nudges) <= 13 and not lateral_path(DriveSpec(**{**spec.__dict__, "kick_every": 0.0}), t).any()
+  for tk, turn, back in nudges:
+    k = int(np.searchsorted(t, tk))
+    side = np.diff(e) / np.diff(t)
+    assert side[k] - side[k - 2] == pytest.approx(25.0 * np.sin(turn), abs=0.05)  # its heading turned there
+    nxt = [n for n, _, _ in nudges if n > tk]
+    if not nxt or nxt[0] > tk + back + 0.1:  # back on the centre before the next nudge
+      assert abs(e[np.searchsorted(t, tk + back + 0.05)]) < 1e-9
+
+
 def test_the_recovery_label_from_global_pose_returns_to_the_lane_centre(drives: Path, tmp_path):
   from tools.sim.drives import make_drive
   from tools.synth_drive import DEFAULT_DRIVE

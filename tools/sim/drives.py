@@ -24,6 +24,7 @@ from tools.sim.road import Road, curvy, return_path, straight
 from tools.sim.view import centre_ahead, picture, renderer_for
 
 FPS = 20
+KICK_DEGREES = 2.5  # the largest nudge off the car's heading
 DEFAULT_LOOK_SHARE = 0.25  # drives in the closed loop's own look; the rest in a random one
 
 
@@ -39,15 +40,18 @@ class DriveSpec:
   return_s: float       # s the car takes back to the centre
   wander: float = 0.0   # m: the spread (std) of the car's wandering in its lane; 0 holds the centre
   wander_rate: float = 1.0  # rad/s: how fast the wandering turns back (its natural frequency)
+  kick_every: float = 0.0   # s between the nudges that turn the car off its path, on average; 0: none
 
   @classmethod
   def random(cls, seed: int, seconds: float, recover: float = 0.75, speed: float | None = None,
-             max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0) -> DriveSpec:
+             max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0,
+             kick_every: float = 0.0) -> DriveSpec:
     """A drive of this seed: speed 15-33 m/s (unless given), bends down to 250 m radius (a
     straight road one time in seven), and with probability `recover` a start up to `max_offset`
     m off centre and `max_heading` degrees off the road's heading, back within 1.5-3.5 s. With
     `wander`, the car then drifts about the centre all drive long (`wander_path`), turning back
-    within 4-8 s."""
+    within 4-8 s. With `kick_every`, it is nudged off its heading that often and each time
+    returns again (`kicks`)."""
     rng = np.random.default_rng(seed)
     off = rng.random() < recover
     drawn = float(rng.uniform(15.0, 33.0))
@@ -57,7 +61,7 @@ class DriveSpec:
                offset=float(rng.uniform(-max_offset, max_offset)) if off else 0.0,
                heading=float(np.radians(rng.uniform(-max_heading, max_heading))) if off else 0.0,
                return_s=float(rng.uniform(1.5, 3.5)),
-               wander=float(wander), wander_rate=float(2 * np.pi / rng.uniform(4.0, 8.0)))
+               wander=float(wander), wander_rate=float(2 * np.pi / rng.uniform(4.0, 8.0)), kick_every=float(kick_every))
 
   def road(self, look: Look) -> Road:
     length = self.start_s + self.speed * self.seconds + 500.0
@@ -118,16 +122,43 @@ def wander_path(spec: DriveSpec, n: int) -> np.ndarray:
   return out
 
 
+def kicks(spec: DriveSpec, seconds: float) -> list[tuple[float, float, float]]:
+  """(time s, heading change rad, s to return) of each nudge: 0.6-1.4 times `kick_every` apart,
+  up to KICK_DEGREES either way, back within 1.5-3.5 s."""
+  rng = np.random.default_rng([spec.seed, 3])
+  out, t = [], 0.0
+  while spec.kick_every > 0:
+    t += float(rng.uniform(0.6, 1.4)) * spec.kick_every
+    if t >= seconds:
+      break
+    out.append((t, float(np.radians(rng.uniform(-KICK_DEGREES, KICK_DEGREES))), float(rng.uniform(1.5, 3.5))))
+  return out
+
+
+def lateral_path(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
+  """m left of the centre at times t (increasing from 0): the minimum-jerk return from the start's
+  offset and heading; at each nudge the car's heading turns and a new return starts from where
+  it is, so every frame's label is a way back. The labels of a frame before a nudge hold that
+  nudge too (it comes within their 10 s), but their first seconds, which the car steers by, do
+  not."""
+  e = return_path(t, spec.offset, spec.speed * np.sin(spec.heading), spec.return_s)
+  for tk, turn, back in kicks(spec, float(t[-1])):
+    k = int(np.searchsorted(t, tk))
+    if k == 0 or k >= len(t):
+      continue
+    sideways = (e[k - 1] - e[k - 2]) / (t[k - 1] - t[k - 2]) if k > 1 else 0.0
+    e[k:] = return_path(t[k:] - t[k - 1], e[k - 1], sideways + spec.speed * np.sin(turn), back)
+  return e
+
+
 def drive_poses(spec: DriveSpec, road: Road, n: int) -> Poses:
   """The car's pose at each frame: along the road at its speed, its offset from the centre the
-  minimum-jerk return from the start's offset and heading, plus its wandering; yaw along the
-  path it drives."""
+  minimum-jerk returns (`lateral_path`) plus its wandering; yaw along the path it drives."""
   t = np.arange(n) / FPS
   s = spec.start_s + spec.speed * t
-  left = return_path(t, spec.offset, spec.speed * np.sin(spec.heading), spec.return_s) + wander_path(spec, n)
   # the path is drawn finely, so its heading at each frame is its own tangent
   fine_t = np.arange(n * 10 + 1) / (FPS * 10)
-  fine_left = np.interp(fine_t, t, left)
+  fine_left = lateral_path(spec, fine_t) + np.interp(fine_t, t, wander_path(spec, n))
   x, y = road.points(spec.start_s + spec.speed * fine_t, fine_left).T
   yaw = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
   return Poses(x[::10][:n], y[::10][:n], yaw[::10][:n], s)
@@ -164,12 +195,12 @@ def render(out: Path, spec: DriveSpec, road: Road, look: Look, poses: Poses) -> 
 
 def make_drive(out: Path, seed: int, seconds: float, template: Path, default_look: bool = False,
                spec: DriveSpec | None = None, speed: float | None = None, recover: float = 0.75,
-               max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0) -> DriveSpec:
+               max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0, kick_every: float = 0.0) -> DriveSpec:
   """One training drive into `out` (a comma2k19 segment folder); the spec and look in drive.json.
   A quarter of the drives (all with `default_look`) keep the closed loop's look; `spec` is this
   seed's random one unless given."""
   from tools.synth_drive import copy_can
-  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander)
+  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every)
   rng = np.random.default_rng([seed, 1])
   look = Look() if default_look or rng.random() < DEFAULT_LOOK_SHARE else Look.random(rng)
   road = spec.road(look)
