@@ -366,3 +366,27 @@ def test_ratekeeper_restarts_its_schedule_from_an_input_that_came_early(monkeypa
   # one after that (37 ms) in its phase is at 39.5 ms: not one at 29.5 ms, an extra step
   rk.keep_time(clock.wait, lead=0.002)
   assert clock.now == pytest.approx(0.0175) and rk.next_time == pytest.approx(0.0395)
+
+
+def test_a_plan_wrong_about_the_speed_still_steers_along_its_path():
+  """openpilot's lateral planner reads the path by distance at the car's own speed. A left turn of
+  400 m radius planned at 12.5 m/s while the car drives 25 m/s asks the path's curvature, not half
+  of it (as reading the plan's own time axis would); a plan at the car's speed asks the same."""
+  radius, delay = 400.0, 0.32
+
+  def arc(v_plan: float) -> Plan:
+    a = v_plan * T_IDXS / radius  # device frame: a left turn has y < 0
+    p = plan_from_points(np.stack([radius * np.sin(a), -radius * (1 - np.cos(a)), 0 * a], 1))
+    return Plan(yaw=p[:, 11], yaw_rate=p[:, 14], vel_x=p[:, 3], acc_x=p[:, 6], dist=np.linalg.norm(p[:, 0:3], axis=1))
+
+  for v_plan in (12.5, 25.0):
+    c = 0.0
+    for _ in range(200):
+      c = desired_curvature(arc(v_plan), 25.0, delay, c)
+    assert c == pytest.approx(1 / radius, rel=0.03), v_plan
+  slow = arc(12.5)
+  slow.dist = None  # the plan's own time axis: half the turn
+  c = 0.0
+  for _ in range(200):
+    c = desired_curvature(slow, 25.0, delay, c)
+  assert c == pytest.approx(0.5 / radius, rel=0.05)

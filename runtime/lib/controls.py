@@ -53,6 +53,7 @@ class Plan:
   lead_v: float = 0.0
   hard_brake: bool = False
   lane_change_prob: float = 0.0
+  dist: np.ndarray | None = None  # m from the car of each point (|position|): the path by distance
 
   def finite(self) -> bool:
     """A model that produced NaN or inf gives no plan to act on (controlsd alerts, never crashes)."""
@@ -66,8 +67,9 @@ class Plan:
       return None
     lead = md.leadsV3[0] if len(md.leadsV3) else None
     desire = list(md.meta.desireState)
+    dist = np.linalg.norm(np.stack([np.asarray(md.position.x), np.asarray(md.position.y), np.asarray(md.position.z)]), axis=0)
     return cls(yaw=np.asarray(md.orientation.z), yaw_rate=np.asarray(md.orientationRate.z),
-               vel_x=np.asarray(md.velocity.x), acc_x=np.asarray(md.acceleration.x),
+               vel_x=np.asarray(md.velocity.x), acc_x=np.asarray(md.acceleration.x), dist=dist,
                lead_prob=lead.prob if lead is not None else 0.0,
                lead_x=lead.x[0] if lead is not None and len(lead.x) else 0.0,
                lead_v=lead.v[0] if lead is not None and len(lead.v) else 0.0,
@@ -80,8 +82,14 @@ def desired_curvature(plan: Plan, v_ego: float, delay: float, prev: float) -> fl
   as an average curvature, extrapolated from the current one; then limited in lateral
   acceleration and jerk. Returned with openpilot's sign: positive turns left."""
   v = max(v_ego, MIN_SPEED)
-  current = -plan.yaw_rate[0] / v
-  psi = -np.interp(delay, T_IDXS, plan.yaw)
+  if plan.dist is None:  # no path: the plan's own time axis
+    current = -plan.yaw_rate[0] / v
+    psi = -np.interp(delay, T_IDXS, plan.yaw)
+  else:  # openpilot's lateral planner follows the path by distance at the car's own speed
+    # (heading_pts = interp(v_ego * t, |path_xyz|, plan_yaw)), so a plan that is wrong about the
+    # speed still steers along its path; the curvature now is the path's, its yaw rate per metre
+    psi = -np.interp(v * delay, np.maximum.accumulate(plan.dist), plan.yaw)
+    current = -plan.yaw_rate[0] / max(float(plan.vel_x[0]), MIN_SPEED)
   desired = 2.0 * psi / (v * delay) - current
   max_curvature = MAX_LAT_ACCEL / v**2
   max_step = MAX_LAT_JERK / v**2 * DT_CTRL
