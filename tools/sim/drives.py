@@ -41,14 +41,16 @@ class DriveSpec:
   wander: float = 0.0   # m: the spread (std) of the car's wandering in its lane; 0 holds the centre
   wander_rate: float = 1.0  # rad/s: how fast the wandering turns back (its natural frequency)
   kick_every: float = 0.0   # s between the nudges that turn the car off its path, on average; 0: none
+  return_min: float = 1.5   # s: the quickest way back to the centre (after the start and each nudge) ...
+  return_max: float = 3.5   # ... and the slowest
 
   @classmethod
   def random(cls, seed: int, seconds: float, recover: float = 0.75, speed: float | None = None,
              max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0,
-             kick_every: float = 0.0) -> DriveSpec:
+             kick_every: float = 0.0, returns: tuple[float, float] = (1.5, 3.5)) -> DriveSpec:
     """A drive of this seed: speed 15-33 m/s (unless given), bends down to 250 m radius (a
     straight road one time in seven), and with probability `recover` a start up to `max_offset`
-    m off centre and `max_heading` degrees off the road's heading, back within 1.5-3.5 s. With
+    m off centre and `max_heading` degrees off the road's heading, back within `returns` s. With
     `wander`, the car then drifts about the centre all drive long (`wander_path`), turning back
     within 4-8 s. With `kick_every`, it is nudged off its heading that often and each time
     returns again (`kicks`)."""
@@ -60,8 +62,9 @@ class DriveSpec:
                start_s=float(rng.uniform(0.0, 1500.0)),
                offset=float(rng.uniform(-max_offset, max_offset)) if off else 0.0,
                heading=float(np.radians(rng.uniform(-max_heading, max_heading))) if off else 0.0,
-               return_s=float(rng.uniform(1.5, 3.5)),
-               wander=float(wander), wander_rate=float(2 * np.pi / rng.uniform(4.0, 8.0)), kick_every=float(kick_every))
+               return_s=float(rng.uniform(*returns)),
+               wander=float(wander), wander_rate=float(2 * np.pi / rng.uniform(4.0, 8.0)), kick_every=float(kick_every),
+               return_min=float(returns[0]), return_max=float(returns[1]))
 
   def road(self, look: Look) -> Road:
     length = self.start_s + self.speed * self.seconds + 500.0
@@ -124,14 +127,15 @@ def wander_path(spec: DriveSpec, n: int) -> np.ndarray:
 
 def kicks(spec: DriveSpec, seconds: float) -> list[tuple[float, float, float]]:
   """(time s, heading change rad, s to return) of each nudge: 0.6-1.4 times `kick_every` apart,
-  up to KICK_DEGREES either way, back within 1.5-3.5 s."""
+  up to KICK_DEGREES either way, back within return_min-return_max s."""
   rng = np.random.default_rng([spec.seed, 3])
   out, t = [], 0.0
   while spec.kick_every > 0:
     t += float(rng.uniform(0.6, 1.4)) * spec.kick_every
     if t >= seconds:
       break
-    out.append((t, float(np.radians(rng.uniform(-KICK_DEGREES, KICK_DEGREES))), float(rng.uniform(1.5, 3.5))))
+    out.append((t, float(np.radians(rng.uniform(-KICK_DEGREES, KICK_DEGREES))),
+                float(rng.uniform(spec.return_min, spec.return_max))))
   return out
 
 
@@ -195,12 +199,13 @@ def render(out: Path, spec: DriveSpec, road: Road, look: Look, poses: Poses) -> 
 
 def make_drive(out: Path, seed: int, seconds: float, template: Path, default_look: bool = False,
                spec: DriveSpec | None = None, speed: float | None = None, recover: float = 0.75,
-               max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0, kick_every: float = 0.0) -> DriveSpec:
+               max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0, kick_every: float = 0.0,
+               returns: tuple[float, float] = (1.5, 3.5)) -> DriveSpec:
   """One training drive into `out` (a comma2k19 segment folder); the spec and look in drive.json.
   A quarter of the drives (all with `default_look`) keep the closed loop's look; `spec` is this
   seed's random one unless given."""
   from tools.synth_drive import copy_can
-  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every)
+  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every, returns)
   rng = np.random.default_rng([seed, 1])
   look = Look() if default_look or rng.random() < DEFAULT_LOOK_SHARE else Look.random(rng)
   road = spec.road(look)
