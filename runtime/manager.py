@@ -313,16 +313,18 @@ class Manager:
         self.end_hung(m)
 
   def end_hung(self, m: Managed) -> None:
-    """SIGTERM (and SIGCONT, should it be stopped) first, so that it can flush what it holds
-    (loggerd its last second); SIGKILL when it does not end within HUNG_TERM_S."""
-    with contextlib.suppress(ProcessLookupError):
-      os.killpg(m.proc.pid, signal.SIGTERM)
-      os.killpg(m.proc.pid, signal.SIGCONT)
-    try:
-      m.proc.wait(HUNG_TERM_S)
-      return
-    except subprocess.TimeoutExpired:
-      pass
+    """SIGKILL; one that `flushes` gets SIGTERM (and SIGCONT, should it be stopped) first, so that
+    it writes what it holds (loggerd its last second), and SIGKILL only when it does not end
+    within HUNG_TERM_S. The others' output while hung is lost either way."""
+    if m.cfg.flushes:
+      with contextlib.suppress(ProcessLookupError):
+        os.killpg(m.proc.pid, signal.SIGTERM)
+        os.killpg(m.proc.pid, signal.SIGCONT)
+      try:
+        m.proc.wait(HUNG_TERM_S)
+        return
+      except subprocess.TimeoutExpired:
+        pass
     with contextlib.suppress(ProcessLookupError):
       os.killpg(m.proc.pid, signal.SIGKILL)
     m.proc.wait()

@@ -9,8 +9,8 @@ HANG_PERIODS of its rate in the services table (at least `hang_seconds`, plus th
 logic may add) while its input `fed_by` keeps coming; one with a `heartbeat` is hung when its
 loop stops touching its ready mark for that long (loggerd: it publishes nothing, and a quiet
 stack gives it nothing to write, so what it wrote says nothing of whether it is alive); any
-process stopped (SIGSTOP) that long is hung. The manager stops a hung process (SIGTERM first,
-so that it can flush, then SIGKILL) and restarts it.
+process stopped (SIGSTOP) that long is hung. The manager kills a hung process and restarts it;
+one that `flushes` (loggerd) gets SIGTERM first, so that it writes what it holds.
 """
 from __future__ import annotations
 
@@ -129,6 +129,7 @@ class ProcessConfig:
   publishes: str | None = None  # the service whose silence means it hangs
   fed_by: str | None = None     # ... judged only while this service keeps coming
   heartbeat: bool = False  # its loop touches its ready mark (runtime.lib.daemon.heartbeat): stillness means it hangs
+  flushes: bool = False  # holds what it received until a flush: when hung it gets SIGTERM first, so it writes that
   may_wait: Callable[[RunConfig], float] = lambda c: 0.0  # s its logic may legitimately stay silent
   ends_drive: bool = False  # its exit 0 means the drive is over
   # extra arguments of a restart, given the last frame camerad published: the drive goes on
@@ -189,7 +190,7 @@ def _model(name: str) -> Callable[[RunConfig], list[str]]:
 
 PROCS: list[ProcessConfig] = [
   ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5, reads_frames=True,
-                reads_logged_can=True, heartbeat=True),
+                reads_logged_can=True, heartbeat=True, flushes=True),
   ProcessConfig("pandad", "runtime.pandad", _pandad, enabled=lambda c: c.can_mode in ("bus", "log_tx"), netns=True,
                 nice=-10, reads_logged_can=True, publishes="pandaStates", fed_by="sendcan"),
   ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, realtime=53, reads_logged_can=True,

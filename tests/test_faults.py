@@ -233,7 +233,7 @@ def test_a_quiet_loggerd_is_kept_and_a_hung_one_flushes_before_it_is_killed(tmp_
   try:
     assert wait_until(lambda: ready_path("loggerd").exists(), 20)
     m = Managed(pc, [], proc=p, started_at=time.monotonic() - 100)
-    time.sleep(2.5)  # nothing published: nothing to write
+    time.sleep(1.5)  # nothing published, nothing to write, longer than the hang limit
     assert manager.hang_reason(m, time.monotonic()) is None
     pm = PubMaster(["carState"])
     assert pm.wait_for_subscriber("carState", 10)

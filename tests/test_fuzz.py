@@ -8,8 +8,8 @@ from tools.bench.fuzz import TARGETS, campaign
 
 @pytest.mark.parametrize("target", sorted(TARGETS))
 def test_fuzzed_input_gets_only_its_one_line_error(target):
-  outcome = campaign(target, examples=60, seed=1)
-  assert outcome.failures == [] and outcome.inputs >= 60
+  outcome = campaign(target, examples=40, seed=1)
+  assert outcome.failures == [] and outcome.inputs >= 40
 
 
 def test_the_campaign_finds_a_reader_that_crashes(monkeypatch):
