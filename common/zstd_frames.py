@@ -20,35 +20,27 @@ class Damage:
   bytes_skipped: int = 0
   frames_skipped: int = 0
   events_skipped: int = 0
-  cut: bool = False       # the file ends inside a frame: what its complete blocks held was read
-  bytes_lost: int = 0     # decompressed bytes the cut took, when the frame says its size
+  cut: str = ""  # where the file ends inside a frame and how much of it was read; "" when it does not
   notes: list[str] = field(default_factory=list)
 
   def __bool__(self) -> bool:
     return bool(self.bytes_skipped or self.events_skipped or self.cut)
 
 
-def _one_frame(data: bytes, pos: int) -> tuple[bytes, int] | None:
-  """The zstd frame at `pos` decompressed, and where it ends; None when it is damaged or cut off."""
+def _decode(data: bytes, pos: int) -> tuple[bytes, int | None] | None:
+  """The zstd frame at `pos` decompressed, and where it ends (None when the end of `data` cut it:
+  then what its complete blocks hold); None when it is damaged (a decoding error)."""
   try:
     dobj = zstd.ZstdDecompressor().decompressobj()
     out = dobj.decompress(data[pos:])
   except zstd.ZstdError:
     return None
-  if not dobj.eof:
-    return None
-  return out, len(data) - len(dobj.unused_data)
+  return out, len(data) - len(dobj.unused_data) if dobj.eof else None
 
 
-def _cut_frame(data: bytes, pos: int) -> bytes | None:
-  """What the complete blocks of a frame that the end of `data` cut off hold; None when the frame
-  is damaged (a decoding error) rather than cut."""
-  try:
-    dobj = zstd.ZstdDecompressor().decompressobj()
-    out = dobj.decompress(data[pos:])
-  except zstd.ZstdError:
-    return None
-  return None if dobj.eof else out
+def _whole(data: bytes, pos: int) -> bool:
+  got = _decode(data, pos)
+  return got is not None and got[1] is not None
 
 
 def _content_size(data: bytes, pos: int) -> int:
@@ -63,21 +55,19 @@ def decompress_frames(data: bytes, damage: Damage) -> Iterator[bytes]:
   """Every intact zstd frame of `data`; damaged stretches are skipped up to the next intact frame."""
   pos = 0
   while pos < len(data):
-    got = _one_frame(data, pos) if data.startswith(ZSTD_MAGIC, pos) else None
-    if got is not None:
+    got = _decode(data, pos) if data.startswith(ZSTD_MAGIC, pos) else None
+    if got is not None and got[1] is not None:
       yield got[0]
       pos = got[1]
       continue
     nxt = data.find(ZSTD_MAGIC, pos + 1)
-    while nxt != -1 and _one_frame(data, nxt) is None:  # a magic inside damaged bytes is no frame
+    while nxt != -1 and not _whole(data, nxt):  # a magic inside damaged bytes is no frame
       nxt = data.find(ZSTD_MAGIC, nxt + 1)
-    if nxt == -1 and data.startswith(ZSTD_MAGIC, pos) and (part := _cut_frame(data, pos)) is not None:
+    if nxt == -1 and got is not None:  # the last frame, cut by the end of the file: its complete blocks
       size = _content_size(data, pos)
-      damage.cut = True
-      damage.notes.append(f"cut at byte {len(data)}, inside the zstd frame from byte {pos}: its complete blocks gave "
-                          f"{len(part)}" + (f" of its {size}" if size >= 0 else "") + " bytes")
-      damage.bytes_lost += max(size - len(part), 0)
-      yield part
+      damage.cut = (f"cut at byte {len(data)}, inside the zstd frame from byte {pos}: its complete blocks gave "
+                    f"{len(got[0])}" + (f" of its {size}" if size >= 0 else "") + " bytes")
+      yield got[0]
       return
     end = len(data) if nxt == -1 else nxt
     damage.frames_skipped += 1

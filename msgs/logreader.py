@@ -102,17 +102,13 @@ def read_segment(path: Path, damage: Damage | None = None, damaged: list[str] | 
 
 def damage_line(damage: Damage, read: int) -> str:
   """One line on what reading a segment lost: the cut, the damaged stretches, the bad events."""
-  parts = []
-  cut = [n for n in damage.notes if n.startswith("cut at byte")]
-  if cut:
-    parts.append(f"the log was cut ({cut[0]})")
+  parts = [f"the log was cut ({damage.cut})"] if damage.cut else []
   if damage.bytes_skipped:
     parts.append(f"skipped {damage.bytes_skipped} damaged bytes ({damage.frames_skipped} frames)")
   if damage.events_skipped:
-    first = next((n for n in damage.notes if n not in cut), "")
-    parts.append(f"skipped {damage.events_skipped} events ({first})")
+    parts.append(f"skipped {damage.events_skipped} events ({damage.notes[0] if damage.notes else ''})")
   other = "the other " if damage.bytes_skipped or damage.events_skipped else ""
-  return "; ".join(parts) + f"; read {other}{read} events" + (", up to the cut" if cut else "")
+  return "; ".join(parts) + f"; read {other}{read} events" + (", up to the cut" if damage.cut else "")
 
 
 def read_log(log_dir: str | Path, services: Iterable[str] | None = None, damaged: list[str] | None = None) -> Iterator[Any]:

@@ -309,7 +309,7 @@ class Manager:
       reason = self.hang_reason(m, now)
       if reason:
         m.hangs += 1
-        self.say(f"{m.cfg.name} hangs ({reason}): stopped, to be restarted")
+        self.say(f"{m.cfg.name} hangs ({reason}): killed, to be restarted")
         self.end_hung(m)
 
   def end_hung(self, m: Managed) -> None:

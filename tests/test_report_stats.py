@@ -227,3 +227,19 @@ def test_plan_distance_at_the_plan_points_nearest_each_horizon():
   b[:, :, 1] = np.arange(33)
   assert plan_distance(a, b) == {"mean": 16.0, "at_1s": 10.0, "at_2s": 14.0, "at_5s": 23.0, "at_10s": 32.0}
   assert plan_distance(np.zeros((0, 33, 3)), np.zeros((0, 33, 3))) == {"mean": None}
+
+
+def test_alerts_and_engagement_are_counted_over_the_drive_and_apart_before_and_after_it():
+  from tools.report import alert_counts, engaged_share
+  events: dict[str, list] = {"controlsTrace": [], "selfdriveState": []}
+  for t, alerts, enabled in ((1, ["canError"], False), (5, ["planStale"], False), (6, [], True), (9, [], True),
+                             (12, ["canError", "planStale"], False)):
+    trace, state = new_message("controlsTrace"), new_message("selfdriveState")
+    trace.logMonoTime = state.logMonoTime = t
+    trace.controlsTrace.alerts = alerts
+    state.selfdriveState.enabled = enabled
+    events["controlsTrace"].append(trace)
+    events["selfdriveState"].append(state)
+  counts = alert_counts(events, 5, 10)  # the drive's first frame at 5, its last at 10
+  assert counts == {"drive": {"planStale": 1}, "before": {"canError": 1}, "after": {"canError": 1, "planStale": 1}}
+  assert engaged_share(events, 5, 10) == pytest.approx(2 / 3)

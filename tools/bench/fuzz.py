@@ -13,6 +13,7 @@ campaign; tests/test_fuzz.py runs a short seeded one.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -70,7 +71,6 @@ def sample_segment() -> bytes:
     logger.write("carState", m.to_bytes())
     if k % 100 == 99:
       logger.flush()
-  import os
   os.close(logger.fd)  # left as flushed, as a crash leaves it
   return (out / "rlog.000.zst").read_bytes()
 
