@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from common.comma2k19 import DriveError, Segment
-from common.paths import log_segment_index
+from common.paths import log_segment_index, run_of_segment
 from msgs.logreader import read_log, read_segment, route_log, segments
 
 
@@ -51,8 +51,8 @@ def detect_format(path: Path) -> str:
     return "python-can"
   if name.endswith(".log"):
     return "candump"
-  if log_segment_index(path.name) is not None:
-    return "dualpilot-segment"
+  if log_segment_index(path.name) is not None or run_of_segment(path) is not None:
+    return "dualpilot-segment"  # a flushed segment has several zstd frames: openpilot's reader reads the first
   if "rlog" in name or "qlog" in name or name.endswith((".bz2", ".zst")):
     return "openpilot"
   raise DriveError(f"{path}: unknown CAN log format (comma2k19 folder, rlog/qlog(.bz2|.zst), .log, .asc, .blf)")

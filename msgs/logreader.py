@@ -17,7 +17,7 @@ from typing import Any
 
 import capnp
 
-from common.paths import log_segment_index
+from common.paths import log_segment_index, route_segments
 from common.zstd_frames import ZSTD_MAGIC, Damage, decompress_frames
 from msgs.messaging import MalformedMessage, decode_event, message_length
 
@@ -30,8 +30,9 @@ def route_log(folder: Path) -> Path | None:
 
 
 def log_files(path: str | Path) -> list[Path]:
-  """The files of a log, in order: a run folder's log/, a dualpilot log folder (rlog.NNN.zst),
-  an openpilot segment folder (its rlog, else its qlog), or one log file."""
+  """The files of a log, in order: a run folder (its route's segments, or an older run's log/),
+  a folder of route segments, a dualpilot log folder (rlog.NNN.zst), an openpilot segment folder
+  (its rlog, else its qlog), or one log file."""
   p = Path(path)
   if p.is_file():
     return [p]
@@ -40,18 +41,22 @@ def log_files(path: str | Path) -> list[Path]:
   try:
     return segments(p)
   except FileNotFoundError:
-    raise FileNotFoundError(f"{path}: no log here: neither a dualpilot run or log folder (rlog.NNN.zst) nor an openpilot "
-                            f"segment folder or rlog/qlog file") from None
+    raise FileNotFoundError(f"{path}: no log here: neither a dualpilot run, a route's segment folders or a log folder "
+                            f"(rlog.NNN.zst) nor an openpilot segment folder or rlog/qlog file") from None
 
 
 def segments(log_dir: str | Path) -> list[Path]:
+  """A run's log files in order: its route's segments (each folder's rlog, else its qlog), else
+  the numbered segments of an older run's log/ or of a log folder."""
   d = Path(log_dir)
+  if found := [log for folder in route_segments(d) if (log := route_log(folder)) is not None]:
+    return found
   if (d / "log").is_dir():
     d = d / "log"
   numbered = sorted((i, p) for p in d.iterdir() if (i := log_segment_index(p.name)) is not None) if d.is_dir() else []
   found = [p for _, p in numbered]  # by number: segment 1000 after 999
   if not found:
-    raise FileNotFoundError(f"{log_dir}: no dualpilot log segments (rlog.NNN.zst)")
+    raise FileNotFoundError(f"{log_dir}: no log segments (route segment folders, or rlog.NNN.zst)")
   return found
 
 

@@ -1,18 +1,21 @@
 """loggerd: records every logged service of the services table into segment files.
 
-A segment is `rlog.NNN.zst` in the log folder: the Events as received (serialized bytes,
+The run folder is an openpilot route (common/paths.py): a segment is the folder
+`<dongle>|<time>--<n>` with its `rlog.zst`, the Events as received (serialized bytes,
 concatenated), compressed as a series of independent zstd frames with checksums, one per flush
 (at least every second). A process killed mid-segment leaves a file readable up to its last
-flush. A finished segment is sealed into one frame, the layout openpilot's own tools read.
+flush. A finished segment is sealed into one frame, the layout openpilot's own tools read. The
+replayed video goes into the first segment as `fcamera.hevc`.
 loggerd never destroys data: a restarted loggerd continues at the next free index
-(files are created exclusively), and a failed write (disk full) is undone, counted and retried
-at the next flush with the events kept in memory.
+(folders and files are created exclusively), and a failed write (disk full) is undone, counted
+and retried at the next flush with the events kept in memory.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -20,7 +23,7 @@ from pathlib import Path
 import zmq
 import zstandard as zstd
 
-from common.paths import log_segment_index, log_segment_name
+from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, route_name, route_segment_name, route_segments
 from common.zstd_frames import Damage, decompress_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, poller, sub_sock
 from msgs.services import SERVICES
@@ -33,18 +36,32 @@ FINAL_DRAIN_S = 2.0  # ... or after this long
 MAX_BUFFER_BYTES = 512 << 20  # events kept in memory while the disk refuses them; beyond, the oldest go
 
 
-def next_free_index(out: Path) -> int:
-  used = [i for p in out.iterdir() if (i := log_segment_index(p.name)) is not None]
+def next_free_index(out: Path, route: str) -> int:
+  used = [int(m.group("n")) for p in route_segments(out) if (m := ROUTE_SEGMENT.fullmatch(p.name)) and m.group("route") == route]
   return max(used, default=-1) + 1
 
 
+def place_video(video: Path, segment: Path) -> None:
+  """The replayed video beside the first segment's log: a hard link, else a copy."""
+  target = segment / ROUTE_CAMERA
+  try:
+    os.link(video, target)
+  except OSError:
+    try:
+      shutil.copyfile(video, target)
+    except OSError as e:
+      print(f"{DAEMON}: cannot place {video} as {target} ({e.strerror}); the log is kept without it", file=sys.stderr, flush=True)
+
+
 class Logger:
-  def __init__(self, out: Path, segment_seconds: float, flush_seconds: float = 1.0):
-    self.out = out
+  def __init__(self, out: Path, segment_seconds: float, flush_seconds: float = 1.0, route: str | None = None,
+               video: Path | None = None):
+    """`route`: the route's name (default: one of now, with dualpilot's dongle id)."""
+    self.out, self.route, self.video = out, route or route_name(), video
     self.out.mkdir(parents=True, exist_ok=True)
     self.segment_seconds, self.flush_seconds = segment_seconds, flush_seconds
     self.compressor = zstd.ZstdCompressor(level=3, write_checksum=True)
-    self.index = next_free_index(out) - 1
+    self.index = next_free_index(out, route) - 1
     self.fd: int | None = None
     self.buffer: list[bytes] = []
     self.buffered = 0
@@ -59,8 +76,10 @@ class Logger:
     index = self.index
     while True:  # exclusive: never truncate what another (earlier) loggerd wrote, never follow a symlink
       index += 1
+      folder = self.out / route_segment_name(self.route, index)
       try:
-        fd = os.open(self.out / log_segment_name(index), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        os.mkdir(folder)
+        fd = os.open(folder / ROUTE_LOG, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
         break
       except FileExistsError:
         continue
@@ -68,13 +87,20 @@ class Logger:
         if self.fd is None:
           raise
         self.write_errors += 1
-        print(f"{DAEMON}: cannot create {log_segment_name(index)} ({e.strerror}); staying in {log_segment_name(self.index)}",
+        print(f"{DAEMON}: cannot create {folder.name} ({e.strerror}); staying in {self.path.parent.name}",
               file=sys.stderr, flush=True)
         self.segment_start = time.monotonic()
         return
     self.close()
     self.fd, self.index = fd, index
+    if index == 0 and self.video is not None:
+      place_video(self.video, folder)
     self.segment_start = self.last_flush = time.monotonic()
+
+  @property
+  def path(self) -> Path:
+    """The current segment's log file."""
+    return self.out / route_segment_name(self.route, self.index) / ROUTE_LOG
 
   def write(self, service: str, dat: bytes) -> None:
     self.buffer.append(dat)
@@ -98,7 +124,7 @@ class Logger:
       self.write_errors += 1
       self.failing += 1
       if self.failing == 1 or self.failing % 60 == 0:
-        print(f"{DAEMON}: cannot write {self.out / log_segment_name(self.index)} ({e.strerror}); keeping "
+        print(f"{DAEMON}: cannot write {self.path} ({e.strerror}); keeping "
               f"{len(self.buffer)} events in memory and retrying every {self.flush_seconds:g} s", file=sys.stderr, flush=True)
       return
     if self.failing:
@@ -122,7 +148,7 @@ class Logger:
         print(f"{DAEMON}: exiting with {len(self.buffer)} events the disk refused", file=sys.stderr, flush=True)
       os.close(self.fd)
       self.fd = None
-      seal(self.out / log_segment_name(self.index), self.compressor)
+      seal(self.path, self.compressor)
 
 
 def write_all(fd: int, data: bytes) -> None:
@@ -154,7 +180,7 @@ def seal(path: Path, compressor: zstd.ZstdCompressor) -> None:
       os.close(fd)
     os.replace(tmp, path)
   except OSError as e:  # a full disk: the unsealed segment stays, readable by dualpilot
-    print(f"{DAEMON}: cannot seal {path.name} into one frame ({e.strerror}); left as flushed", file=sys.stderr, flush=True)
+    print(f"{DAEMON}: cannot seal {path} into one frame ({e.strerror}); left as flushed", file=sys.stderr, flush=True)
     with contextlib.suppress(OSError):
       tmp.unlink()
 
@@ -162,14 +188,19 @@ def seal(path: Path, compressor: zstd.ZstdCompressor) -> None:
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
-  p.add_argument("--out", required=True, type=Path, help="log folder")
+  p.add_argument("--out", required=True, type=Path, help="the run folder: the route's segment folders go in it")
+  p.add_argument("--route", default=None, help="the route's name, <dongle>|<YYYY-MM-DD--HH-MM-SS> (default: now, "
+                 "with dualpilot's dongle id)")
+  p.add_argument("--video", type=Path, default=None, help="the replayed video, kept as the first segment's fcamera.hevc")
   p.add_argument("--segment-seconds", type=float, default=60.0)
   args = p.parse_args(argv)
+  if args.route is not None and not ROUTE_NAME.fullmatch(args.route):
+    p.error(f"--route {args.route!r}: not a route name (16 hex digits, '|', then YYYY-MM-DD--HH-MM-SS)")
 
   logged = [s for s, svc in SERVICES.items() if svc.logged]
   socks = {sub_sock(s): s for s in logged}
   inputs = poller(socks)
-  logger = Logger(args.out, args.segment_seconds)
+  logger = Logger(args.out, args.segment_seconds, route=args.route, video=args.video)
   # ready now: a subscription completes when its publisher binds, and the publishers that must not
   # lose a message (camerad's frames; controlsd and planmerger in lockstep) wait for it themselves
   mark_ready(DAEMON)

@@ -23,6 +23,8 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.frames import DriveError
+from common.paths import route_name, route_segments
 from common.waiting import wait_until
 from msgs.messaging import (
   NAMESPACE_ENV,
@@ -40,6 +42,7 @@ from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR, remove_namespace
 from runtime.lib.cpu_budget import remove_stale
 from runtime.lib.daemon import EXIT_CONFIG, die_with_parent, ready_path
+from runtime.lib.route import open_drive
 from runtime.process_config import PROCS, ProcessConfig, RunConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -378,14 +381,26 @@ class Manager:
   # --- a run ---
 
   def keep_previous_log(self) -> None:
-    """A run into a folder that holds an earlier run's log: that log moves to log.previous (loggerd
-    continues a folder's segments, which is right for its own restarts, not for a new run)."""
-    log = self.cfg.log_dir
-    if log.is_dir() and any(log.iterdir()):
-      old = log.with_name(log.name + ".previous")
+    """A run into a folder that holds an earlier run's log (its route's segment folders, or an
+    older run's log/): that log moves into previous/, replacing what was there. The folder then
+    holds one route, this run's."""
+    out = self.cfg.out
+    earlier = route_segments(out) + ([out / "log"] if (out / "log").is_dir() else [])
+    if earlier:
+      old = out / "previous"
       shutil.rmtree(old, ignore_errors=True)
-      log.rename(old)
-      self.say(f"{log} held an earlier run's log: moved to {old}")
+      old.mkdir()
+      for p in earlier:
+        p.rename(old / p.name)
+      self.say(f"{out} held an earlier run's log: moved to {old}")
+
+  def name_route(self) -> None:
+    """The log's route name and the video it keeps (when camerad replays one)."""
+    cfg = self.cfg
+    cfg.route = cfg.route or route_name(cfg.drive)
+    if cfg.video is None and any(pc.replays_video and pc.enabled(cfg) for pc in self.table):
+      with contextlib.suppress(DriveError):  # camerad says what is wrong with the drive
+        cfg.video = open_drive(cfg.drive).video_path
 
   def run(self, on_ready=None) -> int:
     """0 when the drive played to its end; 1 on a configuration error, EXIT_DEADLINE when the drive
@@ -393,6 +408,7 @@ class Manager:
     cfg = self.cfg
     cfg.out.mkdir(parents=True, exist_ok=True)
     self.keep_previous_log()
+    self.name_route()
     (cfg.out / "run.json").write_text(cfg.to_json())
     self.stderr_dir.mkdir(exist_ok=True)
     os.environ[NAMESPACE_ENV] = self.namespace

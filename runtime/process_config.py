@@ -64,10 +64,8 @@ class RunConfig:
   ready_timeout: float = 90.0         # s a daemon may take to say it is ready
   startup_grace: float = 10.0         # s a (re)started daemon loads and connects before it is judged hung
   slow: float = 1.0                   # this machine runs N times slower (an emulator): see slowed()
-
-  @property
-  def log_dir(self) -> Path:
-    return self.out / "log"
+  route: str = ""                     # the log's route name, <dongle>|<time> (common/paths.py); set when the run starts
+  video: Path | None = None           # the video camerad replays, kept in the route; None when the frames are rendered
 
   def to_json(self) -> str:
     """The run's configuration as the manager records it in OUT/run.json (what drive, which models)."""
@@ -125,6 +123,7 @@ class ProcessConfig:
   nice: int = 0  # the latency-critical light daemons preempt the two CPU-bound models (negative needs root)
   realtime: int = 0  # SCHED_FIFO priority, openpilot's for the daemon (root; 0: none; the models choose their own)
   reads_frames: bool = False  # subscribes to roadCameraBuffer: camerad waits for it before the first frame
+  replays_video: bool = False  # its frames are the drive's video: the route keeps that video
   reads_logged_can: bool = False  # subscribes to the `can` camerad publishes: camerad waits for it too
   publishes: str | None = None  # the service whose silence means it hangs
   fed_by: str | None = None     # ... judged only while this service keeps coming
@@ -139,6 +138,10 @@ class ProcessConfig:
 
 def _seconds(c: RunConfig) -> list[str]:
   return ["--seconds", str(c.seconds)] if c.seconds else []
+
+
+def _loggerd(c: RunConfig) -> list[str]:
+  return ["--out", str(c.out), "--route", c.route, *(["--video", str(c.video)] if c.video else [])]
 
 
 def _camerad(c: RunConfig) -> list[str]:
@@ -189,7 +192,7 @@ def _model(name: str) -> Callable[[RunConfig], list[str]]:
 
 
 PROCS: list[ProcessConfig] = [
-  ProcessConfig("loggerd", "runtime.loggerd", lambda c: ["--out", str(c.log_dir)], nice=5, reads_frames=True,
+  ProcessConfig("loggerd", "runtime.loggerd", _loggerd, nice=5, reads_frames=True,
                 reads_logged_can=True, heartbeat=True, flushes=True),
   ProcessConfig("pandad", "runtime.pandad", _pandad, enabled=lambda c: c.can_mode in ("bus", "log_tx"), netns=True,
                 nice=-10, reads_logged_can=True, publishes="pandaStates", fed_by="sendcan"),
@@ -203,7 +206,7 @@ PROCS: list[ProcessConfig] = [
   ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive", _model("deepdive"),
                 enabled=lambda c: c.mode != "supercombo", reads_frames=True, publishes="deepdivePlan",
                 fed_by="roadCameraState"),
-  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, nice=-10, realtime=53, publishes="roadCameraState",
+  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, replays_video=True, nice=-10, realtime=53, publishes="roadCameraState",
                 may_wait=lambda c: c.lockstep_timeout if c.lockstep else 0.0, ends_drive=True,
                 resume=lambda last_frame: ["--first-frame", str(last_frame + 1)]),
   ProcessConfig("can_replay", "runtime.can_replay", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True,

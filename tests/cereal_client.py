@@ -6,6 +6,8 @@ process that loads both.
   python -m tests.cereal_client filled OUT SERVICES    an rlog of one filled event per service; prints them
   python -m tests.cereal_client route OUT SPEC_JSON    a route segment's rlog, as a device logs one
   python -m tests.cereal_client read FILE...           openpilot's LogReader on a log; prints its events
+  python -m tests.cereal_client find DATA_DIR NAME     openpilot's Route(NAME, data_dir=DATA_DIR); prints
+                                                       its log and camera paths as one JSON object
 
 Printed events are JSON lines `[which, valid, payload as a dict or a list of them]` (bytes as hex).
 """
@@ -15,6 +17,7 @@ import sys
 import capnp
 from openpilot_logging.cereal import log
 from openpilot_logging.logreader import LogReader
+from openpilot_logging.route import Route
 
 from tests.schema_fill import fill
 
@@ -132,6 +135,9 @@ def main(argv: list[str]) -> None:
       write_route(argv[1], json.load(f))
   elif argv[0] == "filled":
     write_filled(argv[1], json.loads(argv[2]))
+  elif argv[0] == "find":
+    route = Route(argv[2], data_dir=argv[1])
+    print(json.dumps({"logs": route.log_paths(), "cameras": route.camera_paths()}))
   else:
     for event in LogReader(argv[1:]):
       print(dump(event))

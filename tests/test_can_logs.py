@@ -72,7 +72,8 @@ def test_a_route_folder_and_a_dualpilot_segment_file_are_told_apart_by_content(t
   assert [r.address for r in read_can_log(route)] == [a for _, a, _, _ in FRAMES]
   from msgs.messaging import new_message
   from runtime.loggerd import Logger
-  logger = Logger(tmp_path / "run" / "log", 60.0)
+  logger = Logger(tmp_path / "run", 60.0)
+  (tmp_path / "run" / "run.json").write_text("{}")
   for t, a, d, b in FRAMES:
     m = new_message("can", 1)
     m.logMonoTime = int((100 + t) * 1e9)
@@ -80,7 +81,7 @@ def test_a_route_folder_and_a_dualpilot_segment_file_are_told_apart_by_content(t
     logger.write("can", m.to_bytes())
     logger.write("carState", new_message("carState").to_bytes())
   logger.close()
-  segment = tmp_path / "run" / "log" / "rlog.000.zst"
+  segment = logger.path
   assert detect_format(tmp_path / "run") == "dualpilot" and detect_format(segment) == "dualpilot-segment"
   for path in (tmp_path / "run", segment):  # a segment passed directly gave 0 frames, silently
     assert [(round(r.t - 100, 3), r.address, r.data, r.bus) for r in read_can_log(path)] == FRAMES

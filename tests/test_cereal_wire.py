@@ -17,6 +17,7 @@ from typing import Any
 
 import zstandard
 
+from common.paths import route_name, route_segments
 from msgs.logreader import as_data, read_log
 from msgs.messaging import LIST_SERVICES, new_message
 from msgs.schema import log
@@ -84,10 +85,11 @@ def _filled(service: str, k: int) -> Any:
 
 
 def test_openpilots_logreader_reads_a_dualpilot_log(tmp_path):
-  log_dir = tmp_path / "log"
+  log_dir = tmp_path / "run"
   sent = []
+  route = route_name()
   for seg in range(2):  # two segments, as loggerd rotates them
-    logger = Logger(log_dir, segment_seconds=60)
+    logger = Logger(log_dir, segment_seconds=60, route=route)
     for k, service in enumerate(SERVICES):
       m = _filled(service, 100 * seg + k)
       logger.write(service, m.to_bytes())
@@ -95,8 +97,8 @@ def test_openpilots_logreader_reads_a_dualpilot_log(tmp_path):
       if k % 5 == 4:
         logger.flush()  # a frame per flush while recording; closing seals them into one
     logger.close()
-  files = sorted(str(p) for p in log_dir.iterdir())
-  assert [Path(f).name for f in files] == ["rlog.000.zst", "rlog.001.zst"]
+  files = [str(folder / "rlog.zst") for folder in route_segments(log_dir)]
+  assert [Path(f).parent.name for f in files] == [f"{route}--0", f"{route}--1"]
   got = cereal("read", *files)
   assert [g[0] for g in got] == [cereal_name(m.which()) for m in sent]  # every event, in order; ours in the custom slots
   for m, (which, valid, body) in zip(sent, got, strict=True):

@@ -53,7 +53,7 @@ def test_constant_radius_has_lateral_acceleration_v2_over_r():
 @pytest.mark.process
 def test_render_puts_a_straight_plan_on_the_centre_column(tmp_path, synth_drive_10s):
   run = tmp_path / "run"
-  logger = Logger(run / "log", segment_seconds=60)
+  logger = Logger(run, segment_seconds=60)
   for fid in range(3):
     cam = new_message("roadCameraState")
     cam.roadCameraState.frameId, cam.roadCameraState.timestampEof = fid, cam.logMonoTime
@@ -122,7 +122,7 @@ def test_eval_command_gives_both_methods_by_name(tmp_path):
   gt, valid = Segment(DEFAULT_DRIVE).ground_truth(0)
   assert valid
   run = tmp_path / "run"
-  logger = Logger(run / "log", segment_seconds=60)
+  logger = Logger(run, segment_seconds=60)
   m = new_message("modelV2Supercombo")
   md = m.modelV2Supercombo
   pos = md.init("position")

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from common.hevc import PocCounter, nal_units
+from common.paths import route_name
 from common.video import decode_nv12
 from common.waiting import wait_until
 from msgs.logreader import read_log
@@ -131,7 +132,7 @@ def test_stopping_the_manager_leaves_no_process_and_no_file(tmp_path, synth_driv
     time.sleep(0.1)
   assert leftovers(namespace, netns_before) == []
   # what was recorded is kept: the log reads up to its last flush
-  assert sum(1 for e in read_log(out / "log", services={"roadCameraState"})) > 10
+  assert sum(1 for e in read_log(out, services={"roadCameraState"})) > 10
 
 
 @pytest.mark.parametrize("timing", [[], ["--lockstep"]])
@@ -182,7 +183,7 @@ def test_a_stopped_daemon_is_found_killed_and_restarted_and_the_drive_completes(
   for name in expected:
     m = manager.process(name)
     assert m.hangs == 1 and m.restarts >= 1, name
-  events = list(read_log(cfg.log_dir, services={"roadCameraState", "processStats"}))
+  events = list(read_log(cfg.out, services={"roadCameraState", "processStats"}))
   frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
   assert frames[-1] == 200 and frames == sorted(set(frames))  # to the end, each frame once, in order
   hangs = {p.name: p.hangs for p in [e for e in events if e.which() == "processStats"][-1].processStats.processes}
@@ -354,23 +355,24 @@ def _car_states(logger: Logger, values) -> None:
 
 
 def test_a_restarted_logger_continues_in_a_new_segment_and_never_follows_a_symlink(tmp_path):
-  out = tmp_path / "log"
+  out = tmp_path / "run"
+  route = route_name()
   victim = tmp_path / "victim"
-  victim.write_text("not a log")
-  first = Logger(out, 60.0)
+  victim.mkdir()
+  first = Logger(out, 60.0, route=route)
   _car_states(first, range(50))
   first.flush()
-  (out / "rlog.001.zst").symlink_to(victim)  # planted where the next segment would go
+  (out / f"{route}--1").symlink_to(victim)  # planted where the next segment would go
   first.new_segment()
   _car_states(first, range(50, 60))
   first.flush()  # then it "crashes": no close
-  kept = {p.name: p.read_bytes() for p in out.glob("rlog.00[02].zst")}
-  second = Logger(out, 60.0)  # a restart
+  kept = {p.parent.name: p.read_bytes() for p in out.glob("*--[02]/rlog.zst")}
+  second = Logger(out, 60.0, route=route)  # a restart
   _car_states(second, range(60, 90))
   second.close()
-  assert {p.name: p.read_bytes() for p in out.glob("rlog.00[02].zst")} == kept  # nothing it wrote was touched
-  assert victim.read_text() == "not a log" and (out / "rlog.003.zst").exists()
-  (out / "rlog.001.zst").unlink()
+  assert len(kept) == 2 and {p.parent.name: p.read_bytes() for p in out.glob("*--[02]/rlog.zst")} == kept  # nothing it wrote was touched
+  assert list(victim.iterdir()) == [] and (out / f"{route}--3" / "rlog.zst").exists()
+  (out / f"{route}--1").unlink()
   assert [e.carState.vEgo for e in read_log(out)] == [float(k) for k in range(90)]
 
 
@@ -384,7 +386,7 @@ def test_the_log_reader_resynchronises_after_damaged_bytes(tmp_path, capsys):
     if k % 100 == 99:
       logger.flush()  # three zstd frames of 100 events
   os.close(logger.fd)  # killed before it could seal the segment: the flushed frames are what is left
-  seg = out / "rlog.000.zst"
+  seg = logger.path
   data = bytearray(seg.read_bytes())
   frame2 = data.find(b"\x28\xb5\x2f\xfd", 4)
   frame3 = data.find(b"\x28\xb5\x2f\xfd", frame2 + 4)
@@ -394,7 +396,7 @@ def test_the_log_reader_resynchronises_after_damaged_bytes(tmp_path, capsys):
   got = [e.carState.vEgo for e in read_log(out)]
   assert got == [float(k) for k in range(100)] + [float(k) for k in range(200, 300)]  # intact frames, nothing invented
   err = capsys.readouterr().err
-  assert "rlog.000.zst: skipped" in err and "1 frames" in err
+  assert "rlog.zst: skipped" in err and "1 frames" in err
   seg.write_bytes(bytes(data[: len(data) - 7]))  # a cut-off tail as well
   assert [e.carState.vEgo for e in read_log(out)] == [float(k) for k in range(100)]
 
@@ -403,7 +405,7 @@ def test_a_sealed_segment_cut_anywhere_keeps_the_events_before_the_cut(tmp_path)
   logger = Logger(tmp_path / "log", 60.0)
   _car_states(logger, range(3000))
   logger.close()  # sealed: one zstd frame of ~400 KB decompressed, a few blocks
-  seg = tmp_path / "log" / "rlog.000.zst"
+  seg = logger.path
   data = seg.read_bytes()
   assert data.count(b"\x28\xb5\x2f\xfd") == 1
   for share, least in ((1 / 3, 0.3), (2 / 3, 0.6)):

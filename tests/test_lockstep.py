@@ -48,10 +48,10 @@ def lockstep_run(drive, out, models, slow: str | None = None, can: str = "auto",
 def test_two_lockstep_runs_give_the_same_log_however_slow_a_model(tmp_path, synth_drive_10s, tiny_models):
   a = lockstep_run(synth_drive_10s, tmp_path / "a", tiny_models)
   b = lockstep_run(synth_drive_10s, tmp_path / "b", tiny_models, slow="modeld_deepdive")
-  assert diff_logs(a.log_dir, b.log_dir) == []
+  assert diff_logs(a.out, b.out) == []
   ea, eb = (evaluate(run.out, synth_drive_10s) | {"run": None} for run in (a, b))  # what eval --json prints
   assert json.dumps(ea) == json.dumps(eb)
-  events = list(read_log(a.log_dir))
+  events = list(read_log(a.out))
   steps = sum(1 for e in events if e.which() == "carState")
   times = Segment(synth_drive_10s).frame_times
   assert steps == sum(1 for e in events if e.which() == "can")  # one step per 10 ms of CAN
@@ -131,7 +131,7 @@ def test_lockstep_with_a_bus_puts_the_firmwares_verdicts_on_it_the_same_every_ti
       listener.terminate()
       listener.wait(10)
     assert runs[-1].can_mode == "log_tx"
-    events = list(read_log(runs[-1].log_dir))
+    events = list(read_log(runs[-1].out))
     on_bus = [(a, bytes.fromhex(d), int(ch)) for a, d, ch, _ in map(json.loads, seen.read_text().splitlines())]
     expected = commands_on_the_bus(events)
     assert on_bus == expected
@@ -139,4 +139,4 @@ def test_lockstep_with_a_bus_puts_the_firmwares_verdicts_on_it_the_same_every_ti
     assert 0x2E4 in allowed and len(expected) < sum(len(e.sendcan) for e in events if e.which() == "sendcan")
     states = [e.pandaStates[0] for e in events if e.which() == "pandaStates"]
     assert str(states[0].safetyModel) == "toyota" and not states[0].controlsAllowed and states[-1].controlsAllowed
-  assert diff_logs(runs[0].log_dir, runs[1].log_dir) == []
+  assert diff_logs(runs[0].out, runs[1].out) == []

@@ -127,3 +127,18 @@ def test_a_qcamera_route_plays_its_small_video_scaled_up(tmp_path, synth_drive_1
   report = json.loads((out / "report.json").read_text())
   assert report["frames"] == 60 and report["models"]["supercombo"]["processed"] == 60  # 3 s at 20 Hz
   assert report["frames_skipped_undecodable"] == 0
+
+
+def test_a_runs_segment_folder_stands_for_the_run_and_names_its_dongle(tmp_path):
+  """The commands take a run's segment folder (what openpilot's tools list) as the run; an
+  openpilot route's own segment folder stays itself. The dongle id comes from the drive's route."""
+  from common.paths import DONGLE_ID, route_name
+  from tools.lib.argtypes import run_folder
+  run = tmp_path / "run"
+  seg = run / f"{route_name(when=0)}--0"
+  seg.mkdir(parents=True)
+  assert run_folder(str(seg)) == seg  # no run.json beside it: an openpilot route's segment
+  (run / "run.json").write_text("{}")
+  assert run_folder(str(seg)) == run.absolute() and run_folder(str(run)) == run
+  assert route_name(Path("/d/b0c9d2329ad1606b|2018-07-27--06-03-57/10")).startswith("b0c9d2329ad1606b|")
+  assert route_name(Path("/d/drive-0001")).startswith(f"{DONGLE_ID}|") and len(route_name()) == 37

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from common.comma2k19 import Segment
+from common.paths import route_name, route_segments
 from msgs.logreader import read_log, segments
 from msgs.messaging import PubMaster, new_message
 from msgs.services import SERVICES
@@ -36,7 +37,7 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
   choose_can(cfg, "auto", True)
   assert cfg.can_mode == "log"
   assert Manager(cfg, quiet=True).run() == 0
-  events = list(read_log(cfg.log_dir))
+  events = list(read_log(cfg.out))
   by = Counter(e.which() for e in events)
   merged = [e.modelV2 for e in events if e.which() == "modelV2"]
   provenance = [e.planProvenance for e in events if e.which() == "planProvenance"]
@@ -45,9 +46,14 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
   assert sorted(m.frameId for m in merged) == sorted(p.frameId for p in provenance) == list(range(201))
   for p in provenance:  # every merged plan is OP-Deepdive's plan of its own frame
     assert p.source == "deepdiveSameFrame" and p.deepdiveFrameId == p.frameId
-  # openpilot's own LogReader sees the same log: each shared service as itself, as many times
-  theirs = Counter(which for which, _, _ in cereal("read", *(str(p) for p in segments(cfg.log_dir))))
-  assert theirs == Counter(cereal_name(s) for s in by.elements())
+  # the run is an openpilot route: openpilot's Route finds its segment with the replayed video,
+  # and openpilot's LogReader reads every event there, in order, each shared service as itself
+  found = cereal("find", str(cfg.out), cfg.route)[0]
+  assert found["logs"] == [str(p) for p in segments(cfg.out)] and len(found["logs"]) == 1
+  assert found["cameras"] == [str(cfg.out / f"{cfg.route}--0" / "fcamera.hevc")]
+  assert Path(found["cameras"][0]).read_bytes() == (synth_drive_10s / "video.hevc").read_bytes()
+  theirs = [which for which, _, _ in cereal("read", *found["logs"])]
+  assert theirs == [cereal_name(e.which()) for e in events]
   report = write_report(cfg.out)
   assert (cfg.out / "report.json").exists() and (cfg.out / "latency.png").exists() and (cfg.out / "timeline.png").exists()
   # every service the stack publishes was logged, and the report counts them: no panda with the
@@ -92,7 +98,7 @@ def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, 
   if cfg.can_mode == "bus":
     assert r["latency_ms"]["canBus"]["n"] > 100  # commands reached the CAN bus
     # the drive's CAN played on the bus at the drive's clock, in step with its frames
-    events = list(read_log(cfg.log_dir, services={"roadCameraState", "roadCameraBuffer", "can", "canRecvTimes"}))
+    events = list(read_log(cfg.out, services={"roadCameraState", "roadCameraBuffer", "can", "canRecvTimes"}))
     first = next(e.roadCameraState for e in events if e.which() == "roadCameraState")
     drive_t0 = next(e.roadCameraBuffer.driveTime for e in events if e.which() == "roadCameraBuffer")
     times = {e.logMonoTime: e.canRecvTimes.recvMonoTime for e in events if e.which() == "canRecvTimes"}
@@ -125,7 +131,7 @@ def test_killed_model_falls_back_restarts_and_the_run_finishes(tmp_path, synth_d
   if os.geteuid() == 0:  # openpilot's realtime priorities for the control loop, the plan, the camera (root only)
     assert priorities == {"controlsd": (os.SCHED_FIFO, 53), "planmerger": (os.SCHED_FIFO, 51),
                           "camerad": (os.SCHED_FIFO, 53), "modeld_deepdive": (os.SCHED_OTHER, 0)}
-  events = list(read_log(cfg.log_dir))
+  events = list(read_log(cfg.out))
   sources = Counter(str(e.planProvenance.source) for e in events if e.which() == "planProvenance")
   assert sources["supercomboFallback"] + sources["deepdiveNewest"] >= 5  # the gap was bridged
   assert sources["deepdiveSameFrame"] > 50  # before the kill and after the restart
@@ -186,15 +192,21 @@ def test_a_run_takes_its_paths_from_where_the_user_is(tmp_path, monkeypatch, tin
   cfg = RunConfig(drive=Path("drive"), out=Path("runs/dual"), supercombo=tiny_models["supercombo"],
                   deepdive=Path("dd.onnx"))
   Manager(cfg, quiet=True)
-  assert cfg.out == tmp_path / "runs/dual" and cfg.log_dir == tmp_path / "runs/dual/log"
+  assert cfg.out == tmp_path / "runs/dual"
   assert cfg.drive == tmp_path / "drive" and cfg.deepdive == tmp_path / "dd.onnx" and cfg.sync_file is None
 
 
 def test_a_run_into_a_folder_with_a_log_keeps_that_log_aside(tmp_path, tiny_models):
-  """loggerd continues a folder's segments (its own restarts): a new run must not append to the
-  last run's log."""
+  """loggerd continues a route's segments (its own restarts): a new run must not append to the
+  last run's log, nor leave two routes in one folder. An older run's log/ moves aside too."""
   cfg = make_config(DEFAULT_DRIVE, tmp_path / "run", tiny_models)
-  (cfg.log_dir).mkdir(parents=True)
-  (cfg.log_dir / "rlog.000.zst").write_bytes(b"an earlier run")
+  earlier = cfg.out / f"{route_name(when=0)}--0"
+  earlier.mkdir(parents=True)
+  (earlier / "rlog.zst").write_bytes(b"an earlier run")
+  (cfg.out / "log").mkdir()
+  (cfg.out / "log" / "rlog.000.zst").write_bytes(b"an older run")
+  (cfg.out / "report.json").write_text("{}")
   Manager(cfg, quiet=True).keep_previous_log()
-  assert not cfg.log_dir.exists() and (tmp_path / "run" / "log.previous" / "rlog.000.zst").read_bytes() == b"an earlier run"
+  assert route_segments(cfg.out) == [] and not (cfg.out / "log").exists() and (cfg.out / "report.json").exists()
+  assert (cfg.out / "previous" / earlier.name / "rlog.zst").read_bytes() == b"an earlier run"
+  assert (cfg.out / "previous" / "log" / "rlog.000.zst").read_bytes() == b"an older run"

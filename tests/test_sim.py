@@ -107,7 +107,7 @@ def sim(out, *args):
 
 
 def path(run):
-  return [(s.t, s.x, s.y, s.yaw) for s in (e.simState for e in read_log(run / "log", services={"simState"}))]
+  return [(s.t, s.x, s.y, s.yaw) for s in (e.simState for e in read_log(run, services={"simState"}))]
 
 
 def test_the_oracle_loop_holds_a_straight_lane_the_same_way_twice(tmp_path):
@@ -115,7 +115,7 @@ def test_the_oracle_loop_holds_a_straight_lane_the_same_way_twice(tmp_path):
   for m in runs:
     assert m["lane_center_deviation_max_m"] < 0.1 and m["lane_departures"] == 0 and m["disengagements"] == 0
     assert m["engaged_fraction"] > 0.95 and m["commands_missing"] == 0
-  states = [e.pandaStates[0] for e in read_log(tmp_path / "run0" / "log", services={"pandaStates"})]
+  states = [e.pandaStates[0] for e in read_log(tmp_path / "run0", services={"pandaStates"})]
   assert states[-1].controlsAllowed and states[-1].safetyTxBlocked == 0  # a sane controller: nothing refused
   first, second = path(tmp_path / "run0"), path(tmp_path / "run1")
   assert len(first) == 400 and first == second  # lockstep: the same drive, to the bit
@@ -134,7 +134,7 @@ def test_off_centre_on_a_curvy_road_the_oracle_loop_comes_back_and_keeps_its_lan
   m = sim(run, "--curvy", "--seconds", "60", "--offset", "0.5")
   assert m["max_road_curvature"] > 1 / 330
   assert m["reached_center_s"] is not None and m["reached_center_s"] <= 3.0, m
-  assert not any(e.pandaStep.refused for e in read_log(run / "log", services={"pandaStep"}))  # a sane controller
+  assert not any(e.pandaStep.refused for e in read_log(run, services={"pandaStep"}))  # a sane controller
   assert m["lane_center_deviation_p95_m"] < 0.3 and m["lane_departures"] == 0 and m["disengagements"] == 0, m
   assert m["commands_missing"] == 0
 
@@ -185,15 +185,15 @@ def test_an_over_limit_command_is_refused_and_the_car_steers_only_with_what_the_
   request (openpilot's rule) and ramps up again from zero with the panda: the lane is kept."""
   run = tmp_path / "run"
   m = sim(run, "--curvy", "--min-radius", "800", "--seconds", "7", "--inject-steer", "5:-1500:0.1")
-  refused = [k for k, s in enumerate(e.pandaStep for e in read_log(run / "log", services={"pandaStep"})) if s.refused]
+  refused = [k for k, s in enumerate(e.pandaStep for e in read_log(run, services={"pandaStep"})) if s.refused]
   assert refused[:10] == list(range(500, 510)) and len(refused) <= 15, refused  # the injected steps, then the reset's
-  blocked = [e.pandaStates[0].safetyTxBlocked for e in read_log(run / "log", services={"pandaStates"})]
+  blocked = [e.pandaStates[0].safetyTxBlocked for e in read_log(run, services={"pandaStates"})]
   assert blocked[-1] == len(refused)
-  torque = [e.simState.steerTorque for e in read_log(run / "log", services={"simState"})]
+  torque = [e.simState.steerTorque for e in read_log(run, services={"simState"})]
   # simState k shows the command acted on in step k - 1: step 499's, the last allowed, held for 500..509
   assert torque[500] > 0.1 and all(t == torque[500] for t in torque[501:511]) and torque[511] == 0.0
   assert min(torque) > -0.1  # the injected -1.0 never reached the car
-  alerts = {a for e in read_log(run / "log", services={"controlsTrace"}) for a in e.controlsTrace.alerts}
+  alerts = {a for e in read_log(run, services={"controlsTrace"}) for a in e.controlsTrace.alerts}
   assert "steerTempUnavailable" in alerts
   assert m["lane_departures"] == 0 and m["disengagements"] == 0 and m["lane_center_deviation_max_m"] < 0.3, m
 
@@ -203,11 +203,11 @@ def test_the_oracle_loop_in_realtime_keeps_its_lane_and_reports_frame_loss_and_l
   frames are drawn while the car drives on. Tolerances a loaded 2-core machine meets."""
   run = tmp_path / "run"
   m = sim(run, "--realtime", "--seconds", "8")
-  frames = [e.roadCameraState.frameId for e in read_log(run / "log", services={"roadCameraState"})]
-  state = [e.cameraReplayState for e in read_log(run / "log", services={"cameraReplayState"})][-1]
+  frames = [e.roadCameraState.frameId for e in read_log(run, services={"roadCameraState"})]
+  state = [e.cameraReplayState for e in read_log(run, services={"cameraReplayState"})][-1]
   assert state.done and not state.lockstep and len(frames) == state.framesSent >= 100  # of 160 (20 Hz)
   assert len(frames) + state.framesSkipped == 160 and frames == sorted(frames)
-  sources = {f.src for e in read_log(run / "log", services={"can"}) for f in e.can}
+  sources = {f.src for e in read_log(run, services={"can"}) for f in e.can}
   assert 0 in sources and 128 in sources  # pandad's: the car's frames off the bus and its own sends echoed
   assert set(m["frames_dropped_pct"]) == {"supercombo", "deepdive"} and m["latency_ms"]["canBus"]["n"] > 0
   assert m["lane_center_deviation_max_m"] < 0.3 and m["lane_departures"] == 0, m

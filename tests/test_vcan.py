@@ -209,7 +209,7 @@ def test_the_whole_stack_in_lockstep_on_vcan0_processes_every_frame_and_sends_th
   assert report["frames"] == frames and report["merge"]["count"] == frames, report["merge"]
   for name in ("supercombo", "deepdive"):
     assert report["models"][name]["dropped"] == 0, report["models"]
-  events = list(read_log(out / "log"))
+  events = list(read_log(out))
   expected = [(f"vcan{b}", a, d) for a, d, b in commands_on_the_bus(events)]
   assert on_bus == expected and expected, (len(on_bus), len(expected), on_bus[:3], expected[:3])
   assert {str(e.pandaStates[0].safetyModel) for e in events if e.which() == "pandaStates"} == {"toyota"}

@@ -13,6 +13,7 @@ import numpy as np
 
 from common.comma2k19 import DriveError, Segment, paper_future_trajectory
 from msgs.logreader import read_log
+from tools.lib.argtypes import run_folder
 from tools.lib.metrics import (
   AP_THRESHOLDS,
   RANGES,
@@ -29,7 +30,7 @@ SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merge
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-  p.add_argument("dir", type=Path, help="a run's output folder")
+  p.add_argument("dir", type=run_folder, help="a run's output folder, or one of its route's segment folders")
   p.add_argument("--drive", type=Path, required=True, help="the segment the run replayed")
   p.add_argument("--paper", action="store_true", help="also compute imitation as the OP-Deepdive repo does (per-frame "
                  "means, then over frames; its label times; AP strictly below d), next to the exact default")
@@ -59,7 +60,7 @@ def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], bool, str]
   wanted = {v: k for k, v in SOURCES.items()}
   stand_in = False
   weights = ""
-  for ev in read_log(run_dir / "log", services=set(wanted) | {"supercomboRun"}):
+  for ev in read_log(run_dir, services=set(wanted) | {"supercomboRun"}):
     msg = getattr(ev, ev.which())
     if ev.which() in ("supercomboRun", "deepdivePlan"):  # where the models say what weights they ran
       stand_in |= msg.standIn

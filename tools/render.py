@@ -23,6 +23,7 @@ from msgs.logreader import read_log
 from runtime.lib.camera import CAMERA_HEIGHT, FULL_H, FULL_W, project_device_points
 from runtime.lib.preprocess import nv12_to_bgr
 from tools.eval import plan_points
+from tools.lib.argtypes import run_folder
 from tools.sim.view import is_sim_run, logged_frames
 
 PANEL_W = 400
@@ -32,7 +33,7 @@ COLORS = {"supercombo": (255, 160, 0), "deepdive": (0, 140, 255), "merged": (0, 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-  p.add_argument("dir", type=Path, help="a run's output folder")
+  p.add_argument("dir", type=run_folder, help="a run's output folder, or one of its route's segment folders")
   p.add_argument("--drive", type=Path, default=None, help="the drive the run played (not for a `dualpilot sim` run)")
   p.add_argument("--out", type=Path, required=True, help="FILE.mp4, or a folder for PNG frames")
   p.add_argument("--max-frames", type=int, default=None)
@@ -42,7 +43,7 @@ def collect(run_dir: Path) -> dict:
   """Per frameId: the plans, lane lines, road edges and latencies the run produced for it."""
   frames: dict[int, dict] = defaultdict(dict)
   eof = {}
-  for ev in read_log(run_dir / "log", services={"roadCameraState", "modelV2Supercombo", "deepdivePlan", "modelV2", "planProvenance"}):
+  for ev in read_log(run_dir, services={"roadCameraState", "modelV2Supercombo", "deepdivePlan", "modelV2", "planProvenance"}):
     w = ev.which()
     if w == "roadCameraState":
       eof[ev.roadCameraState.frameId] = ev.roadCameraState.timestampEof

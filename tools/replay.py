@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -22,16 +23,19 @@ from pathlib import Path
 from typing import Any
 
 from common.frames import DriveError
+from common.paths import DONGLE_ID, route_segments
 from common.waiting import wait_until
 from msgs.logreader import log_files, read_log
 from msgs.messaging import NAMESPACE_ENV, drain_sock, poller, sub_sock
 from msgs.visionipc import remove_namespace
 from runtime.lib.daemon import ready_path
 from runtime.process_config import PROCS, RunConfig
+from tools.lib.argtypes import run_folder
 from tools.lib.logdiff import diff_events
 
 REPO = Path(__file__).resolve().parents[1]
 TAIL_S = 2.0  # how long the other outputs of the last step may trail its answer
+REFERENCE_ROUTE = f"{DONGLE_ID}|2000-01-01--00-00-00"  # a fixed name: re-recording a reference keeps its path
 MODEL_TOL = 1e-4  # onnxruntime's kernels round differently on other CPUs (vector widths): not a change
 
 
@@ -64,7 +68,7 @@ PROCESSES = {
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("process", choices=sorted(PROCESSES))
-  p.add_argument("log", type=Path, help="a lockstep run's folder, or a reference log")
+  p.add_argument("log", type=run_folder, help="a lockstep run's folder (or its route's segment folder), or a reference log")
   p.add_argument("--drive", type=Path, default=None, help="model daemons: the drive whose video gives the frames "
                  "(default: the run's)")
   p.add_argument("--model", type=Path, default=None, help="model daemons: the ONNX file (default: the run's)")
@@ -207,7 +211,9 @@ def write_reference(ref: Path, cfg: dict[str, Any], inputs: list[Any], got: dict
   if ref.exists():
     for p in log_files(ref):
       p.unlink()
-  logger = Logger(ref, 3600.0)
+    for folder in route_segments(ref):
+      shutil.rmtree(folder)
+  logger = Logger(ref, 3600.0, route=REFERENCE_ROUTE)
   for ev in sorted(inputs + [e for evs in got.values() for e in evs], key=lambda e: e.logMonoTime):
     logger.write(ev.which(), ev.as_builder().to_bytes())
   logger.close()

@@ -20,6 +20,7 @@ import numpy as np
 from msgs.logreader import read_log
 from msgs.services import SERVICES
 from runtime.process_config import MODELS
+from tools.lib.argtypes import run_folder
 from tools.lib.latency import HOPS, STAGES, frame_latencies, pct
 
 HOP_LABELS = {"modelV2Supercombo": "EOF -> modelV2Supercombo", "deepdivePlan": "EOF -> deepdivePlan",
@@ -28,7 +29,7 @@ HOP_LABELS = {"modelV2Supercombo": "EOF -> modelV2Supercombo", "deepdivePlan": "
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-  p.add_argument("dir", type=Path, help="a run's output folder")
+  p.add_argument("dir", type=run_folder, help="a run's output folder, or one of its route's segment folders")
   p.add_argument("--json", action="store_true", help="print the report as JSON")
 
 

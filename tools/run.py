@@ -163,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     manager = Manager(cfg, netns=ns, quiet=args.quiet)
     rc = manager.run()
   if manager.failure:  # a configuration error of one daemon: its reason, in one line
-    print(f"run: {manager.failure} (what was recorded is in {cfg.log_dir})", file=sys.stderr)
+    print(f"run: {manager.failure} (what was recorded is in {cfg.out})", file=sys.stderr)
     return rc
   report = write_report(cfg.out)
   if report is None:  # the reason is said: nothing to report is a failed run

@@ -72,7 +72,7 @@ def sample_segment() -> bytes:
     if k % 100 == 99:
       logger.flush()
   os.close(logger.fd)  # left as flushed, as a crash leaves it
-  return (out / "rlog.000.zst").read_bytes()
+  return logger.path.read_bytes()
 
 
 @cache

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
+
+from common.paths import run_of_segment
 
 
 def _number(kind, test, what: str):
@@ -20,3 +23,10 @@ def _number(kind, test, what: str):
 positive_float = _number(float, lambda v: v > 0, "greater than 0")
 non_negative_float = _number(float, lambda v: v >= 0, "0 or more")
 positive_int = _number(int, lambda v: v > 0, "a whole number greater than 0")
+
+
+def run_folder(text: str) -> Path:
+  """A run's folder. Given one of its route's segment folders (what openpilot's tools show), the
+  run folder that holds it; any other path as it is (an openpilot route's segment, a log file)."""
+  p = Path(text)
+  return run_of_segment(p) if p.is_dir() and run_of_segment(p) else p

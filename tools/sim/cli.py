@@ -168,10 +168,10 @@ def run(args: argparse.Namespace) -> int:
     manager = Manager(cfg, netns=ns, quiet=args.quiet, table=table)
     rc = manager.run()
   if manager.failure:
-    print(f"sim: {manager.failure} (what was recorded is in {cfg.log_dir})", file=sys.stderr)
+    print(f"sim: {manager.failure} (what was recorded is in {cfg.out})", file=sys.stderr)
     return rc or 1
   try:
-    m = sim_metrics(cfg.log_dir)
+    m = sim_metrics(cfg.out)
   except ValueError as e:
     print(f"sim: {e}", file=sys.stderr)
     return rc or 1

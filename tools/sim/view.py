@@ -51,7 +51,7 @@ def logged_frames(run_dir: Path) -> Iterator[tuple[int, np.ndarray, np.ndarray, 
   """A simulator run's frames again, from its log: (frameId, y, uv, the path the car then drove
   over the next 10 s, the lane lines), device frame; the pictures are the ones the models saw."""
   road = from_file(run_dir / "road.json")
-  states = [e.simState for e in read_log(run_dir / "log", services={"simState"})]
+  states = [e.simState for e in read_log(run_dir, services={"simState"})]
   xy = np.array([[st.x, st.y] for st in states])
   renderer = renderer_for(road)
   shown = -1
