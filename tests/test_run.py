@@ -32,11 +32,19 @@ def make_config(drive, out, models, **kw):
   return cfg
 
 
-def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_10s, tiny_models):
-  cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models, lockstep=True, wait_budget=10.0)
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory, synth_drive_10s, tiny_models) -> RunConfig:
+  """A 10 s lockstep run of the whole stack, shared by the tests that read it."""
+  cfg = make_config(synth_drive_10s, tmp_path_factory.mktemp("lockstep") / "run", tiny_models, lockstep=True,
+                    wait_budget=10.0)
   choose_can(cfg, "auto", True)
   assert cfg.can_mode == "log"
   assert Manager(cfg, quiet=True).run() == 0
+  return cfg
+
+
+def test_lockstep_run_drops_nothing_and_pairs_every_frame(lockstep_run, synth_drive_10s):
+  cfg = lockstep_run
   events = list(read_log(cfg.out))
   by = Counter(e.which() for e in events)
   merged = [e.modelV2 for e in events if e.which() == "modelV2"]
@@ -73,6 +81,42 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(tmp_path, synth_drive_
   # controlsd acted on the plans; in lockstep frames can come faster than its 100 Hz, it takes the newest
   assert report["latency_ms"]["carControl"]["n"] > 100
 
+
+
+def test_view_writes_every_frame_plan_and_latency_into_a_recording_rerun_reads(lockstep_run, tmp_path):
+  """`dualpilot view`: rerun-sdk's own reader finds one NV12 image per logged frame, each plan on
+  the frames and in the bird's-eye view, every hop's latency as the report computes it, and each
+  service's fields on the log's clock."""
+  import rerun.chunk
+
+  from tools.lib.latency import pct
+  from tools.view import view
+  cfg, out = lockstep_run, tmp_path / "run.rrd"
+  assert "201 of 201 camera frames" in view(cfg.out, out)
+  store = rerun.chunk.RrdReader(out).store().stream().collect()
+
+  def column(entity: str, component: str, index: str = "frameId") -> tuple[list, list]:
+    t = store.reader(index=index, contents=entity).to_arrow_table()
+    return t.column(index).cast("int64").to_pylist(), t.column(f"{entity}:{component}").to_pylist()  # ns, or frameIds
+
+  frames, images = column("/roadCamera", "Image:buffer")
+  assert frames == list(range(201)) and all(len(b[0]) == 1164 * 874 * 3 // 2 for b in images)  # one NV12 picture a row
+  for plan in ("supercombo", "deepdive", "merged"):
+    for entity in (f"/roadCamera/{plan}", f"/birdseye/{plan}"):
+      frames, strips = column(entity, "LineStrips2D:strips")
+      assert frames == list(range(201)) and all(s is not None for s in strips), entity
+  report = analyse(cfg.out)
+  for hop, figures in report["latency_ms"].items():
+    if figures is None:
+      continue
+    _, values = column(f"/latency/{hop}", "Scalars:scalars")
+    assert pct(v[0] for v in values) == pytest.approx(figures), hop
+  _, dropped = column("/dropped/deepdive", "Scalars:scalars")
+  assert [v[0] for v in dropped] == [0.0] * 201
+  events = [e for e in read_log(cfg.out) if e.which() == "carState"]
+  times, speeds = column("/carState/vEgo", "Scalars:scalars", index="logMonoTime")
+  assert [v[0] for v in speeds] == pytest.approx([e.carState.vEgo for e in events])
+  assert times == [e.logMonoTime for e in events]
 
 def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, tiny_models):
   cfg = make_config(synth_drive_10s, tmp_path / "run", tiny_models)

@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
   "batch": ("tools.batch", "many segments, each a full stack run as a Ray task, pooled into one evaluation"),
   "eval": ("tools.eval", "the paper's imitation and comfort metrics of a run's plans"),
   "render": ("tools.render", "a run's frames with both plans, lanes and a bird's-eye view, as MP4 or PNGs"),
+  "view": ("tools.view", "a run in Rerun: every service, the camera frames with the plans, latency per frame"),
   "logcat": ("tools.logcat", "print live messages of one service or all"),
   "replay": ("tools.replay", "one process fed a log's recorded inputs, its outputs compared with the log's"),
   "models": ("tools.models", "build stand-in models, export OP-Deepdive, check a model file"),

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Install dualpilot with its test, model and batch extras, then run the whole test suite.
+# Install dualpilot with its test, model, batch and view extras, then run the whole test suite.
 # This is the README's test command; .ci/run calls exactly this.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -9,7 +9,7 @@ if ! dpkg -s $VM_PACKAGES >/dev/null 2>&1; then
   apt-get update -qq
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $VM_PACKAGES >/dev/null
 fi
-python3 -m pip install -q --disable-pip-version-check -e ".[test,models,batch]"
+python3 -m pip install -q --disable-pip-version-check -e ".[test,models,batch,view]"
 python3 -m ruff check .
 set +e
 python3 -m pytest -q "$@"

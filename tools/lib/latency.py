@@ -42,9 +42,14 @@ def pct(values) -> dict[str, float] | None:
 @dataclass
 class FrameLatency:
   hops: dict[str, list[float]] = field(default_factory=lambda: {h: [] for h in HOPS})  # ms after EOF
+  frame_ids: dict[str, list[int]] = field(default_factory=lambda: {h: [] for h in HOPS})  # each value's frame, in order
   missing: dict[str, Counter] = field(default_factory=lambda: defaultdict(Counter))   # hop -> reason -> frames
   overhead: list[float] = field(default_factory=list)  # ms: EOF -> CAN bus minus the slower model's execution
   stages: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})  # the overhead's parts, ms
+
+  def add(self, hop: str, fid: int, ms: float) -> None:
+    self.hops[hop].append(ms)
+    self.frame_ids[hop].append(fid)
 
 
 Echoes = dict[tuple[int, bytes, int], list[int]]
@@ -98,7 +103,7 @@ def frame_latencies(events: dict[str, list], eof: dict[int, int]) -> FrameLatenc
     for e in events[hop]:
       f = getattr(e, hop)
       if f.frameId in eof:
-        out.hops[hop].append(ms(e.logMonoTime, f.frameId))
+        out.add(hop, f.frameId, ms(e.logMonoTime, f.frameId))
         execution[f.frameId] = max(execution[f.frameId], f.modelExecutionTime * 1e3)
         outputs[f.frameId].append(e.logMonoTime)
         ran.add(f.frameId)
@@ -106,7 +111,7 @@ def frame_latencies(events: dict[str, list], eof: dict[int, int]) -> FrameLatenc
       out.missing[hop][DROPPED] = len(set(eof) - ran)
   merged = {e.logMonoTime: e.modelV2.frameId for e in events["modelV2"] if e.modelV2.frameId in eof}
   for t, fid in merged.items():
-    out.hops["modelV2"].append(ms(t, fid))
+    out.add("modelV2", fid, ms(t, fid))
   if events["modelV2"]:
     out.missing["modelV2"][NOT_MERGED] = len(set(eof) - set(merged.values()))
 
@@ -123,14 +128,14 @@ def frame_latencies(events: dict[str, list], eof: dict[int, int]) -> FrameLatenc
   sent, refused = echoes(events)
   for m, (cc_t, sendcan_t) in first_step.items():
     fid = merged[m]
-    out.hops["carControl"].append(ms(cc_t, fid))
+    out.add("carControl", fid, ms(cc_t, fid))
     if (sendcan := sendcans.get(sendcan_t)) is None:
       out.missing["sendcan"][NO_SENDCAN] += 1
       continue
-    out.hops["sendcan"].append(ms(sendcan.logMonoTime, fid))
+    out.add("sendcan", fid, ms(sendcan.logMonoTime, fid))
     t_bus = first_return(sendcan, sent)
     if t_bus is not None:
-      out.hops["canBus"].append(ms(t_bus, fid))
+      out.add("canBus", fid, ms(t_bus, fid))
       out.overhead.append(ms(t_bus, fid) - execution[fid])
       # the merge waited for the outputs that came before it (the paper schedule does not wait for all)
       t_in = max((t for t in outputs[fid] if t <= m), default=m)
