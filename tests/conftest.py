@@ -13,6 +13,30 @@ REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_SEGMENT = REPO.parent / "shared/data/comma2k19/Example_1/b0c9d2329ad1606b|2018-08-02--08-34-47/40"
 
 
+BUS_BEFORE = pytest.StashKey[set]()
+
+
+def bus_leftovers() -> set[str]:
+  """Every bus namespace's folder (ipc sockets, ready marks) and frame ring on this machine."""
+  from msgs.messaging import IPC_ROOT_ENV
+  from msgs.visionipc import SHM_DIR
+  root = Path(os.environ.get(IPC_ROOT_ENV, "/tmp"))
+  return {str(p) for p in root.glob("dualpilot-*") if p.is_dir()} | {str(p) for p in SHM_DIR.glob("dualpilot-*")}
+
+
+def pytest_sessionstart(session):
+  session.config.stash[BUS_BEFORE] = bus_leftovers()
+
+
+def pytest_sessionfinish(session, exitstatus):
+  """Whatever makes a bus namespace removes it (runs, replays, benches): the suite fails on any
+  folder or frame ring it left behind, beyond what was there when it started."""
+  left = sorted(bus_leftovers() - session.config.stash.get(BUS_BEFORE, set()))
+  if left and exitstatus == 0:
+    print(f"\nthe suite left {len(left)} bus namespace files behind: {', '.join(left[:5])}", file=sys.stderr)
+    session.exitstatus = 1
+
+
 @pytest.fixture(autouse=True)
 def bus_namespace(monkeypatch, tmp_path):
   """Every test gets its own bus namespace, so tests (and stacks) never see each other."""

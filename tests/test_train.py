@@ -140,6 +140,9 @@ def test_the_mtp_loss_takes_the_mode_pointing_where_the_label_ends():
   assert cls_loss.item() == pytest.approx(torch.nn.functional.cross_entropy(cls, torch.tensor([1])).item())
   expected = torch.nn.functional.smooth_l1_loss(traj[0, 1], gt[0], reduction="none").mean(dim=0)
   torch.testing.assert_close(reg, expected)
+  _, every = MTPLoss(modes="all")(cls, traj, gt)  # every mode pulled onto the label
+  expected = torch.nn.functional.smooth_l1_loss(traj[0], gt.expand(3, -1, -1), reduction="none").mean(dim=(0, 1))
+  torch.testing.assert_close(every, expected)
 
 
 def test_a_recovery_drive_starts_off_centre_and_its_label_is_the_way_back():

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from common.frames import DriveError
 from tools.lib.argtypes import positive_float
-from tools.train.config import BACKBONES, INIT_BIAS, LABELS, LOSS_SPACES, OPTIMIZERS, SAMPLING, Config
+from tools.train.config import BACKBONES, INIT_BIAS, LABELS, LOSS_SPACES, MODE_LOSSES, OPTIMIZERS, SAMPLING, Config
 
 DEFAULTS = {f.name: f.default for f in fields(Config)}
 
@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                  help="metres: the repo's SmoothL1 on the points; raw: on log x, asinh y, z (the near path weighs as much)")
   p.add_argument("--smooth-l1-beta", type=positive_float, default=DEFAULTS["smooth_l1_beta"],
                  help="SmoothL1's quadratic-to-linear point (the repo's 1.0; with --loss-space raw, 0.1 weighs speed)")
+  p.add_argument("--mode-loss", choices=MODE_LOSSES, default=DEFAULTS["mode_loss"],
+                 help="best: regress the mode nearest the label (the repo's); all: every mode, so that they agree")
   p.add_argument("--optimize-per-n-step", type=int, default=DEFAULTS["optimize_per_n_step"],
                  help="frames between optimiser steps (truncated back-propagation through the GRU)")
   p.add_argument("--seq-len", type=int, default=DEFAULTS["seq_len"], help="frames in a window (the GRU state starts at zero)")

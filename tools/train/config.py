@@ -10,6 +10,7 @@ SAMPLING = ("random", "all")
 BACKBONES = ("efficientnet-b2", "convnet")
 INIT_BIAS = ("labels", "torch")
 LOSS_SPACES = ("metres", "raw")  # as tools/train/loss.py
+MODE_LOSSES = ("best", "all")  # ditto
 
 
 @dataclass
@@ -21,6 +22,7 @@ class Config:
   mtp_alpha: float = 1.0
   loss_space: str = "metres"  # the SmoothL1 in metres (the repo's) or in the network's raw output space
   smooth_l1_beta: float = 1.0  # where SmoothL1 turns from quadratic to linear (torch's and the repo's 1.0)
+  mode_loss: str = "best"     # the regression on the mode nearest the label (the repo's), or on every mode
   optimize_per_n_step: int = 40
   seq_len: int = 800          # the repo's fix_seq_length
   sampling: str = "random"

@@ -7,7 +7,12 @@ floored at 1 m, asinh y, z): in metres the far points' x (hundreds of metres, th
 nearly all of the gradient, and a network trained from scratch learns the near lateral path (what
 steers the car) last. In the raw space every error is below 1, SmoothL1's quadratic part with
 torch's beta of 1.0: a smaller `beta` keeps the near-linear part, so a 10% speed error (0.1 in
-log x) pulls as hard as 0.1 m of lateral error."""
+log x) pulls as hard as 0.1 m of lateral error.
+
+`modes="all"` regresses every mode onto the label, not only the chosen one (the classifier is
+trained as before). On roads with one way ahead the modes then agree, and which one the
+classifier picks no longer changes the plan: a near-uniform classifier otherwise hands the car a
+different mode's path from frame to frame."""
 from __future__ import annotations
 
 import torch
@@ -20,9 +25,9 @@ def to_raw(xyz: torch.Tensor) -> torch.Tensor:
 
 
 class MTPLoss(nn.Module):
-  def __init__(self, space: str = "metres", beta: float = 1.0):
+  def __init__(self, space: str = "metres", beta: float = 1.0, modes: str = "best"):
     super().__init__()
-    self.space = space
+    self.space, self.modes = space, modes
     self.cosine = nn.CosineSimilarity(dim=2)
     self.cls_loss = nn.CrossEntropyLoss()
     self.reg_loss = nn.SmoothL1Loss(reduction="none", beta=beta)
@@ -33,7 +38,11 @@ class MTPLoss(nn.Module):
       ends = pred_traj[:, :, -1, :]                         # (B, M, 3)
       gt_end = gt[:, -1:, :].expand(-1, ends.shape[1], -1)  # (B, M, 3)
       best = (1 - self.cosine(ends, gt_end)).argmin(dim=1)  # (B,)
-    chosen = pred_traj[torch.arange(len(best), device=best.device), best]  # (B, 33, 3)
+    if self.modes == "all":
+      chosen, gt = pred_traj, gt[:, None].expand_as(pred_traj)  # (B, M, 33, 3) each
+    else:
+      chosen = pred_traj[torch.arange(len(best), device=best.device), best]  # (B, 33, 3)
     if self.space == "raw":
       chosen, gt = to_raw(chosen), to_raw(gt)
-    return self.cls_loss(pred_cls, best), self.reg_loss(chosen, gt).mean(dim=(0, 1))
+    reg = self.reg_loss(chosen, gt)
+    return self.cls_loss(pred_cls, best), reg.reshape(-1, 3).mean(dim=0)
