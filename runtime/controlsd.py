@@ -29,6 +29,7 @@ from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller
 from runtime.lib.controls import (
   ALERTS,
   ENABLED,
+  INIT_TIMEOUT_S,
   MODELD_LAGGING_PERC,
   SOFT_DISABLING,
   Alert,
@@ -166,6 +167,8 @@ class Controlsd:
     self.last_can_time = 0.0
     self.last_can_mono = 0
     self.start: float | None = None  # s, the first step's time
+    self.initialized = False  # its inputs have held once (see alerts)
+    self.first_can: float | None = None  # s, when the car's CAN first came
 
   def read_can(self) -> None:
     """Parse the car's CAN that came (live, also while waiting for the tick: a plan's step then
@@ -185,10 +188,23 @@ class Controlsd:
     self.cs = None
     return cs
 
+  def can_ok(self, cs, now: float) -> bool:
+    return cs.canValid and (self.args.lockstep or now - self.last_can_time < CAN_TIMEOUT_S)
+
   def alerts(self, cs, now: float, plan_ok: bool, md_valid: bool, frame_drop: float, fcw: bool) -> list:
+    """This step's alerts. Until its inputs first hold (valid CAN and a plan), or INIT_TIMEOUT_S
+    after the car's first CAN, only controlsInitializing, as openpilot's controlsd: a stack coming
+    up is no fault. (On the device the car's CAN is there when controlsd starts; here it comes
+    with the drive, so the time counts from it.)"""
+    can_ok = self.can_ok(cs, now)
+    if self.first_can is None and (self.args.lockstep or self.last_can_time > 0):
+      self.first_can = now
+    timed_out = self.first_can is not None and now - self.first_can > INIT_TIMEOUT_S
+    self.initialized = self.initialized or (can_ok and plan_ok) or timed_out
+    if not self.initialized:
+      return [ALERTS["controlsInitializing"]]
     out = []
-    can_ok = cs.canValid and (self.args.lockstep or now - self.last_can_time < CAN_TIMEOUT_S)
-    if not can_ok and now - self.start > 1.0:
+    if not can_ok:
       out.append(ALERTS["canError"])
     if not plan_ok:
       out.append(ALERTS["planStale"])
@@ -198,7 +214,7 @@ class Controlsd:
       out.append(ALERTS["modeldLagging"])
     if cs.steerFaultPermanent:
       out.append(ALERTS["steerUnavailable"])
-    elif cs.steerFaultTemporary and now - self.start > 1.0:  # the EPS reports before its first status came
+    elif cs.steerFaultTemporary:
       out.append(ALERTS["steerTempUnavailable"])
     if fcw:
       out.append(ALERTS["fcw"])

@@ -127,7 +127,7 @@ def test_controlsd_raises_modeld_lagging_above_20_percent_frame_drop(bus_namespa
 
   from runtime.controlsd import Controlsd, parse_args
   c = Controlsd(parse_args(["--car", "TOYOTA_RAV4", "--engage", "--lockstep"]))
-  cs, c.start = c.car.state, 0.0
+  cs, c.start, c.initialized = c.car.state, 0.0, True  # past its initialisation
   names = lambda drop: [a.name for a in c.alerts(cs, 0.0, True, True, drop, False)]  # noqa: E731
   assert "modeldLagging" not in names(19.9) and "modeldLagging" not in names(5.0)  # 0.8.10 only warns past 20%
   assert "modeldLagging" in names(20.1)

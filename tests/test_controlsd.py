@@ -166,6 +166,21 @@ def test_stale_plan_disengages_within_200ms(example_segment):
   assert not any(m.selfdriveState.enabled for m in after if m.logMonoTime > first_off.logMonoTime)
 
 
+def test_a_stack_coming_up_is_initializing_not_faulty_then_alerts_as_usual(example_segment):
+  """openpilot's controlsInitializing: until the CAN is valid and a plan came, that is the one
+  alert and nothing engages; then the usual ones. A plan that stops later is planStale."""
+  traces = sub_sock("controlsTrace")
+  _, controls, _, feeder = run_controlsd(Segment(example_segment), lambda t: straight() if 1.0 < t < 2.5 else None, 3.5)
+  steps = drain_sock(traces, "controlsTrace")[0]
+  first_plan = next(k for k, s in enumerate(steps) if s.controlsTrace.modelMonoTime)
+  assert first_plan > 50  # a second of steps without a plan
+  assert all(list(s.controlsTrace.alerts) == ["controlsInitializing"] for s in steps[:first_plan])
+  assert not any(m.selfdriveState.enabled for m in controls if m.logMonoTime < steps[first_plan].logMonoTime)
+  assert any(m.selfdriveState.enabled for m in controls)
+  alerts = {a for s in steps[first_plan + 10:] for a in s.controlsTrace.alerts}  # its inputs hold within 100 ms
+  assert "controlsInitializing" not in alerts and "planStale" in alerts and "canError" not in alerts
+
+
 def test_a_new_plan_is_acted_on_at_once_and_the_rate_stays_100_hz(example_segment):
   """A step runs when a plan comes, not at the next tick (up to 10 ms later; 5 ms on average), and
   the ticks follow the plans' phase, so the step rate stays openpilot's 100 Hz."""

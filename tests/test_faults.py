@@ -25,7 +25,7 @@ from common.hevc import PocCounter, nal_units
 from common.paths import route_name
 from common.video import decode_nv12
 from common.waiting import wait_until
-from msgs.logreader import read_log
+from msgs.logreader import log_files, read_log
 from msgs.messaging import PubMaster, SubMaster, decode_event, ipc_dir, new_message, sub_sock
 from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR
@@ -418,8 +418,8 @@ def test_a_sealed_segment_cut_anywhere_keeps_the_events_before_the_cut(tmp_path)
 
 def test_report_on_a_cut_run_works_on_what_is_left_and_says_the_log_was_cut(tmp_path):
   run = tmp_path / "run"
-  (run / "log").mkdir(parents=True)
-  data = (REPO / "tests" / "data" / "replay" / "controlsd" / "rlog.000.zst").read_bytes()  # 1 s of a lockstep run
+  (run / "log").mkdir(parents=True)  # an older run's layout
+  data = log_files(REPO / "tests" / "data" / "replay" / "controlsd")[0].read_bytes()  # 2 s of a lockstep run
   (run / "log" / "rlog.000.zst").write_bytes(data[:len(data) * 2 // 3])
   r = subprocess.run([sys.executable, "-m", "tools.cli", "report", str(run)], capture_output=True, text=True, cwd=REPO)
   assert r.returncode == 0, r.stderr
@@ -531,7 +531,8 @@ def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive
     batches = can_batches(Segment(synth_drive_10s), CarInterface("TOYOTA_RAV4"))
     nan = np.full((33, 3), np.nan)
     t0 = time.monotonic()
-    for k in range(300):  # 3 s: a good plan for 1 s, then NaN plans; real CAN with malformed frames between
+    for k in range(400):  # 4 s: a good plan for 2 s (the first is initialisation), then NaN plans; real CAN with
+      # malformed frames between
       frames = next(batches)
       m = new_message("can", len(frames))
       for f, (a, d, b) in zip(m.can, frames, strict=True):
@@ -540,7 +541,7 @@ def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive
       if k % 10 == 5:
         pm.send("can", oversized("can") if k % 20 == 5 else out_of_bounds("can"))
       if k % 5 == 0:
-        pm.send("modelV2", model_msg(k // 5, straight() if k < 100 else nan))
+        pm.send("modelV2", model_msg(k // 5, straight() if k < 200 else nan))
       time.sleep(max(0.0, t0 + (k + 1) * 0.01 - time.monotonic()))
     t_end = time.monotonic_ns()
     time.sleep(0.2)
@@ -549,13 +550,13 @@ def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive
     p.terminate()
     p.wait(10)
   events = {s: [decode_event(d, s) for d in _drain(sock)] for s, sock in socks.items()}
-  assert any(e.selfdriveState.enabled for e in events["selfdriveState"][50:100])  # engaged on the good plan
+  assert any(e.selfdriveState.enabled for e in events["selfdriveState"][150:200])  # engaged on the good plan
 
   def late(s):  # while NaN plans were still coming
     return [getattr(e, s) for e in events[s] if t_end - 0.5e9 < e.logMonoTime < t_end]
   assert len(late("selfdriveState")) > 30 and all(s.alertType == "planInvalid" and not s.active
                                                    for s in late("selfdriveState"))
-  assert late("controlsTrace")[-1].malformedMessages == 30
+  assert late("controlsTrace")[-1].malformedMessages == 40
   assert np.isfinite([v for s in late("controlsState") for v in (s.desiredCurvature, s.curvature)]).all()
   assert np.isfinite([s.desiredAccel for s in late("controlsTrace")]).all()
 

@@ -1,9 +1,10 @@
 """Process replay: each process fed the recorded inputs of its checked-in reference log
-(tests/data/replay/PROCESS: 1 s of the bundled drive in lockstep, tiny models, engaged) gives
-the reference's outputs exactly (the model daemons: within MODEL_TOL, from the frames of the
-drive rendered again); one constant changed in a copy of the code, and the replay fails naming
-the field. Update a reference with
-`dualpilot replay PROCESS RUN --update-ref tests/data/replay/PROCESS` (it prints what changed)."""
+(tests/data/replay/PROCESS: 1 s of the bundled drive in lockstep, tiny models, engaged;
+controlsd's is 2 s, as its first second is initialisation) gives the reference's outputs
+exactly (the model daemons: within MODEL_TOL, from the frames of the drive rendered again); one
+constant changed in a copy of the code, and the replay fails naming the field. Update a
+reference with `dualpilot replay PROCESS RUN --update-ref tests/data/replay/PROCESS` (it prints
+what changed)."""
 from __future__ import annotations
 
 import json
@@ -51,7 +52,7 @@ def test_a_model_replay_without_its_drive_says_so_in_one_line():
 
 def test_replay_of_a_realtime_run_says_at_once_that_it_cannot(tmp_path):
   run = tmp_path / "run"
-  shutil.copytree(REFS / "controlsd", run / "log")
+  shutil.copytree(REFS / "controlsd", run)
   settings = json.loads((REFS / "controlsd" / "replay.json").read_text())
   (run / "run.json").write_text(json.dumps({**settings, "lockstep": False}))  # as `dualpilot run` without --lockstep
   r = subprocess.run([sys.executable, "-m", "tools.cli", "replay", "controlsd", str(run)], cwd=REPO, capture_output=True,
@@ -61,7 +62,7 @@ def test_replay_of_a_realtime_run_says_at_once_that_it_cannot(tmp_path):
 
 
 @pytest.mark.parametrize("process, module, old, new, field", [
-  ("controlsd", "runtime/lib/controls.py", "MAX_LAT_JERK = 5.0 ", "MAX_LAT_JERK = 5.5 ", "carControl"),
+  ("controlsd", "runtime/lib/controls.py", "LAT_SMOOTH_TIME = 0.2 ", "LAT_SMOOTH_TIME = 0.3 ", "carControl"),
   ("planmerger", "runtime/lib/merge.py", "STILL_SPEED = 0.1 ", "STILL_SPEED = 100.0 ", "modelV2"),
   ("modeld_deepdive", "runtime/lib/preprocess.py", "[0.3890, 0.3937", "[0.4890, 0.3937", "deepdivePlan"),
   ("modeld_supercombo", "runtime/lib/preprocess.py", "WARP_FLAGS = cv2.INTER_LINEAR |", "WARP_FLAGS = cv2.INTER_NEAREST |",

@@ -174,6 +174,7 @@ class LaneChange:
 
 MODELD_LAGGING_PERC = 20.0  # openpilot 0.8.10's controlsd: frameDropPerc above it is modeldLagging
 SOFT_DISABLE_TIME = 3.0    # s, openpilot's: a soft-disable alert disengages after it
+INIT_TIMEOUT_S = 3.5       # s, openpilot's controlsd: initialised once its inputs are valid, or after this
 
 
 @dataclass
@@ -187,6 +188,8 @@ class Alert:
 
 
 ALERTS = {
+  # until the CAN is valid and a plan came (or INIT_TIMEOUT_S passed): no other alert, no engaging
+  "controlsInitializing": Alert("controlsInitializing", "Controls Initializing", "", "normal", True),
   "planStale": Alert("planStale", "TAKE CONTROL IMMEDIATELY", "Driving plan is stale", "critical", True),
   "planInvalid": Alert("planInvalid", "TAKE CONTROL IMMEDIATELY", "Driving plan is invalid", "critical", True),
   "canError": Alert("canError", "TAKE CONTROL IMMEDIATELY", "CAN Error: Check Connections", "critical", True),
