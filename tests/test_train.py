@@ -42,19 +42,20 @@ def drives(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(drives: Path, tmp_path_factory) -> Path:
-  """A few hundred optimiser steps on two drives, validated on them: the test checks that the loop
-  learns. Two drives cannot teach what generalises (speeds, roads, looks); the shipped model's
+  """120 optimiser steps on two drives, validated on them: the test checks that the loop learns
+  (the validation error is 0.41 of the untrained network's by then, 0.37 after 240). Two drives
+  cannot teach what generalises (speeds, roads, looks); the shipped model's
   card measures that, on drives and roads it never saw."""
   out = tmp_path_factory.mktemp("train")
   names = [str(d) for d in sorted(d for d in drives.iterdir() if d.is_dir())[:2]]
-  p = dualpilot("train", *names, "--val", *names, "--out", str(out), "--epochs", "100", "--max-steps", "240", *SMALL)
+  p = dualpilot("train", *names, "--val", *names, "--out", str(out), "--epochs", "100", "--max-steps", "120", *SMALL)
   assert p.returncode == 0, p.stderr
   return out
 
 
-def test_a_few_hundred_steps_bring_the_validation_error_well_below_the_untrained_networks(trained: Path, drives: Path):
+def test_a_hundred_steps_bring_the_validation_error_well_below_the_untrained_networks(trained: Path, drives: Path):
   r = json.loads((trained / "train.json").read_text())
-  assert r["steps"] >= 240
+  assert r["steps"] >= 120
   # the untrained network as train made it: its plan bias at the labels' mean, so what falls is
   # what the network learnt from the pictures
   before, last = r["untrained_val"]["de_mean"], r["history"][-1]["val"]
