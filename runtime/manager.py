@@ -23,7 +23,6 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.frames import DriveError
 from common.paths import route_name, route_segments
 from common.waiting import wait_until
 from msgs.messaging import (
@@ -42,7 +41,7 @@ from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR, remove_namespace
 from runtime.lib.cpu_budget import remove_stale
 from runtime.lib.daemon import EXIT_CONFIG, die_with_parent, ready_path
-from runtime.lib.route import open_drive
+from runtime.lib.route import full_camera_video
 from runtime.process_config import PROCS, ProcessConfig, RunConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -399,8 +398,7 @@ class Manager:
     cfg = self.cfg
     cfg.route = cfg.route or route_name(cfg.drive)
     if cfg.video is None and any(pc.replays_video and pc.enabled(cfg) for pc in self.table):
-      with contextlib.suppress(DriveError):  # camerad says what is wrong with the drive
-        cfg.video = open_drive(cfg.drive).video_path
+      cfg.video = full_camera_video(cfg.drive)  # camerad says what is wrong with the drive
 
   def run(self, on_ready=None) -> int:
     """0 when the drive played to its end; 1 on a configuration error, EXIT_DEADLINE when the drive

@@ -173,6 +173,16 @@ def scaled_nv12(planes: np.ndarray, w: int, h: int) -> tuple[np.ndarray, np.ndar
   return y, uv
 
 
+def full_camera_video(path: str | Path) -> Path | None:
+  """The full-size HEVC road video a drive folder holds (a comma2k19 segment's video.hevc, a
+  route's fcamera.hevc), found by name without reading the drive; None when it has none (a route
+  with only qcamera.ts, which is H.264 and smaller)."""
+  p = Path(path)
+  is_segment = (p / "global_pose").is_dir() or route_log(p) is None
+  video = p / ("video.hevc" if is_segment else CAMERA_FILE)
+  return video if video.is_file() else None
+
+
 def open_drive(path: str | Path) -> Segment | Route:
   """A drive folder: a comma2k19-layout segment (global_pose/), else an openpilot route segment."""
   p = Path(path)

@@ -29,4 +29,4 @@ def run_folder(text: str) -> Path:
   """A run's folder. Given one of its route's segment folders (what openpilot's tools show), the
   run folder that holds it; any other path as it is (an openpilot route's segment, a log file)."""
   p = Path(text)
-  return run_of_segment(p) if p.is_dir() and run_of_segment(p) else p
+  return (p.is_dir() and run_of_segment(p)) or p
