@@ -151,6 +151,8 @@ struct ProcessStats {
     restarts @1 :UInt32;
     cpuSeconds @2 :Float32;  # user + system CPU time used so far (all its runs)
     hangs @3 :UInt32;        # times the manager found it hung (silent or stopped) and killed it
+    memoryBytes @4 :UInt64;  # its resident set size at the last sample
+    openFiles @5 :UInt32;    # its open file descriptors at the last sample
   }
 }
 

@@ -10,6 +10,7 @@ lockstep: frame N+1 is published only once every model has published its output 
 timeout passed, which is counted); every time camerad publishes is the drive's own (its frame
 times, in ns), so a lockstep run does not depend on how fast the machine is. At the end, `cameraReplayState.done` says so, and camerad
 exits 0. Undecodable frames are skipped and reported; their frameIds stay unused downstream.
+`--laps N` plays the drive N times over (runtime/lib/drive_laps.py): frame ids and times go on.
 An openpilot route is replayed with the frame times it logged, and its logged liveCalibration
 is published as the drive reaches it (the models warp with it).
 """
@@ -30,6 +31,7 @@ from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
+from runtime.lib.drive_laps import lap_seconds, span
 from runtime.lib.frame_out import ModelAnswers, can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES, PairedOffer
 from runtime.lib.log_can import LogCan
@@ -37,6 +39,9 @@ from runtime.lib.route import Route, open_drive
 
 DAEMON = "camerad"
 STREAM = "road"
+DRAIN_TIMEOUT_S = 5.0  # the decoder thread's last frame, when the replay stops early
+
+LapFrame = tuple[int, float, VideoFrame]  # (frame id, drive time, the frame)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -52,6 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for them in lockstep")
   p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
+  p.add_argument("--laps", type=int, default=1, help="play it this many times over, frame ids and times going on")
   p.add_argument("--first-frame", type=int, default=0, help="resume here (a restart after a crash or hang): frames "
                  "before it were published by the previous camerad; realtime skips what the restart made late")
   p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the subscribers of the frames")
@@ -64,13 +70,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   return p.parse_args(argv)
 
 
-def prefetched(frames: Iterator[VideoFrame], depth: int = 2) -> Iterator[VideoFrame]:
+def prefetched(frames: Iterator[LapFrame], depth: int = 2) -> Iterator[LapFrame]:
   """The frames decoded ahead in a thread (PyAV decodes without the GIL): in lockstep frame N+1 is
   ready when the models finish N, instead of being decoded after. The decoder stands for the
   camera's sensor, not for camerad: it gives up camerad's realtime priority (for itself and the
   codec threads it starts), so that decoding ahead never preempts the models or controlsd."""
   ready: queue.Queue = queue.Queue(maxsize=depth)
-  end = object()
+  end, stop = object(), threading.Event()
 
   def decode() -> None:
     with contextlib.suppress(PermissionError):  # this thread only (Linux: pid 0 is the calling thread)
@@ -78,23 +84,32 @@ def prefetched(frames: Iterator[VideoFrame], depth: int = 2) -> Iterator[VideoFr
     try:
       for f in frames:
         ready.put(f)
+        if stop.is_set():
+          break
     except Exception as e:  # raised again in the reading thread, as the plain iterator would
       ready.put(e)
     ready.put(end)
 
   threading.Thread(target=decode, daemon=True).start()
-  while (item := ready.get()) is not end:
-    if isinstance(item, Exception):
-      raise item
-    yield item
+  try:
+    while (item := ready.get()) is not end:
+      if isinstance(item, Exception):
+        raise item
+      yield item
+  finally:  # the reader stopped early: drain, so that the decoder sees `stop` and closes its video
+    stop.set()
+    with contextlib.suppress(queue.Empty):
+      while item is not end:
+        item = ready.get(timeout=DRAIN_TIMEOUT_S)
 
 
 class Replay:
   def __init__(self, seg: Segment | Route, args: argparse.Namespace):
     self.seg, self.args = seg, args
     times = seg.frame_times
-    self.origin = int((times < times[0] + args.start - 1e-3).sum())  # 1 ms: frame times jitter
-    self.last = len(times) if args.seconds is None else int((times < times[self.origin] + args.seconds - 1e-3).sum())
+    self.origin, self.last = span(times, args.start, args.seconds)
+    self.lap_s = lap_seconds(times, self.origin, self.last)
+    self.frames_per_lap = self.last - self.origin
     self.first = max(self.origin, args.first_frame)  # the drive's schedule still starts at `origin`
     self.late = 0  # realtime frames a restart made too late to show
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
@@ -105,8 +120,10 @@ class Replay:
     self.answers = ModelAnswers(self.awaited) if args.lockstep or self.paired else None
     self.sent = self.skipped = self.timeouts = 0
     self.errors: list[str] = []
-    self.last_frame_id = 0
-    self.log_can = LogCan(seg, args.can_from_log) if args.can_from_log and seg.has_can() else None
+    self.last_frame_id, self.last_time = 0, 0.0
+    self.log_can = None
+    if args.can_from_log and seg.has_can():
+      self.log_can = LogCan(seg, args.can_from_log, float(times[self.origin]), self.lap_s, args.laps)
     self.can_thread: threading.Thread | None = None
     self.stop = threading.Event()
     self.t0_mono, self.t0_drive = 0, 0.0
@@ -199,33 +216,45 @@ class Replay:
     self.t0_drive = float(times[self.origin])
     next_state = time.monotonic() + 1.0
     if self.log_can is not None:
-      self.log_can.seek(times[self.first])
-    for frame in prefetched(self.seg.frames(start=self.first)):
+      self.log_can.seek(self.drive_time(self.first))
+    for fid, t_frame, frame in prefetched(self.lap_frames()):
       if not self.t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
         self.t0_mono = wait_for_start(self.args.sync_file, "camerad")
         if self.log_can is not None and not self.args.lockstep:
           self.can_thread = threading.Thread(target=self.can_realtime, daemon=True)
           self.can_thread.start()
-      if frame.index >= self.last:
-        break
-      if frame.index >= len(times):
-        self.errors.append(f"frame {frame.index}: beyond global_pose/frame_times ({len(times)} frames); stopping")
-        break
-      if not self.play(frame, float(times[frame.index]), can_pm):
+      if not self.play(frame, fid, t_frame, can_pm):
         continue
-      if self.args.lockstep and (frame.index - self.first) % MODEL_FREQ == MODEL_FREQ - 1:  # 1 Hz of drive time
-        self.publish_state(False, self.stamp(float(times[frame.index])))
+      if self.args.lockstep and (fid - self.first) % MODEL_FREQ == MODEL_FREQ - 1:  # 1 Hz of drive time
+        self.publish_state(False, self.stamp(t_frame))
       elif not self.args.lockstep and time.monotonic() >= next_state:  # 1 Hz, on a fixed schedule
         self.publish_state(False)
         next_state += 1.0
       if self.args.lockstep:
-        self.wait_for_model(frame.index)
+        self.wait_for_model(fid)
     self.finish()
 
-  def play(self, frame: VideoFrame, t_frame: float, can_pm: PubMaster | None) -> bool:
-    """One frame at its drive time: paced (realtime) or after its CAN (lockstep), into the ring
+  def drive_time(self, fid: int) -> float:
+    """When frame `fid` plays on the drive's clock: its lap's copy of a frame of the span."""
+    lap, k = divmod(fid - self.origin, self.frames_per_lap)
+    return float(self.seg.frame_times[self.origin + k]) + lap * self.lap_s
+
+  def lap_frames(self) -> Iterator[LapFrame]:
+    """Every frame to play from `first` on, lap after lap, with its frame id and drive time."""
+    times = self.seg.frame_times
+    first_lap, skip = divmod(self.first - self.origin, self.frames_per_lap)
+    for lap in range(first_lap, self.args.laps):
+      for frame in self.seg.frames(start=self.origin + (skip if lap == first_lap else 0)):
+        if frame.index >= self.last:
+          break
+        if frame.index >= len(times):
+          self.errors.append(f"frame {frame.index}: beyond global_pose/frame_times ({len(times)} frames); stopping")
+          return
+        yield frame.index + lap * self.frames_per_lap, float(times[frame.index]) + lap * self.lap_s, frame
+
+  def play(self, frame: VideoFrame, fid: int, t_frame: float, can_pm: PubMaster | None) -> bool:
+    """Frame `fid` at its drive time: paced (realtime) or after its CAN (lockstep), into the ring
     and announced. False when it was not shown (undecodable, or too late after a restart)."""
-    fid = frame.index
     if frame.y is None:
       self.skipped += 1
       self.errors.append(frame.error)
@@ -248,19 +277,19 @@ class Replay:
     eof = sof if self.args.lockstep else None
     self.announce(fid, sof, t_frame, *self.server.send(frame.y, frame.uv, fid, sof, eof))
     self.sent += 1
-    self.last_frame_id = fid
+    self.last_frame_id, self.last_time = fid, t_frame
     return True
 
   def finish(self) -> None:
     """What was lost, said once; then the one `done`."""
-    times = self.seg.frame_times
     if self.late:
       print(f"{DAEMON}: resumed at frame {self.first}: {self.late} frames were lost while camerad was down", file=sys.stderr)
-    if self.sent + self.late < self.last - self.first:
-      print(f"{DAEMON}: {self.seg.video_path}: replayed {self.sent} of {self.last - self.first} frames "
+    due = self.origin + self.args.laps * self.frames_per_lap - self.first
+    if self.sent + self.late < due:
+      print(f"{DAEMON}: {self.seg.video_path}: replayed {self.sent} of {due} frames "
             f"({self.skipped} undecodable; the video may be truncated)", file=sys.stderr)
     self.stop.set()
-    end = self.stamp(float(times[min(self.last_frame_id, len(times) - 1)]))
+    end = self.stamp(self.last_time if self.sent else self.drive_time(self.first))
     self.publish_state(True, end + 1 if self.args.lockstep else None)  # its readers have been reading all along
 
 

@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--can", default=DEFAULT_CAN, help="socketcan:vcan0 | udp_multicast:GROUP | virtual:NAME")
   p.add_argument("--speed", type=float, default=1.0)
   p.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
+  p.add_argument("--laps", type=int, default=1, help="with --lap-seconds: play the log this many times, each lap "
+                 "that much later than the last (a run's --laps, on camerad's schedule)")
+  p.add_argument("--lap-seconds", type=float, default=None, help="s from one lap's start to the next's")
   p.add_argument("--start", type=float, default=0.0, help="s into the log to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of log to replay")
   p.add_argument("--bus-map", default="", help="source:target bus pairs, e.g. 0:0,1:1 (unlisted buses are dropped)")
@@ -106,6 +109,17 @@ def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progr
   return sent
 
 
+def replay_laps(bus, frames: list[tuple[float, int, bytes, int]], args: argparse.Namespace) -> int:
+  """--laps of the first --lap-seconds of the log, each lap a lap later on one schedule: the CAN
+  of a looping drive stays where camerad's frames are, lap after lap."""
+  t_log0 = frames[0][0] if args.t0 is None else args.t0
+  lap = [f for f in frames if f[0] < t_log0 + args.start + args.lap_seconds]
+  start = wait_for_start(args.sync_file, "can_replay")
+  for k in range(args.laps):
+    replay(bus, lap, args.speed, not args.quiet, t_log0 - k * args.lap_seconds, start, args.skip_late)
+  return 0
+
+
 def run(args: argparse.Namespace) -> int:
   try:
     frames = load_frames(args.source, args)
@@ -122,6 +136,8 @@ def run(args: argparse.Namespace) -> int:
     return 1
   frames = fit_channels(frames, bus.channels, args)
   try:
+    if args.lap_seconds:
+      return replay_laps(bus, frames, args)
     while True:
       start = wait_for_start(args.sync_file, "can_replay")
       n = replay(bus, frames, args.speed, not args.quiet, args.t0, start, args.skip_late)

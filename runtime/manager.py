@@ -54,6 +54,7 @@ QUIET_S = 0.5  # after the last frame, this long without the awaited output: the
 DRAIN_S = 10.0
 EXIT_DEADLINE = 3
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
@@ -76,6 +77,8 @@ class Managed:
   stopped_since: float = 0.0  # monotonic s it was first seen stopped (SIGSTOP), 0 while running
   unanswered_since: float = 0.0  # monotonic s its input first came after its last output, 0 if none
   hangs: int = 0
+  memory_bytes: int = 0    # its resident set, last sampled
+  open_files: int = 0      # its open file descriptors, last sampled
 
   def proc_state(self) -> str:
     try:
@@ -83,12 +86,15 @@ class Managed:
     except (OSError, IndexError, AttributeError):
       return "?"
 
-  def sample_cpu(self) -> None:
+  def sample(self) -> None:
+    """Its CPU time, resident memory and open files now (what a soak watches for leaks)."""
     if self.proc is None:
       return
     try:
       fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
       self.cpu_now = (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
+      self.memory_bytes = int(fields[21]) * PAGE_SIZE  # rss, in pages
+      self.open_files = len(os.listdir(f"/proc/{self.proc.pid}/fd"))
     except (OSError, IndexError, ValueError):
       pass
 
@@ -338,10 +344,11 @@ class Manager:
     ps = msg.managerState.init("processes", len(self.procs))
     accounts = stats.processStats.init("processes", len(self.procs))
     for out, account, m in zip(ps, accounts, self.procs, strict=True):
-      m.sample_cpu()
+      m.sample()
       out.name, out.pid, out.running = m.cfg.name, m.proc.pid if m.proc else 0, m.running
       out.exitCode = m.exit_codes[-1] if m.exit_codes else 0
       account.name, account.restarts, account.cpuSeconds, account.hangs = m.cfg.name, m.restarts, m.cpu_seconds, m.hangs
+      account.memoryBytes, account.openFiles = m.memory_bytes, m.open_files
     self.pm.send("managerState", msg)
     self.pm.send("processStats", stats)
 

@@ -45,6 +45,8 @@ class RunConfig:
   supercombo: Path = Path()
   deepdive: Path = Path()
   seconds: float | None = None
+  laps: int = 1                      # the drive played this many times over (runtime/lib/drive_laps.py)
+  lap_seconds: float = 0.0           # ... each lap this much later than the last (set with laps)
   engage: bool = False
   threads: int = 1
   sync_file: Path | None = None       # the drive processes' start handshake (see runtime/lib/daemon.py)
@@ -56,7 +58,7 @@ class RunConfig:
   device: str = ""                    # the device profile those came from (tools/lib/devices.py), reported
   inject_steer: str | None = None     # controlsd's fault injection, T:TORQUE[:SECONDS] (car/faults.py)
   oracle: list[str] = field(default_factory=list)  # the models (MODELS) that answer with the simulator's truth (`sim --oracle`)
-  drive_seconds: float = 0.0          # of the drive that plays (after --seconds)
+  drive_seconds: float = 0.0          # of the drive that plays (after --seconds, over every lap)
   deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
   lockstep_timeout: float = 5.0       # camerad's wait for each frame's plan in lockstep
   model_latency: float = LOCKSTEP_MODEL_LATENCY  # s after a frame's EOF its plan is stamped in lockstep
@@ -140,6 +142,10 @@ def _seconds(c: RunConfig) -> list[str]:
   return ["--seconds", str(c.seconds)] if c.seconds else []
 
 
+def _laps(c: RunConfig) -> list[str]:
+  return ["--laps", str(c.laps)] if c.laps > 1 else []
+
+
 def _loggerd(c: RunConfig) -> list[str]:
   return ["--out", str(c.out), "--route", c.route, *(["--video", str(c.video)] if c.video else [])]
 
@@ -148,7 +154,7 @@ def _camerad(c: RunConfig) -> list[str]:
   # every reader of the frames must be connected before the first one: loggerd and the models
   readers = sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
   a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file), "--subscribers",
-       str(readers), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c)]
+       str(readers), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c), *_laps(c)]
   a += ["--schedule", c.schedule, "--model-outputs",
         ",".join(pc.publishes for pc in PROCS if pc.reads_frames and pc.publishes and pc.enabled(c))]
   if c.lockstep:  # frame N+1 goes once every model has answered frame N
@@ -161,7 +167,8 @@ def _camerad(c: RunConfig) -> list[str]:
 
 def _can_replay(c: RunConfig) -> list[str]:
   return [str(c.drive), "--can", c.can, "--speed", str(c.speed), "--car", c.car, "--quiet",
-          "--t0", repr(c.drive_t0), "--sync-file", str(c.sync_file), *_seconds(c)]
+          "--t0", repr(c.drive_t0), "--sync-file", str(c.sync_file), *_seconds(c),
+          *(_laps(c) + ["--lap-seconds", repr(c.lap_seconds)] if c.laps > 1 else [])]
 
 
 def _pandad(c: RunConfig) -> list[str]:

@@ -9,6 +9,7 @@ from pathlib import Path
 from car.bus import vcan0_exists
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from common.comma2k19 import DriveError, Segment
+from runtime.lib.drive_laps import lap_seconds, span
 from runtime.lib.frame_schedule import SCHEDULES
 from runtime.lib.merge import MODES
 from runtime.lib.modeld_loop import BUDGET_BY
@@ -35,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--supercombo", type=Path, default=None, help="supercombo.onnx (default: full stand-in)")
   p.add_argument("--deepdive", type=Path, default=None, help="deepdive.onnx (default: full stand-in)")
   p.add_argument("--seconds", type=positive_float, default=None)
+  p.add_argument("--laps", type=positive_int, default=1, help="play the drive this many times over, as one long drive "
+                 "(frame ids and times go on; a soak)")
   p.add_argument("--deadline", type=positive_float, default=None,
                  help="s the drive may take before the run is stopped as stuck (default: from its length and speed)")
   p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state")
@@ -60,6 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       "the dual stack's realtime EOF -> modelV2 p50 here)")
   p.add_argument("--slow", type=positive_float, default=1.0, help="this machine is N times slower than a desktop "
                  "(an emulator, a small board): startup, hang and lockstep timeouts and the deadline N times longer")
+  p.add_argument("--no-report", dest="report", action="store_false",
+                 help="write no report at the end (a long run: `dualpilot report OUT` when wanted)")
   p.add_argument("--quiet", action="store_true")
 
 
@@ -83,6 +88,9 @@ def resolve(args: argparse.Namespace) -> RunConfig:
   cfg.wait_budget = args.wait_budget if args.wait_budget is not None else (10.0 if args.lockstep else None)
   times = seg.frame_times
   cfg.drive_seconds = float(times[-1] - times[0]) if args.seconds is None else min(args.seconds, float(times[-1] - times[0]))
+  if args.laps > 1:
+    cfg.laps, cfg.lap_seconds = args.laps, lap_seconds(times, *span(times, 0.0, args.seconds))
+    cfg.drive_seconds += (args.laps - 1) * cfg.lap_seconds
   cfg.deadline = args.deadline
   cfg.schedule = args.schedule
   cfg.model_latency = args.model_latency
@@ -164,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
     rc = manager.run()
   if manager.failure:  # a configuration error of one daemon: its reason, in one line
     print(f"run: {manager.failure} (what was recorded is in {cfg.out})", file=sys.stderr)
+    return rc
+  if not args.report:
     return rc
   report = write_report(cfg.out)
   if report is None:  # the reason is said: nothing to report is a failed run
