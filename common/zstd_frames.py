@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import zstandard as zstd
 
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+CHUNK = 1 << 17  # bytes of a frame fed to the decoder at a time
 
 
 @dataclass
@@ -29,13 +30,17 @@ class Damage:
 
 def _decode(data: bytes, pos: int) -> tuple[bytes, int | None] | None:
   """The zstd frame at `pos` decompressed, and where it ends (None when the end of `data` cut it:
-  then what its complete blocks hold); None when it is damaged (a decoding error)."""
+  then what its complete blocks hold); None when it is damaged (a decoding error). The input goes
+  in by chunks of a view, so finding where a frame ends copies no more than a chunk of the rest."""
+  view, dobj, parts, at = memoryview(data), zstd.ZstdDecompressor().decompressobj(), [], pos
   try:
-    dobj = zstd.ZstdDecompressor().decompressobj()
-    out = dobj.decompress(data[pos:])
+    while at < len(data) and not dobj.eof:
+      end = min(at + CHUNK, len(data))
+      parts.append(dobj.decompress(view[at:end]))
+      at = end
   except zstd.ZstdError:
     return None
-  return out, len(data) - len(dobj.unused_data) if dobj.eof else None
+  return b"".join(parts), at - len(dobj.unused_data) if dobj.eof else None
 
 
 def _whole(data: bytes, pos: int) -> bool:

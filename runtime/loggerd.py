@@ -18,13 +18,13 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import zmq
 import zstandard as zstd
 
 from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, route_name, route_segment_name, route_segments
-from common.zstd_frames import Damage, decompress_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, poller, sub_sock
 from msgs.services import SERVICES
 from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready
@@ -34,6 +34,8 @@ BEAT_S = 0.5  # the loop tells the manager it turns this often (the manager's ha
 QUIET_MS = 100  # the final drain ends after this long without a message ...
 FINAL_DRAIN_S = 2.0  # ... or after this long
 MAX_BUFFER_BYTES = 512 << 20  # events kept in memory while the disk refuses them; beyond, the oldest go
+COMPRESSION = {"level": 3, "write_checksum": True}
+SEAL_CHUNK = 1 << 20  # bytes a seal decompresses at a time
 
 
 def next_free_index(out: Path, route: str) -> int:
@@ -60,7 +62,7 @@ class Logger:
     self.out, self.route, self.video = out, route or route_name(), video
     self.out.mkdir(parents=True, exist_ok=True)
     self.segment_seconds, self.flush_seconds = segment_seconds, flush_seconds
-    self.compressor = zstd.ZstdCompressor(level=3, write_checksum=True)
+    self.compressor = zstd.ZstdCompressor(**COMPRESSION)
     self.index = next_free_index(out, route) - 1
     self.fd: int | None = None
     self.buffer: list[bytes] = []
@@ -148,7 +150,7 @@ class Logger:
         print(f"{DAEMON}: exiting with {len(self.buffer)} events the disk refused", file=sys.stderr, flush=True)
       os.close(self.fd)
       self.fd = None
-      seal(self.path, self.compressor)
+      seal(self.path)
 
 
 def write_all(fd: int, data: bytes) -> None:
@@ -159,30 +161,44 @@ def write_all(fd: int, data: bytes) -> None:
   os.fsync(fd)
 
 
-def seal(path: Path, compressor: zstd.ZstdCompressor) -> None:
+def seal(path: Path) -> None:
   """Rewrite a finished segment as one zstd frame that states its size, as openpilot's rlog.zst:
   openpilot's LogReader (`zstd.decompress`) reads only a file's first frame, and only when its
-  header holds the size. Atomic (a new file renamed over the old): a crash meanwhile leaves the
-  flushed frames, which dualpilot's reader reads. A damaged segment is left as it is."""
-  damage = Damage()
-  try:
-    raw = b"".join(decompress_frames(path.read_bytes(), damage))
-  except OSError:
-    return
-  if damage:
-    return
+  header holds the size. The flushed frames are streamed through in chunks, twice (to learn the
+  size, then to compress), so loggerd never holds the segment in memory. Atomic (a new file
+  renamed over the old): a crash meanwhile leaves the flushed frames, which dualpilot's reader
+  reads. A damaged segment is left as it is. Its compressor is its own: the workspace zstd sizes
+  for a whole segment is freed after, instead of staying with the flushes' compressor."""
   tmp = path.with_name(path.name + ".sealing")
   try:
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
-    try:
-      write_all(fd, compressor.compress(raw))
-    finally:
-      os.close(fd)
+    size = sum(len(chunk) for chunk in flushed_chunks(path))
+    with open(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644), "wb") as f, \
+         zstd.ZstdCompressor(**COMPRESSION).stream_writer(f, size=size, closefd=False) as out:
+      for chunk in flushed_chunks(path):
+        out.write(chunk)
     os.replace(tmp, path)
+  except zstd.ZstdError:  # damaged: left as it is, for the tolerant reader
+    tmp.unlink(missing_ok=True)
   except OSError as e:  # a full disk: the unsealed segment stays, readable by dualpilot
     print(f"{DAEMON}: cannot seal {path} into one frame ({e.strerror}); left as flushed", file=sys.stderr, flush=True)
     with contextlib.suppress(OSError):
       tmp.unlink()
+
+
+def flushed_chunks(path: Path) -> Iterator[bytes]:
+  """A flushed segment's bytes, decompressed frame after frame, a chunk of the file at a time.
+  ZstdError when a frame is damaged, or cut off by the end of the file."""
+  with open(path, "rb") as f:
+    dobj, pending = None, b""
+    while data := pending or f.read(SEAL_CHUNK):
+      dobj = dobj or zstd.ZstdDecompressor().decompressobj()
+      if out := dobj.decompress(data):
+        yield out
+      pending = b""
+      if dobj.eof:  # a frame ended inside this chunk: what follows it starts the next one
+        pending, dobj = dobj.unused_data, None
+    if dobj is not None:
+      raise zstd.ZstdError(f"{path}: its last frame is cut off")
 
 
 def main(argv: list[str] | None = None) -> int:
