@@ -70,7 +70,10 @@ class CanBus:
     msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
     if self.shared:  # the echo to expect (every user sends and receives in one thread)
       now = time.monotonic()
-      self.own.setdefault((address, bytes(dat), bus), deque()).append(now)
+      times = self.own.setdefault((address, bytes(dat), bus), deque())
+      while times and now - times[0] > OWN_ECHO_S:  # a sender that never reads (the CAN replay) keeps none for long
+        times.popleft()
+      times.append(now)
       self.sends += 1
       if self.sends % 1000 == 0:  # forget echoes that never came
         for key in [k for k, times in self.own.items() if not times or now - times[-1] > OWN_ECHO_S]:

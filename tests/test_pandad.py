@@ -1,6 +1,7 @@
 """pandad and can-replay across real processes on a real python-can bus (udp_multicast inside a
 network namespace the test creates; SocketCAN where the kernel has vcan0)."""
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -510,3 +511,21 @@ def test_a_drain_takes_at_most_its_limit_and_leaves_the_rest_for_the_next():
     bus.close()
   assert (len(first), len(rest), after) == (1024, 476, [])
   assert [int.from_bytes(d, "big") for _, d, _, _ in first + rest] == list(range(1500))
+
+
+def test_a_sender_that_never_reads_keeps_no_echo_longer_than_an_echo_takes(monkeypatch):
+  """The CAN replay only sends. On a shared bus each send is remembered until its echo comes back,
+  and only a read forgets it: a frame sent again and again (a constant message, or a drive played
+  in laps) piled up, the leak a 30-minute soak found. A real python-can virtual bus."""
+  import car.bus
+  monkeypatch.setattr(car.bus, "OWN_ECHO_S", 0.05)
+  bus = car.bus.open_bus(f"virtual:echo{os.getpid()}")
+  try:
+    t_end = time.monotonic() + 0.4
+    while time.monotonic() < t_end:
+      bus.send(0x2E4, b"\x00" * 8, 0)
+      time.sleep(0.005)
+    kept = bus.own[(0x2E4, b"\x00" * 8, 0)]
+    assert 0 < len(kept) <= 0.05 / 0.005 + 2  # the last 50 ms of sends, not all 80
+  finally:
+    bus.close()
