@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zstandard as zstd
 
@@ -79,3 +80,20 @@ def decompress_frames(data: bytes, damage: Damage) -> Iterator[bytes]:
     damage.bytes_skipped += end - pos
     damage.notes.append(f"bytes {pos}-{end} damaged or cut off" + ("" if nxt == -1 else "; resumed at the next intact frame"))
     pos = end
+
+
+def stream_frames(path: Path, chunk: int) -> Iterator[bytes]:
+  """A file's zstd frames decompressed one after another, `chunk` bytes of the file read at a
+  time, so that memory holds no whole file. Strict, unlike decompress_frames: ZstdError when a
+  frame is damaged or cut off by the end of the file."""
+  with open(path, "rb") as f:
+    dobj, pending = None, b""
+    while data := pending or f.read(chunk):
+      dobj = dobj or zstd.ZstdDecompressor().decompressobj()
+      if out := dobj.decompress(data):
+        yield out
+      pending = b""
+      if dobj.eof:  # a frame ended inside this chunk: what follows it starts the next one
+        pending, dobj = dobj.unused_data, None
+    if dobj is not None:
+      raise zstd.ZstdError(f"{path}: its last frame is cut off")

@@ -18,13 +18,13 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import zmq
 import zstandard as zstd
 
 from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, route_name, route_segment_name, route_segments
+from common.zstd_frames import stream_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, poller, sub_sock
 from msgs.services import SERVICES
 from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready
@@ -171,10 +171,10 @@ def seal(path: Path) -> None:
   for a whole segment is freed after, instead of staying with the flushes' compressor."""
   tmp = path.with_name(path.name + ".sealing")
   try:
-    size = sum(len(chunk) for chunk in flushed_chunks(path))
+    size = sum(len(chunk) for chunk in stream_frames(path, SEAL_CHUNK))
     with open(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644), "wb") as f, \
          zstd.ZstdCompressor(**COMPRESSION).stream_writer(f, size=size, closefd=False) as out:
-      for chunk in flushed_chunks(path):
+      for chunk in stream_frames(path, SEAL_CHUNK):
         out.write(chunk)
     os.replace(tmp, path)
   except zstd.ZstdError:  # damaged: left as it is, for the tolerant reader
@@ -183,22 +183,6 @@ def seal(path: Path) -> None:
     print(f"{DAEMON}: cannot seal {path} into one frame ({e.strerror}); left as flushed", file=sys.stderr, flush=True)
     with contextlib.suppress(OSError):
       tmp.unlink()
-
-
-def flushed_chunks(path: Path) -> Iterator[bytes]:
-  """A flushed segment's bytes, decompressed frame after frame, a chunk of the file at a time.
-  ZstdError when a frame is damaged, or cut off by the end of the file."""
-  with open(path, "rb") as f:
-    dobj, pending = None, b""
-    while data := pending or f.read(SEAL_CHUNK):
-      dobj = dobj or zstd.ZstdDecompressor().decompressobj()
-      if out := dobj.decompress(data):
-        yield out
-      pending = b""
-      if dobj.eof:  # a frame ended inside this chunk: what follows it starts the next one
-        pending, dobj = dobj.unused_data, None
-    if dobj is not None:
-      raise zstd.ZstdError(f"{path}: its last frame is cut off")
 
 
 def main(argv: list[str] | None = None) -> int:

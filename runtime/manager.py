@@ -62,6 +62,16 @@ class RunFailed(Exception):
   """The run cannot go on (a configuration error of one daemon); the message is one line."""
 
 
+def proc_usage(pid: int) -> tuple[float, int, int] | None:
+  """A process's CPU seconds (user + system), resident bytes and open files, from /proc; None
+  when it is gone."""
+  try:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK, int(fields[21]) * PAGE_SIZE, len(os.listdir(f"/proc/{pid}/fd"))
+  except (OSError, IndexError, ValueError):
+    return None
+
+
 @dataclass
 class Managed:
   cfg: ProcessConfig
@@ -88,15 +98,8 @@ class Managed:
 
   def sample(self) -> None:
     """Its CPU time, resident memory and open files now (what a soak watches for leaks)."""
-    if self.proc is None:
-      return
-    try:
-      fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-      self.cpu_now = (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
-      self.memory_bytes = int(fields[21]) * PAGE_SIZE  # rss, in pages
-      self.open_files = len(os.listdir(f"/proc/{self.proc.pid}/fd"))
-    except (OSError, IndexError, ValueError):
-      pass
+    if self.proc is not None and (usage := proc_usage(self.proc.pid)) is not None:
+      self.cpu_now, self.memory_bytes, self.open_files = usage
 
   @property
   def cpu_seconds(self) -> float:

@@ -1,5 +1,6 @@
 """Long runs: a drive played lap after lap (`--laps`), and the soak that watches such a run for
 figures that rise (tools/bench/soak.py, tools/lib/trend.py)."""
+import argparse
 import os
 import threading
 from pathlib import Path
@@ -46,7 +47,7 @@ def events_of(run_dir: Path) -> dict[str, list]:
 
 @pytest.mark.process
 def test_laps_play_the_drive_again_with_frame_ids_and_times_going_on(tmp_path, synth_drive_10s, tiny_models):
-  p = __import__("argparse").ArgumentParser()
+  p = argparse.ArgumentParser()
   add_arguments(p)
   args = ["--drive", str(synth_drive_10s), "--supercombo", str(tiny_models["supercombo"]), "--deepdive",
           str(tiny_models["deepdive"]), "--lockstep", "--seconds", "3", "--quiet"]

@@ -25,13 +25,13 @@ from pathlib import Path
 from typing import Any
 
 from msgs.visionipc import SHM_DIR
+from runtime.manager import proc_usage
 from tools.bench.common import machine
 from tools.bench.repeat import cpu_times, cpu_use
 from tools.lib.argtypes import non_negative_float, positive_float
 from tools.lib.trend import judge
 
 SAMPLE_S = 5.0
-PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")
 # how much growth over the fitted windows matters, per kind of figure (in its unit)
 TOLERANCE = {"dropped_pct": 1.0, "overhead_p50_ms": 1.0, "overhead_p99_ms": 2.0, "rss_mb": 2.0, "open_files": 0.5,
              "shm_segments": 0.5, "cpu_pct": 2.0, "steal_pct": 1.0}
@@ -53,9 +53,9 @@ class Sampler:
     for p in self.out.rglob("rlog*"):
       with contextlib.suppress(FileNotFoundError):  # a flush renamed it meanwhile
         log_bytes += p.stat().st_size
+    _, memory, files = proc_usage(os.getpid())
     return {"t_ns": time.monotonic_ns(), "shm_segments": len(list(SHM_DIR.glob("dualpilot-*"))), "log_bytes": log_bytes,
-            "manager_rss_mb": int(Path("/proc/self/statm").read_text().split()[1]) * PAGE_SIZE / 2**20,
-            "manager_open_files": len(os.listdir("/proc/self/fd")), "cpu": cpu_times()}
+            "manager_rss_mb": memory / 2**20, "manager_open_files": files, "cpu": cpu_times()}
 
   def loop(self) -> None:
     while not self.stop.wait(SAMPLE_S):
