@@ -219,3 +219,5 @@ PROCS: list[ProcessConfig] = [
   ProcessConfig("can_replay", "runtime.can_replay", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True,
                 nice=-10, resume=lambda last_frame: ["--skip-late"]),
 ]
+# the model daemons: they read the frames and answer them; the stack is every other process
+MODEL_PROCS = frozenset(pc.name for pc in PROCS if pc.reads_frames and pc.publishes)

@@ -243,3 +243,30 @@ def test_alerts_and_engagement_are_counted_over_the_drive_and_apart_before_and_a
   counts = alert_counts(events, 5, 10)  # the drive's first frame at 5, its last at 10
   assert counts == {"drive": {"planStale": 1}, "before": {"canError": 1}, "after": {"canError": 1, "planStale": 1}}
   assert engaged_share(events, 5, 10) == pytest.approx(2 / 3)
+
+
+def _process_stats(t_s: float, cpu: dict[str, float]):
+  ev = _event("processStats", int(t_s * 1e9))
+  procs = ev.processStats.init("processes", len(cpu))
+  for p, (name, seconds) in zip(procs, cpu.items(), strict=True):
+    p.name, p.cpuSeconds = name, seconds
+  return ev
+
+
+def test_cpu_counts_only_while_the_drive_plays_and_the_stack_is_all_but_the_models():
+  from collections import defaultdict
+
+  from tools.report import process_stats, stack_cpu
+  events = defaultdict(list)
+  # loading took 5 s of controlsd's CPU and 9 s of the model's before the drive (10 s to 20 s)
+  events["processStats"] = [_process_stats(t, {"controlsd": c, "modeld_deepdive": m, "camerad": k})
+                            for t, c, m, k in ((1.0, 5.0, 9.0, 0.5), (10.5, 5.1, 9.4, 0.6), (19.5, 7.1, 13.9, 1.5),
+                                               (21.0, 7.5, 14.0, 1.6))]
+  procs = process_stats(events, int(10e9), int(20e9))
+  assert procs["controlsd"]["cpu_percent"] == pytest.approx(100 * 2.0 / 9.0)
+  assert procs["modeld_deepdive"]["cpu_percent"] == pytest.approx(100 * 4.5 / 9.0)
+  assert stack_cpu(procs) == pytest.approx(100 * (2.0 + 0.9) / 9.0)
+  # a drive too short for two samples: the whole run's CPU over the drive's length
+  short = process_stats(events, int(10e9), int(12e9))
+  assert short["controlsd"]["cpu_percent"] == pytest.approx(100 * 7.5 / 2.0)
+  assert stack_cpu({}) is None

@@ -19,7 +19,7 @@ import numpy as np
 
 from msgs.logreader import read_log
 from msgs.services import SERVICES
-from runtime.process_config import MODELS
+from runtime.process_config import MODEL_PROCS, MODELS
 from tools.lib.argtypes import run_folder
 from tools.lib.latency import HOPS, STAGES, frame_latencies, pct
 
@@ -99,17 +99,31 @@ def merge_stats(events: dict[str, list]) -> dict[str, Any]:
           "plan_age_ms": pct(p.planAgeNs / 1e6 for p in provenance)}
 
 
-def process_stats(events: dict[str, list], duration: float) -> dict[str, dict]:
-  """Each process's exit code, CPU share of one core over the drive, restarts and hangs."""
+def process_stats(events: dict[str, list], t_first: int, t_last: int) -> dict[str, dict]:
+  """Each process's exit code, CPU share of one core, restarts and hangs. The share is taken over
+  the drive: between the first and the last processStats sampled while it played, so that loading
+  (imports, models, a video decoded ahead) does not count. A drive too short for two samples
+  falls back to the whole run's CPU over the drive's length."""
   processes: dict[str, dict] = {}
   if events["managerState"]:
     for p in events["managerState"][-1].managerState.processes:
       processes[p.name] = {"exit_code": p.exitCode}
-  if events["processStats"]:
-    for p in events["processStats"][-1].processStats.processes:
-      processes.setdefault(p.name, {}).update(cpu_percent=100.0 * p.cpuSeconds / duration, restarts=p.restarts,
-                                              hangs=p.hangs)
+  stats = events["processStats"]
+  if stats:
+    during = [e for e in stats if t_first <= e.logMonoTime <= t_last]
+    first, last = (during[0], during[-1]) if len(during) >= 2 else (None, stats[-1])
+    seconds = (last.logMonoTime - first.logMonoTime) / 1e9 if first is not None else max((t_last - t_first) / 1e9, 1e-9)
+    before = {p.name: p.cpuSeconds for p in first.processStats.processes} if first is not None else {}
+    for p in last.processStats.processes:
+      processes.setdefault(p.name, {}).update(cpu_percent=100.0 * (p.cpuSeconds - before.get(p.name, 0.0)) / seconds,
+                                              restarts=p.restarts, hangs=p.hangs)
   return processes
+
+
+def stack_cpu(processes: dict[str, dict]) -> float | None:
+  """% of one core the processes other than the models took together (None without processStats)."""
+  shares = [p["cpu_percent"] for name, p in processes.items() if name not in MODEL_PROCS and "cpu_percent" in p]
+  return sum(shares) if shares else None
 
 
 def analyse(run_dir: Path) -> dict[str, Any]:
@@ -130,7 +144,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
   latency = frame_latencies(events, eof)
   settings = run_settings(run_dir)
   logged = logged_model(settings.get("drive"), events["modelV2Supercombo"])
-  processes = process_stats(events, duration)
+  processes = process_stats(events, t_first, t_last)
   provenance = [e.planProvenance for e in events["planProvenance"]]
   replay = events["cameraReplayState"][-1].cameraReplayState if events["cameraReplayState"] else None
   return {
@@ -150,6 +164,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
     "stack_overhead_ms": pct(latency.overhead),
     "stack_overhead_stages_ms": {stage: pct(v) for stage, v in latency.stages.items()},
     "processes": processes,
+    "stack_cpu_pct": stack_cpu(processes),
     "_timeline": {"eof": eof, "supercombo": sorted({e.modelV2Supercombo.frameId for e in events["modelV2Supercombo"]}),
                   "deepdive": sorted({e.deepdivePlan.frameId for e in events["deepdivePlan"]}),
                   "merged": [(p.frameId, str(p.source)) for p in provenance], "latency": latency.hops},
@@ -257,6 +272,8 @@ def summary_text(r: dict) -> str:
     for name, p in r["processes"].items():
       if "cpu_percent" in p:  # an openpilot log has managerState without dualpilot's processStats
         lines.append(f"  {name:<20}{p['cpu_percent']:>6.1f}%  {p['restarts']}")
+    if r.get("stack_cpu_pct") is not None:
+      lines.append(f"  {'the stack':<20}{r['stack_cpu_pct']:>6.1f}%     (every process but the models)")
   return "\n".join(lines)
 
 

@@ -57,9 +57,12 @@ def schedule(modes: list[str], repeat: int) -> list[tuple[str, int]]:
 
 def figures(report: dict, cpu: dict[str, float]) -> dict[str, Any]:
   """What one run contributes: the numbers compared across runs."""
-  out: dict[str, Any] = {**cpu, "same_frame_pct": None}
+  out: dict[str, Any] = {**cpu, "same_frame_pct": None, "stack_cpu_pct": report.get("stack_cpu_pct")}
   if report["merge"]["same_frame_fraction"] is not None:
     out["same_frame_pct"] = 100.0 * report["merge"]["same_frame_fraction"]
+  for name, p in report["processes"].items():  # each process's share of a core while the drive played
+    if "cpu_percent" in p:
+      out[f"cpu_{name}_pct"] = p["cpu_percent"]
   for name, m in report["models"].items():
     out[f"{name}_dropped_pct"] = m["dropped_pct"]
     out[f"{name}_execution_p50_ms"] = m["execution_ms"]["p50"] if m["execution_ms"] else None

@@ -16,12 +16,12 @@ import numpy as np
 
 from common.can import ECHO_BUS
 from msgs.logreader import read_log
-from runtime.process_config import PROCS
+from runtime.process_config import MODEL_PROCS, PROCS
 from tools.lib.latency import DROPPED, frame_latencies
 
 MARGIN_NS = 2_000_000_000  # a frame's answers and the echo of its command come well within this
 # each model (RunConfig's name for it) by the output its daemon publishes, from the process table
-MODEL_OUTPUTS = {pc.name.removeprefix("modeld_"): pc.publishes for pc in PROCS if pc.reads_frames and pc.publishes}
+MODEL_OUTPUTS = {pc.name.removeprefix("modeld_"): pc.publishes for pc in PROCS if pc.name in MODEL_PROCS}
 SERVICES = ("roadCameraState", "modelV2Supercombo", "deepdivePlan", "modelV2", "controlsTrace", "sendcan", "can",
             "canRecvTimes", "processStats")
 
