@@ -13,13 +13,14 @@ from common.hevc import display_order
 
 
 def yuv420p_to_nv12(frame: av.VideoFrame) -> tuple[np.ndarray, np.ndarray]:
-  planes = frame.to_ndarray(format="yuv420p")  # (H*3/2, W): Y, then U and V planes
+  """The decoder's yuv420p picture as NV12's two planes: Y, and U and V interleaved. Reads the
+  planes where the decoder left them (rows padded to their line size), copying each byte once."""
   h, w = frame.height, frame.width
-  y = planes[:h]
-  chroma = planes[h:].reshape(2, h // 2, w // 2)  # U plane, then V plane
-  u, v = chroma[0], chroma[1]
+  luma, cb, cr = frame.planes
+  y = np.frombuffer(luma, np.uint8).reshape(h, luma.line_size)[:, :w].copy()
   uv = np.empty((h // 2, w), np.uint8)
-  uv[:, 0::2], uv[:, 1::2] = u, v
+  uv[:, 0::2] = np.frombuffer(cb, np.uint8).reshape(h // 2, cb.line_size)[:, :w // 2]
+  uv[:, 1::2] = np.frombuffer(cr, np.uint8).reshape(h // 2, cr.line_size)[:, :w // 2]
   return y, uv
 
 

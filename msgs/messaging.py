@@ -150,51 +150,70 @@ def decode_event(dat: bytes, service: str | None = None) -> Any:
 
 
 _POINTER_KINDS = frozenset({"text", "data", "list", "struct", "anyPointer"})
-# per struct schema: (name, is a union member, kind) of its pointer fields, kind being "leaf"
-# (text, data, a list of values), "struct" or "structs" (read what they point to in turn)
-_pointer_fields_cache: dict[int, list[tuple[str, bool, str]]] = {}
 
 
-def _pointer_fields(schema: Any) -> list[tuple[str, bool, str]]:
-  node = schema.node
-  cached = _pointer_fields_cache.get(node.id)
-  if cached is None:
-    cached = []
-    for f in node.struct.fields:
+class _Walk:
+  """How to read every pointer of one struct type: per pointer field (name, is a union member,
+  kind, the walk of what it points to), kind being "leaf" (text, data, a list of values), "struct"
+  or "structs". The walk of a field's struct type is learnt from the first one read, so a
+  message's walk asks capnp for no schema after its first time."""
+  __slots__ = ("fields", "union", "leaf_names")
+
+  def __init__(self, schema: Any):
+    self.fields: list[list] = []
+    for f in schema.node.struct.fields:
       member = f.discriminantValue != 0xFFFF
       if f.which() == "group":
-        cached.append((f.name, member, "struct"))
+        self.fields.append([f.name, member, "struct", None])
       elif (kind := f.slot.type.which()) in _POINTER_KINDS:
         element = f.slot.type.list.elementType.which() if kind == "list" else ""
         if element == "list":
           raise NotImplementedError(f"{schema.node.displayName}.{f.name}: lists of lists are not validated")
-        cached.append((f.name, member, "struct" if kind == "struct" else "structs" if element == "struct" else "leaf"))
-    _pointer_fields_cache[node.id] = cached
-  return cached
+        self.fields.append([f.name, member, "struct" if kind == "struct" else "structs" if element == "struct" else "leaf",
+                            None])
+    self.union = any(member for _, member, _, _ in self.fields)
+    # a struct of blobs and value lists only (e.g. CanData): a list of them is read blob by blob
+    self.leaf_names = [name for name, member, kind, _ in self.fields] \
+        if all(kind == "leaf" and not member for _, member, kind, _ in self.fields) else None
 
 
-def touch_pointers(reader: Any) -> None:
+_walks: dict[int, _Walk] = {}  # per struct schema's node id: the top-level types (Event) only
+
+
+def _walk_of(schema: Any) -> _Walk:
+  node_id = schema.node.id
+  walk = _walks.get(node_id)
+  if walk is None:
+    walk = _walks[node_id] = _Walk(schema)
+  return walk
+
+
+def touch_pointers(reader: Any, walk: _Walk | None = None) -> None:
   """Read every pointer of a message once: capnp checks each one's bounds, and charges each list
   against the traversal limit, when it is read; afterwards no field read can raise. (pycapnp's
   total_size and as_builder walk in C++ but abort the process on a bad pointer.)"""
-  fields = _pointer_fields(reader.schema)
-  active = reader.which() if any(member for _, member, _ in fields) else None
-  for name, member, kind in fields:
+  walk = walk or _walk_of(reader.schema)
+  active = reader.which() if walk.union else None
+  for entry in walk.fields:
+    name, member, kind, inner = entry
     if member and name != active:
       continue
     value = getattr(reader, name)
     if kind == "struct":
-      touch_pointers(value)
+      if inner is None:
+        inner = entry[3] = _Walk(value.schema)
+      touch_pointers(value, inner)
     elif kind == "structs" and len(value):
-      inner = _pointer_fields(value[0].schema)
-      if all(k == "leaf" and not m for _, m, k in inner):  # e.g. CanData: read its blobs directly
-        names = [n for n, _, _ in inner]
+      if inner is None:
+        inner = entry[3] = _Walk(value[0].schema)
+      if inner.leaf_names is not None:
+        names = inner.leaf_names
         for element in value:
           for n in names:
             getattr(element, n)
       else:
         for element in value:
-          touch_pointers(element)
+          touch_pointers(element, inner)
 
 
 def message_length(buf: bytes | memoryview, pos: int) -> int | None:

@@ -40,6 +40,7 @@ from runtime.lib.route import Route, open_drive
 DAEMON = "camerad"
 STREAM = "road"
 DRAIN_TIMEOUT_S = 5.0  # the decoder thread's last frame, when the replay stops early
+AHEAD_SHARE = 0.25  # realtime decodes the drive ahead when its frames take at most this share of the memory available
 
 LapFrame = tuple[int, float, VideoFrame]  # (frame id, drive time, the frame)
 
@@ -60,6 +61,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--laps", type=int, default=1, help="play it this many times over, frame ids and times going on")
   p.add_argument("--first-frame", type=int, default=0, help="resume here (a restart after a crash or hang): frames "
                  "before it were published by the previous camerad; realtime skips what the restart made late")
+  p.add_argument("--decode-ahead-mb", type=float, default=None,
+                 help="realtime: decode the drive before it starts when its frames take at most this many MB "
+                 "(default: a quarter of the memory available; 0: never, decode as it plays)")
   p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the subscribers of the frames")
   p.add_argument("--subscribers", type=int, default=1, help="how many subscribers of roadCameraBuffer to wait for")
   p.add_argument("--can-subscribers", type=int, default=1, help="lockstep: how many subscribers of `can` to wait for")
@@ -70,11 +74,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   return p.parse_args(argv)
 
 
-def prefetched(frames: Iterator[LapFrame], depth: int = 2) -> Iterator[LapFrame]:
+def prefetched(frames: Iterator, depth: int = 2) -> Iterator:
   """The frames decoded ahead in a thread (PyAV decodes without the GIL): in lockstep frame N+1 is
   ready when the models finish N, instead of being decoded after. The decoder stands for the
   camera's sensor, not for camerad: it gives up camerad's realtime priority (for itself and the
-  codec threads it starts), so that decoding ahead never preempts the models or controlsd."""
+  codec threads it starts), so that decoding ahead never preempts the models or controlsd. `depth`
+  0: no bound (the whole drive, before it plays)."""
   ready: queue.Queue = queue.Queue(maxsize=depth)
   end, stop = object(), threading.Event()
 
@@ -103,6 +108,18 @@ def prefetched(frames: Iterator[LapFrame], depth: int = 2) -> Iterator[LapFrame]
         item = ready.get(timeout=DRAIN_TIMEOUT_S)
 
 
+def memory_available() -> int:
+  """Bytes of memory the kernel says are available without swapping (0 when it cannot say)."""
+  try:
+    with open("/proc/meminfo") as f:
+      for line in f:
+        if line.startswith("MemAvailable:"):
+          return int(line.split()[1]) * 1024
+  except (OSError, ValueError, IndexError):
+    pass
+  return 0
+
+
 class Replay:
   def __init__(self, seg: Segment | Route, args: argparse.Namespace):
     self.seg, self.args = seg, args
@@ -112,6 +129,7 @@ class Replay:
     self.frames_per_lap = self.last - self.origin
     self.first = max(self.origin, args.first_frame)  # the drive's schedule still starts at `origin`
     self.late = 0  # realtime frames a restart made too late to show
+    self.truncated = False  # the video has frames beyond the drive's frame times: the replay stopped there
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
     self.pm = PubMaster(["roadCameraBuffer", "roadCameraState", "cameraReplayState", "liveCalibration"])
     self.calibrations = list(seg.calibrations)
@@ -217,7 +235,9 @@ class Replay:
     next_state = time.monotonic() + 1.0
     if self.log_can is not None:
       self.log_can.seek(self.drive_time(self.first))
-    for fid, t_frame, frame in prefetched(self.lap_frames()):
+    held = self.decode_ahead()
+    frames = self.lap_frames(held) if held is not None else prefetched(self.lap_frames(None))
+    for fid, t_frame, frame in frames:
       if not self.t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
         self.t0_mono = wait_for_start(self.args.sync_file, "camerad")
         if self.log_can is not None and not self.args.lockstep:
@@ -239,18 +259,50 @@ class Replay:
     lap, k = divmod(fid - self.origin, self.frames_per_lap)
     return float(self.seg.frame_times[self.origin + k]) + lap * self.lap_s
 
-  def lap_frames(self) -> Iterator[LapFrame]:
-    """Every frame to play from `first` on, lap after lap, with its frame id and drive time."""
+  def span_frames(self, skip: int = 0) -> Iterator[VideoFrame]:
+    """The played span's frames from `skip` frames into it, decoded from the video."""
+    times = self.seg.frame_times
+    for frame in self.seg.frames(start=self.origin + skip):
+      if frame.index >= self.last:
+        return
+      if frame.index >= len(times):
+        self.errors.append(f"frame {frame.index}: beyond global_pose/frame_times ({len(times)} frames); stopping")
+        self.truncated = True
+        return
+      yield frame
+
+  def decode_ahead(self) -> list[VideoFrame] | None:
+    """Realtime: the whole span decoded before the drive starts, when it fits in AHEAD_SHARE of the
+    memory available. The video's decoding stands for the camera's sensor, not the device's CPU:
+    done ahead, it no longer competes with the stack, and every lap reuses it. None (decoded as it
+    plays) in lockstep, on a restart, or when it does not fit."""
+    if self.args.lockstep or self.args.first_frame:
+      return None
+    need = self.frames_per_lap * FULL_W * FULL_H * 3 // 2
+    limit = AHEAD_SHARE * memory_available() if self.args.decode_ahead_mb is None else self.args.decode_ahead_mb * 2**20
+    if need > limit:
+      if self.args.decode_ahead_mb != 0:
+        print(f"{DAEMON}: the drive's {self.frames_per_lap} frames ({need >> 20} MB) are decoded as they play: "
+              f"decoded ahead, they would take more than {AHEAD_SHARE:.0%} of the memory available", file=sys.stderr)
+      return None
+    t0 = time.monotonic()
+    held = list(prefetched(self.span_frames(), depth=0))  # in the decoder's thread, off realtime
+    print(f"{DAEMON}: decoded {len(held)} frames ahead in {time.monotonic() - t0:.1f} s ({need >> 20} MB at most)",
+          file=sys.stderr)
+    return held
+
+  def lap_frames(self, held: list[VideoFrame] | None) -> Iterator[LapFrame]:
+    """Every frame to play from `first` on, lap after lap, with its frame id and drive time: the
+    frames decoded ahead (`held`), or else decoded lap by lap."""
     times = self.seg.frame_times
     first_lap, skip = divmod(self.first - self.origin, self.frames_per_lap)
     for lap in range(first_lap, self.args.laps):
-      for frame in self.seg.frames(start=self.origin + (skip if lap == first_lap else 0)):
-        if frame.index >= self.last:
-          break
-        if frame.index >= len(times):
-          self.errors.append(f"frame {frame.index}: beyond global_pose/frame_times ({len(times)} frames); stopping")
-          return
+      start = skip if lap == first_lap else 0
+      frames = self.span_frames(start) if held is None else (f for f in held if f.index >= self.origin + start)
+      for frame in frames:
         yield frame.index + lap * self.frames_per_lap, float(times[frame.index]) + lap * self.lap_s, frame
+      if self.truncated:
+        return
 
   def play(self, frame: VideoFrame, fid: int, t_frame: float, can_pm: PubMaster | None) -> bool:
     """Frame `fid` at its drive time: paced (realtime) or after its CAN (lockstep), into the ring

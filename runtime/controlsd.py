@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from car.faults import SteerFault, SteerInjector
-from car.interface import DEFAULT_CAR, CarControl, CarError, CarInterface, fill_car_state
-from common.can import is_echo
+from car.interface import DEFAULT_CAR, CanFrame, CarControl, CarError, CarInterface, fill_car_state
+from common.can import ECHO_BUS
 from common.constants import LOCKSTEP_MODEL_LATENCY
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller, sub_sock
 from runtime.lib.controls import (
@@ -126,6 +126,16 @@ class LockstepFeed:
     return ev, newest
 
 
+def car_frames(can) -> list[CanFrame]:
+  """The car's own frames of a `can` event, the panda's echoes left out (one pass: each field of
+  a capnp frame is read once)."""
+  frames = []
+  for f in can:
+    if (src := f.src) < ECHO_BUS:
+      frames.append((f.address, bytes(f.dat), src))
+  return frames
+
+
 @dataclass
 class Step:
   """What one control step decided, to be published."""
@@ -169,6 +179,8 @@ class Controlsd:
     self.start: float | None = None  # s, the first step's time
     self.initialized = False  # its inputs have held once (see alerts)
     self.first_can: float | None = None  # s, when the car's CAN first came
+    self.plan_key: tuple[int, int] | None = None  # (logMonoTime, frameId) of the modelV2 `plan` is of
+    self.plan: Plan | None = None  # its plan, parsed once: the steps between two plans reuse it
 
   def read_can(self) -> None:
     """Parse the car's CAN that came (live, also while waiting for the tick: a plan's step then
@@ -176,8 +188,7 @@ class Controlsd:
     events, bad = drain_sock(self.can_sock, "can")
     self.malformed += bad
     for ev in events:  # every batch, in order: the parsers judge counters and timing per message
-      frames = [(f.address, bytes(f.dat), f.src) for f in ev.can if not is_echo(f.src)]
-      self.cs = self.car.update(ev.logMonoTime, frames)
+      self.cs = self.car.update(ev.logMonoTime, car_frames(ev.can))
       self.last_can_time, self.last_can_mono = time.monotonic(), ev.logMonoTime
 
   def car_state(self):
@@ -247,20 +258,26 @@ class Controlsd:
   def step_lockstep(self, can_event, md_event) -> None:
     """One step at drive time `can_event.logMonoTime`, with its CAN and the plan due by then."""
     t_start = time.perf_counter()
-    frames = [(f.address, bytes(f.dat), f.src) for f in can_event.can if not is_echo(f.src)]
-    cs = self.car.update(can_event.logMonoTime, frames)
+    cs = self.car.update(can_event.logMonoTime, car_frames(can_event.can))
     self.last_can_mono = can_event.logMonoTime
     md = md_event.modelV2 if md_event is not None else None
     self.control(cs, md, md_event is not None and md_event.valid, md_event.logMonoTime if md_event is not None else 0,
                  can_event.logMonoTime, 0.0, t_start)
+
+  def plan_of(self, md, model_mono: int) -> Plan | None:
+    """The plan of modelV2 `md`, parsed when it is new (at 20 Hz), not at every 100 Hz step."""
+    key = (model_mono, md.frameId)
+    if key != self.plan_key:
+      self.plan_key, self.plan = key, Plan.from_model(md)
+    return self.plan
 
   def control(self, cs, md, md_valid: bool, model_mono: int, now_ns: int, lag_ms: float, t_start: float) -> None:
     """The step itself, the same live and in lockstep: car state `cs`, the plan `md` (None: none
     fresh) at time `now_ns` -> commands, published."""
     now = now_ns / 1e9
     self.start = now if self.start is None else self.start
-    plan = Plan.from_model(md) if md is not None else None
-    finite = plan is None or plan.finite()
+    plan = self.plan_of(md, model_mono) if md is not None else None
+    finite = plan is None or plan.finite
     if not finite:
       plan = None
     v_ego = cs.vEgo

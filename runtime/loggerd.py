@@ -36,6 +36,7 @@ FINAL_DRAIN_S = 2.0  # ... or after this long
 MAX_BUFFER_BYTES = 512 << 20  # events kept in memory while the disk refuses them; beyond, the oldest go
 COMPRESSION = {"level": 3, "write_checksum": True}
 SEAL_CHUNK = 1 << 20  # bytes a seal decompresses at a time
+BATCH_S = 0.01  # after a wake-up loggerd rests this long: the messages of 10 ms are taken together
 
 
 def next_free_index(out: Path, route: str) -> int:
@@ -218,9 +219,13 @@ def main(argv: list[str] | None = None) -> int:
   beat = 0.0
   try:
     while True:
-      for sock, _ in inputs.poll(100):
+      ready = inputs.poll(100)
+      woke = time.monotonic()
+      for sock, _ in ready:
         record(sock)
       logger.tick()
+      if ready:  # one wake-up per batch, not per message: the sockets queue what comes meanwhile
+        time.sleep(max(0.0, woke + BATCH_S - time.monotonic()))
       if (now := time.monotonic()) - beat >= BEAT_S:
         heartbeat(DAEMON)
         beat = now

@@ -68,6 +68,20 @@ def test_realtime_paces_at_20hz(synth_drive_10s):
   assert abs(rate - 20.0) / 20.0 < 0.01, rate
 
 
+@pytest.mark.parametrize("ahead", ["default", "0"])
+def test_realtime_decodes_the_drive_ahead_when_it_fits_and_plays_the_same_frames(synth_drive_10s, ahead):
+  """By default the span is decoded before it plays (the camera's decoding is not the stack's
+  CPU); --decode-ahead-mb 0 decodes as it plays. Both play every frame of the span, intact, in
+  order, on two laps."""
+  extra = [] if ahead == "default" else ["--decode-ahead-mb", ahead]
+  p = _camerad(synth_drive_10s, "--speed", "4", "--start", "1", "--seconds", "2", "--laps", "2", *extra)
+  frames, _, intact, state, rc = _collect(p)
+  err = p.stderr.read()
+  assert rc == 0 and state.done and state.framesSent == 80
+  assert frames == list(range(20, 100)) and intact == 80
+  assert ("decoded 40 frames ahead" in err) == (ahead == "default"), err
+
+
 def test_realtime_speed_and_window(synth_drive_10s):
   p = _camerad(synth_drive_10s, "--speed", "2", "--start", "2", "--seconds", "4")
   frames, t, _, _, rc = _collect(p)
@@ -115,7 +129,8 @@ def test_realtime_camerad_keeps_its_decoder_threads_off_realtime(synth_drive_10s
   """Started SCHED_FIFO as the manager starts it, camerad publishes from a realtime thread while
   the decoder (the emulated sensor) and the codec threads it starts run SCHED_OTHER: decoding ahead
   must never preempt the models' frame handling."""
-  p = subprocess.Popen([sys.executable, "-m", "runtime.camerad", "--drive", str(synth_drive_10s), "--wait-subscriber", "0"],
+  p = subprocess.Popen([sys.executable, "-m", "runtime.camerad", "--drive", str(synth_drive_10s), "--wait-subscriber", "0",
+                        "--decode-ahead-mb", "0"],  # decoded as it plays: the decoder thread is there
                        cwd=REPO, stderr=subprocess.PIPE, text=True,
                        preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(53)))
   try:

@@ -7,6 +7,7 @@ right). Commands follow openpilot: positive curvature, torque and steering angle
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -33,6 +34,11 @@ LAT_SMOOTH_TIME = 0.2    # s, openpilot 0.8.10 adds it to steerActuatorDelay for
 MIN_LONG_DELAY = 0.15    # s
 
 
+def clip(x: float, lo: float, hi: float) -> float:
+  """np.clip of one float (NaN stays NaN), without numpy's cost per call: controlsd clips 7 a step."""
+  return min(max(x, lo), hi)
+
+
 def lateral_delay(steer_actuator_delay: float) -> float:
   return steer_actuator_delay + LAT_SMOOTH_TIME
 
@@ -55,6 +61,17 @@ class Plan:
   lane_change_prob: float = 0.0
   dist: np.ndarray | None = None  # m from the car of each point (|position|): the path by distance
 
+  @cached_property
+  def vel_slope(self) -> np.ndarray:
+    """The slope of the plan's velocity over its time axis: 0.8.10's acceleration (see desired_accel)."""
+    return np.gradient(self.vel_x, T_IDXS)
+
+  @cached_property
+  def dist_along(self) -> np.ndarray:
+    """The path's distance from the car, never decreasing: the axis the heading is read on."""
+    return np.maximum.accumulate(self.dist)
+
+  @cached_property
   def finite(self) -> bool:
     """A model that produced NaN or inf gives no plan to act on (controlsd alerts, never crashes)."""
     arrays = (self.yaw, self.yaw_rate, self.vel_x, self.acc_x)
@@ -88,12 +105,12 @@ def desired_curvature(plan: Plan, v_ego: float, delay: float, prev: float) -> fl
   else:  # openpilot's lateral planner follows the path by distance at the car's own speed
     # (heading_pts = interp(v_ego * t, |path_xyz|, plan_yaw)), so a plan that is wrong about the
     # speed still steers along its path; the curvature now is the path's, its yaw rate per metre
-    psi = -np.interp(v * delay, np.maximum.accumulate(plan.dist), plan.yaw)
+    psi = -np.interp(v * delay, plan.dist_along, plan.yaw)
     current = -plan.yaw_rate[0] / max(float(plan.vel_x[0]), MIN_SPEED)
   desired = 2.0 * psi / (v * delay) - current
   max_curvature = MAX_LAT_ACCEL / v**2
   max_step = MAX_LAT_JERK / v**2 * DT_CTRL
-  return float(np.clip(np.clip(desired, prev - max_step, prev + max_step), -max_curvature, max_curvature))
+  return clip(clip(float(desired), prev - max_step, prev + max_step), -max_curvature, max_curvature)
 
 
 @dataclass
@@ -117,9 +134,9 @@ class LatControlTorque:
     actual_curvature = np.radians(steering_angle_deg) / (self.steer_ratio * self.wheelbase)
     desired_lat = curvature * v_ego**2
     error = (curvature - actual_curvature) * v_ego**2
-    self.integral = float(np.clip(self.integral + error * DT_CTRL, -2.0, 2.0))
+    self.integral = clip(float(self.integral + error * DT_CTRL), -2.0, 2.0)
     torque = (desired_lat + self.kp * error + self.ki * self.integral) / self.lat_accel_factor
-    return float(np.clip(torque, -1.0, 1.0))
+    return clip(float(torque), -1.0, 1.0)
 
 
 def desired_accel(plan: Plan, v_ego: float, delay: float, model_accel: bool = False) -> float:
@@ -127,12 +144,12 @@ def desired_accel(plan: Plan, v_ego: float, delay: float, model_accel: bool = Fa
   keeping a time gap to the lead when there is one. As in openpilot 0.8.10, the model's
   acceleration output is not used (0.8.10 never published it): the acceleration is the slope of
   the plan's velocity; `model_accel` uses the model's own instead."""
-  acc = plan.acc_x if model_accel else np.gradient(plan.vel_x, T_IDXS)
+  acc = plan.acc_x if model_accel else plan.vel_slope
   a = float(np.interp(delay, T_IDXS, acc) + 0.3 * (np.interp(delay, T_IDXS, plan.vel_x) - v_ego))
   if plan.lead_prob > LEAD_PROB:
     gap_error = plan.lead_x - (STOP_DISTANCE + FOLLOW_TIME * v_ego)
     a = min(a, 0.2 * gap_error + 0.6 * (plan.lead_v - v_ego))
-  return float(np.clip(a, ACCEL_MIN, ACCEL_MAX))
+  return clip(float(a), ACCEL_MIN, ACCEL_MAX)
 
 
 def forward_collision_warning(plan: Plan, v_ego: float) -> bool:
