@@ -100,10 +100,11 @@ def merge_stats(events: dict[str, list]) -> dict[str, Any]:
 
 
 def process_stats(events: dict[str, list], t_first: int, t_last: int) -> dict[str, dict]:
-  """Each process's exit code, CPU share of one core, restarts and hangs. The share is taken over
-  the drive: between the first and the last processStats sampled while it played, so that loading
-  (imports, models, a video decoded ahead) does not count. A drive too short for two samples
-  falls back to the whole run's CPU over the drive's length."""
+  """Each process's exit code, CPU share of one core, restarts and hangs. The share is taken
+  between two processStats: the first and the last sampled while the drive played, so that loading
+  (imports, models, a video decoded ahead) does not count. Without two of those (a lockstep drive
+  is on its own clock, a realtime one may be shorter than two samples) it is the first and last of
+  the run, loading included; with a single sample, that sample over the drive's length."""
   processes: dict[str, dict] = {}
   if events["managerState"]:
     for p in events["managerState"][-1].managerState.processes:
@@ -111,9 +112,11 @@ def process_stats(events: dict[str, list], t_first: int, t_last: int) -> dict[st
   stats = events["processStats"]
   if stats:
     during = [e for e in stats if t_first <= e.logMonoTime <= t_last]
-    first, last = (during[0], during[-1]) if len(during) >= 2 else (None, stats[-1])
-    seconds = (last.logMonoTime - first.logMonoTime) / 1e9 if first is not None else max((t_last - t_first) / 1e9, 1e-9)
-    before = {p.name: p.cpuSeconds for p in first.processStats.processes} if first is not None else {}
+    first, last = (during[0], during[-1]) if len(during) >= 2 else (stats[0], stats[-1])
+    if first is last:
+      before, seconds = {}, max((t_last - t_first) / 1e9, 1e-9)
+    else:
+      before, seconds = {p.name: p.cpuSeconds for p in first.processStats.processes}, (last.logMonoTime - first.logMonoTime) / 1e9
     for p in last.processStats.processes:
       processes.setdefault(p.name, {}).update(cpu_percent=100.0 * (p.cpuSeconds - before.get(p.name, 0.0)) / seconds,
                                               restarts=p.restarts, hangs=p.hangs)
