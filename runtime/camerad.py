@@ -282,8 +282,8 @@ class Replay:
     limit = AHEAD_SHARE * memory_available() if self.args.decode_ahead_mb is None else self.args.decode_ahead_mb * 2**20
     if need > limit:
       if self.args.decode_ahead_mb != 0:
-        print(f"{DAEMON}: the drive's {self.frames_per_lap} frames ({need >> 20} MB) are decoded as they play: "
-              f"decoded ahead, they would take more than {AHEAD_SHARE:.0%} of the memory available", file=sys.stderr)
+        print(f"{DAEMON}: the drive's {self.frames_per_lap} frames are decoded as they play: {need >> 20} MB "
+              f"is more than the {int(limit) >> 20} MB allowed (--decode-ahead-mb)", file=sys.stderr)
       return None
     t0 = time.monotonic()
     held = list(prefetched(self.span_frames(), depth=0))  # in the decoder's thread, off realtime

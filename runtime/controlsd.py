@@ -23,7 +23,7 @@ from typing import Any
 
 from car.faults import SteerFault, SteerInjector
 from car.interface import DEFAULT_CAR, CanFrame, CarControl, CarError, CarInterface, fill_car_state
-from common.can import ECHO_BUS
+from common.can import is_echo
 from common.constants import LOCKSTEP_MODEL_LATENCY
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller, sub_sock
 from runtime.lib.controls import (
@@ -131,7 +131,7 @@ def car_frames(can) -> list[CanFrame]:
   a capnp frame is read once)."""
   frames = []
   for f in can:
-    if (src := f.src) < ECHO_BUS:
+    if not is_echo(src := f.src):
       frames.append((f.address, bytes(f.dat), src))
   return frames
 
