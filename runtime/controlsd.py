@@ -277,7 +277,7 @@ class Controlsd:
     now = now_ns / 1e9
     self.start = now if self.start is None else self.start
     plan = self.plan_of(md, model_mono) if md is not None else None
-    finite = plan is None or plan.finite
+    finite = plan is None or plan.finite()
     if not finite:
       plan = None
     v_ego = cs.vEgo

@@ -71,7 +71,6 @@ class Plan:
     """The path's distance from the car, never decreasing: the axis the heading is read on."""
     return np.maximum.accumulate(self.dist)
 
-  @cached_property
   def finite(self) -> bool:
     """A model that produced NaN or inf gives no plan to act on (controlsd alerts, never crashes)."""
     arrays = (self.yaw, self.yaw_rate, self.vel_x, self.acc_x)
