@@ -188,6 +188,25 @@ def test_a_nudged_drive_turns_off_its_heading_and_returns_each_time():
       assert abs(e[np.searchsorted(t, tk + back + 0.05)]) < 1e-9
 
 
+def test_a_jumping_drive_is_put_elsewhere_in_its_lane_and_returns_each_time():
+  from tools.sim.drives import FPS, jumps, lateral_path
+  spec = DriveSpec(seed=6, seconds=30, speed=25.0, min_radius=0.0, start_s=0.0, offset=0.0, heading=0.0, return_s=1.0,
+                   return_min=0.8, return_max=1.5, jump_every=2.5, jump_offset=1.5, jump_heading=float(np.radians(4.0)))
+  t = np.arange(30 * FPS * 10 + 1) / (FPS * 10)
+  e = lateral_path(spec, t)
+  moves = jumps(spec, 30.0)
+  assert 6 <= len(moves) <= 16 and not lateral_path(DriveSpec(**{**spec.__dict__, "jump_every": 0.0}), t).any()
+  assert np.all(np.diff([m[0] for m in moves]) >= spec.return_max + 0.25 - 1e-9)  # back before the next one
+  assert max(abs(m[1]) for m in moves) > 0.5
+  for tk, left, heading, back in moves:
+    k = int(np.searchsorted(t, tk))
+    assert e[k] == pytest.approx(left) and abs(left) <= 1.5 and abs(heading) <= np.radians(4.0)
+    assert (e[k + 1] - e[k]) / (t[k + 1] - t[k]) == pytest.approx(25.0 * np.sin(heading), abs=0.05)
+    assert abs(e[np.searchsorted(t, tk + back + 0.05)]) < 1e-9
+  poses = drive_poses(spec, straight(1000), 600)  # each piece has its own tangent: no spike where it jumps
+  assert np.all(np.abs(np.degrees(poses.yaw)) < 10.0)
+
+
 def test_the_recovery_label_from_global_pose_returns_to_the_lane_centre(drives: Path, tmp_path):
   from tools.sim.drives import make_drive
   from tools.synth_drive import DEFAULT_DRIVE

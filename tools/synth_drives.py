@@ -28,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                  "long, its labels the way back from each place (default 0: it holds the centre)")
   p.add_argument("--kicks", type=float, default=0.0, metavar="SECONDS", help="nudge each car off its heading this often "
                  "on average, each time to return to the centre (default 0: never)")
+  p.add_argument("--jumps", type=float, default=0.0, metavar="SECONDS", help="put each car elsewhere in its lane this often "
+                 "on average, up to --max-offset and --max-heading off, each time to return (default 0: never)")
   p.add_argument("--returns", type=float, nargs=2, default=(1.5, 3.5), metavar=("MIN", "MAX"),
                  help="s: how quickly a car is back on the centre after its start and each nudge (default 1.5 3.5)")
   p.add_argument("--workers", type=int, default=2, help="drives rendered at once")
@@ -36,12 +38,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--quiet", action="store_true")
 
 
-def _one(job: tuple[Path, int, float, bool, float | None, float, float, float, float, float, tuple[float, float]]) -> str:
+def _one(job: tuple[Path, int, float, bool, float | None, float, float, float, float, float, tuple[float, float], float]) -> str:
   from tools.sim.drives import make_drive
   from tools.synth_drive import DEFAULT_DRIVE
-  out, seed, seconds, default_look, speed, recover, max_offset, max_heading, wander, kicks, returns = job
+  out, seed, seconds, default_look, speed, recover, max_offset, max_heading, wander, kicks, returns, jumps = job
   make_drive(out, seed, seconds, DEFAULT_DRIVE, default_look, speed=speed, recover=recover, max_offset=max_offset,
-             max_heading=max_heading, wander=wander, kick_every=kicks, returns=returns)
+             max_heading=max_heading, wander=wander, kick_every=kicks, returns=returns, jump_every=jumps)
   return out.name
 
 
@@ -52,15 +54,15 @@ def run(args: argparse.Namespace) -> int:
   if not 0 < args.returns[0] <= args.returns[1]:
     print("synth-drives: --returns MIN MAX needs 0 < MIN <= MAX (s)", file=sys.stderr)
     return 1
-  if args.wander < 0 or args.kicks < 0:
-    print("synth-drives: --wander and --kicks must be 0 or more", file=sys.stderr)
+  if args.wander < 0 or args.kicks < 0 or args.jumps < 0:
+    print("synth-drives: --wander, --kicks and --jumps must be 0 or more", file=sys.stderr)
     return 1
   if args.seconds > 30.0:
     print("synth-drives: --seconds is at most 30 (the bundled drive's CAN and clock)", file=sys.stderr)
     return 1
   args.out.mkdir(parents=True, exist_ok=True)
   jobs = [(args.out / f"drive-{args.seed + k:05d}", args.seed + k, args.seconds, args.default_look, args.speed, args.recover,
-           args.max_offset, args.max_heading, args.wander, args.kicks, tuple(args.returns)) for k in range(args.count)]
+           args.max_offset, args.max_heading, args.wander, args.kicks, tuple(args.returns), args.jumps) for k in range(args.count)]
   done: list[str] = []
   t0 = time.monotonic()
   with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:

@@ -43,17 +43,21 @@ class DriveSpec:
   kick_every: float = 0.0   # s between the nudges that turn the car off its path, on average; 0: none
   return_min: float = 1.5   # s: the quickest way back to the centre (after the start and each nudge) ...
   return_max: float = 3.5   # ... and the slowest
+  jump_every: float = 0.0   # s between the moves that put the car elsewhere in its lane, on average; 0: none
+  jump_offset: float = 0.0  # m: the furthest off centre a move puts it ...
+  jump_heading: float = 0.0  # rad: ... and off the road's heading
 
   @classmethod
   def random(cls, seed: int, seconds: float, recover: float = 0.75, speed: float | None = None,
              max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0,
-             kick_every: float = 0.0, returns: tuple[float, float] = (1.5, 3.5)) -> DriveSpec:
+             kick_every: float = 0.0, returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0) -> DriveSpec:
     """A drive of this seed: speed 15-33 m/s (unless given), bends down to 250 m radius (a
     straight road one time in seven), and with probability `recover` a start up to `max_offset`
     m off centre and `max_heading` degrees off the road's heading, back within `returns` s. With
     `wander`, the car then drifts about the centre all drive long (`wander_path`), turning back
     within 4-8 s. With `kick_every`, it is nudged off its heading that often and each time
-    returns again (`kicks`)."""
+    returns again (`kicks`). With `jump_every`, it is put elsewhere in its lane that often, as
+    far off as a start may be, and returns from there (`jumps`)."""
     rng = np.random.default_rng(seed)
     off = rng.random() < recover
     drawn = float(rng.uniform(15.0, 33.0))
@@ -64,7 +68,8 @@ class DriveSpec:
                heading=float(np.radians(rng.uniform(-max_heading, max_heading))) if off else 0.0,
                return_s=float(rng.uniform(*returns)),
                wander=float(wander), wander_rate=float(2 * np.pi / rng.uniform(4.0, 8.0)), kick_every=float(kick_every),
-               return_min=float(returns[0]), return_max=float(returns[1]))
+               return_min=float(returns[0]), return_max=float(returns[1]), jump_every=float(jump_every),
+               jump_offset=float(max_offset), jump_heading=float(np.radians(max_heading)))
 
   def road(self, look: Look) -> Road:
     length = self.start_s + self.speed * self.seconds + 500.0
@@ -139,20 +144,47 @@ def kicks(spec: DriveSpec, seconds: float) -> list[tuple[float, float, float]]:
   return out
 
 
+def jumps(spec: DriveSpec, seconds: float) -> list[tuple[float, float, float, float]]:
+  """(time s, m left of the centre, rad off the road's heading, s to return) of each move that
+  puts the car elsewhere in its lane: the view shifts openpilot's training makes of real drives,
+  here drawn. Each comes once the car is back from the last one (at least `return_max` s
+  later), about `jump_every` s apart, up to `jump_offset` m and `jump_heading` rad either way."""
+  rng = np.random.default_rng([spec.seed, 4])
+  out, t = [], 0.0
+  while spec.jump_every > 0:
+    t += max(spec.return_max + 0.25, float(rng.uniform(0.6, 1.4)) * spec.jump_every)
+    if t >= seconds - 1.0:  # a piece of path after it, long enough to have a heading
+      break
+    out.append((t, float(rng.uniform(-spec.jump_offset, spec.jump_offset)),
+                float(rng.uniform(-spec.jump_heading, spec.jump_heading)), float(rng.uniform(spec.return_min, spec.return_max))))
+  return out
+
+
 def lateral_path(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
   """m left of the centre at times t (increasing from 0): the minimum-jerk return from the start's
   offset and heading; at each nudge the car's heading turns and a new return starts from where
-  it is, so every frame's label is a way back. The labels of a frame before a nudge hold that
-  nudge too (it comes within their 10 s), but their first seconds, which the car steers by, do
-  not."""
+  it is, and at each jump it starts from where the jump put it; so every frame's label is a way
+  back. The labels of a frame before a nudge or a jump hold that too (it comes within their
+  10 s), but their first seconds, which the car steers by, do not."""
   e = return_path(t, spec.offset, spec.speed * np.sin(spec.heading), spec.return_s)
-  for tk, turn, back in kicks(spec, float(t[-1])):
+  events = [(tk, "kick", turn, back) for tk, turn, back in kicks(spec, float(t[-1]))]
+  events += [(tk, "jump", (left, heading), back) for tk, left, heading, back in jumps(spec, float(t[-1]))]
+  for tk, kind, what, back in sorted(events, key=lambda ev: ev[0]):
     k = int(np.searchsorted(t, tk))
     if k == 0 or k >= len(t):
       continue
+    if kind == "jump":
+      left, heading = what
+      e[k:] = return_path(t[k:] - t[k], left, spec.speed * np.sin(heading), back)
+      continue
     sideways = (e[k - 1] - e[k - 2]) / (t[k - 1] - t[k - 2]) if k > 1 else 0.0
-    e[k:] = return_path(t[k:] - t[k - 1], e[k - 1], sideways + spec.speed * np.sin(turn), back)
+    e[k:] = return_path(t[k:] - t[k - 1], e[k - 1], sideways + spec.speed * np.sin(what), back)
   return e
+
+
+def jump_indices(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
+  """Where in `t` each jump lands: the path is continuous only between them."""
+  return np.array([int(np.searchsorted(t, tk)) for tk, *_ in jumps(spec, float(t[-1]))], np.int64)
 
 
 def drive_poses(spec: DriveSpec, road: Road, n: int) -> Poses:
@@ -164,7 +196,9 @@ def drive_poses(spec: DriveSpec, road: Road, n: int) -> Poses:
   fine_t = np.arange(n * 10 + 1) / (FPS * 10)
   fine_left = lateral_path(spec, fine_t) + np.interp(fine_t, t, wander_path(spec, n))
   x, y = road.points(spec.start_s + spec.speed * fine_t, fine_left).T
-  yaw = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
+  # each piece between jumps has its own tangent: a jump is a new place, not a sideways dash
+  pieces = np.split(np.arange(len(fine_t)), jump_indices(spec, fine_t))
+  yaw = np.unwrap(np.concatenate([np.arctan2(np.gradient(y[p]), np.gradient(x[p])) for p in pieces if len(p)]))
   return Poses(x[::10][:n], y[::10][:n], yaw[::10][:n], s)
 
 
@@ -200,12 +234,12 @@ def render(out: Path, spec: DriveSpec, road: Road, look: Look, poses: Poses) -> 
 def make_drive(out: Path, seed: int, seconds: float, template: Path, default_look: bool = False,
                spec: DriveSpec | None = None, speed: float | None = None, recover: float = 0.75,
                max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0, kick_every: float = 0.0,
-               returns: tuple[float, float] = (1.5, 3.5)) -> DriveSpec:
+               returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0) -> DriveSpec:
   """One training drive into `out` (a comma2k19 segment folder); the spec and look in drive.json.
   A quarter of the drives (all with `default_look`) keep the closed loop's look; `spec` is this
   seed's random one unless given."""
   from tools.synth_drive import copy_can
-  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every, returns)
+  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every, returns, jump_every)
   rng = np.random.default_rng([seed, 1])
   look = Look() if default_look or rng.random() < DEFAULT_LOOK_SHARE else Look.random(rng)
   road = spec.road(look)
