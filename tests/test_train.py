@@ -15,6 +15,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from common.comma2k19 import Segment, paper_future_trajectory, rot_from_quat  # noqa: E402
+from common.constants import T_IDXS_F64  # noqa: E402
 from runtime.lib.camera import camera_frame_from_model_frame  # noqa: E402
 from runtime.lib.preprocess import DeepdiveInput  # noqa: E402
 from tools.sim.drives import DriveSpec, drive_poses, quat_from_rot  # noqa: E402
@@ -146,6 +147,19 @@ def test_the_mtp_loss_takes_the_mode_pointing_where_the_label_ends():
   torch.testing.assert_close(every, expected)
 
 
+def test_the_near_weight_makes_the_first_second_count_most():
+  gt = torch.zeros(1, 33, 3)
+  near, far = torch.zeros(1, 1, 33, 3), torch.zeros(1, 1, 33, 3)
+  near[0, 0, 5, 1] = far[0, 0, 32, 1] = 0.3  # the same lateral error, at 0.24 s and at 10 s
+  cls = torch.zeros(1, 1)
+  alike = [MTPLoss()(cls, t, gt)[1][1].item() for t in (near, far)]
+  assert alike[0] == pytest.approx(alike[1])
+  weighed = [MTPLoss(near_weight=1.0)(cls, t, gt)[1][1].item() for t in (near, far)]
+  assert weighed[0] == pytest.approx(weighed[1] * (1 + 10.0) / (1 + T_IDXS_F64[5]))
+  flat = torch.full((1, 1, 33, 3), 0.3)  # an error alike everywhere costs what it did: the weights average 1
+  torch.testing.assert_close(MTPLoss(near_weight=1.0)(cls, flat, gt)[1], MTPLoss()(cls, flat, gt)[1])
+
+
 def test_a_recovery_drive_starts_off_centre_and_its_label_is_the_way_back():
   spec = DriveSpec(seed=1, seconds=12, speed=20.0, min_radius=0.0, start_s=0.0, offset=1.0, heading=0.0, return_s=3.0)
   road = straight(600)
@@ -228,6 +242,21 @@ def test_resume_goes_on_from_the_last_epoch(drives: Path, tmp_path):
   history = json.loads((out / "train.json").read_text())["history"]
   assert [h["epoch"] for h in history] == [1, 2] and history[0] == first[0]
   assert (out / "epoch_1.pth").exists()
+
+
+def test_with_ema_the_checkpoints_hold_the_moving_average_and_a_resume_takes_a_new_lr(drives: Path, tmp_path):
+  seg = str(sorted(d for d in drives.iterdir() if d.is_dir())[0])
+  out = tmp_path / "e"
+  assert dualpilot("train", seg, "--out", str(out), "--epochs", "1", "--ema", "0.9", *SMALL).returncode == 0
+  p = dualpilot("train", seg, "--out", str(out), "--epochs", "2", "--resume", "--ema", "0.9", *SMALL, "--lr", "5e-4")
+  assert p.returncode == 0, p.stderr
+  assert [h["lr"] for h in json.loads((out / "train.json").read_text())["history"]] == [2e-3, 5e-4]  # a resume takes the lr asked
+  state = torch.load(out / "resume.pth", weights_only=False)
+  saved = torch.load(out / "epoch_1.pth")
+  key = "backbone.stages.0.0.weight"
+  assert torch.equal(saved["net." + key], state["ema"]["module." + key])
+  assert not torch.equal(saved["net." + key], state["net"][key])  # not the last step's weights
+  assert int(state["ema"]["n_averaged"]) == state["steps"]  # every step averaged in, before and after the resume
 
 
 def test_two_ddp_workers_train_and_rank_zero_writes_the_checkpoint(drives: Path, tmp_path):

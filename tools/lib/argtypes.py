@@ -23,6 +23,7 @@ def _number(kind, test, what: str):
 positive_float = _number(float, lambda v: v > 0, "greater than 0")
 non_negative_float = _number(float, lambda v: v >= 0, "0 or more")
 positive_int = _number(int, lambda v: v > 0, "a whole number greater than 0")
+unit_fraction = _number(float, lambda v: 0 <= v < 1, "0 or more and below 1")
 
 
 def run_folder(text: str) -> Path:

@@ -15,7 +15,7 @@ from dataclasses import asdict, fields
 from pathlib import Path
 
 from common.frames import DriveError
-from tools.lib.argtypes import positive_float
+from tools.lib.argtypes import non_negative_float, positive_float, unit_fraction
 from tools.train.config import BACKBONES, INIT_BIAS, LABELS, LOSS_SPACES, MODE_LOSSES, OPTIMIZERS, SAMPLING, Config
 
 DEFAULTS = {f.name: f.default for f in fields(Config)}
@@ -38,6 +38,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                  help="SmoothL1's quadratic-to-linear point (the repo's 1.0; with --loss-space raw, 0.1 weighs speed)")
   p.add_argument("--mode-loss", choices=MODE_LOSSES, default=DEFAULTS["mode_loss"],
                  help="best: regress the mode nearest the label (the repo's); all: every mode, so that they agree")
+  p.add_argument("--ema", type=unit_fraction, default=DEFAULTS["ema"], metavar="DECAY",
+                 help="checkpoints hold the weights' moving average, DECAY per optimiser step, e.g. 0.995 (0: the last step's, the repo's)")
+  p.add_argument("--near-weight", type=non_negative_float, default=DEFAULTS["near_weight"], metavar="S",
+                 help="weigh each plan point 1 / (1 + t / S), so the first seconds count most (0: every point alike, the repo's)")
   p.add_argument("--optimize-per-n-step", type=int, default=DEFAULTS["optimize_per_n_step"],
                  help="frames between optimiser steps (truncated back-propagation through the GRU)")
   p.add_argument("--seq-len", type=int, default=DEFAULTS["seq_len"], help="frames in a window (the GRU state starts at zero)")

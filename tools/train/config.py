@@ -23,6 +23,8 @@ class Config:
   loss_space: str = "metres"  # the SmoothL1 in metres (the repo's) or in the network's raw output space
   smooth_l1_beta: float = 1.0  # where SmoothL1 turns from quadratic to linear (torch's and the repo's 1.0)
   mode_loss: str = "best"     # the regression on the mode nearest the label (the repo's), or on every mode
+  ema: float = 0.0            # d in (0, 1): keep the weights' moving average, decay d per step; 0: the last step's (the repo's)
+  near_weight: float = 0.0    # S > 0 weighs each point 1 / (1 + t / S); 0 weighs every point alike (the repo's)
   optimize_per_n_step: int = 40
   seq_len: int = 800          # the repo's fix_seq_length
   sampling: str = "random"

@@ -4,7 +4,8 @@ every `optimize_per_n_step` steps (and at the window's end) the state is detache
 back-propagated, the gradient clipped to norm 1.0 and the optimiser steps. After each epoch the
 scheduler steps (StepLR(20, 0.9)), the checkpoint is saved in the repo's layout and the
 validation drives are run as the daemon runs a drive, their plans scored with the paper's metrics
-(tools/lib/metrics.py)."""
+(tools/lib/metrics.py). With `ema` the checkpoints and the validation hold an exponential moving
+average of the weights (and of BatchNorm's statistics) instead of the last step's."""
 from __future__ import annotations
 
 import json
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn, optim
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from common.constants import T_IDXS_F64
 from tools.lib.deepdive_torch import SequencePlanningNetwork
@@ -28,6 +30,9 @@ CHECKPOINT_PREFIX = "net."  # main.py saves SequenceBaselineV1's state_dict: the
 RESUME_FILE = "resume.pth"
 
 
+SCHEDULE_EPOCHS, SCHEDULE_GAMMA = 20, 0.9  # main.py's StepLR
+
+
 def make_optimizer(cfg: Config, params) -> tuple[optim.Optimizer, optim.lr_scheduler.StepLR]:
   """As main.py's configure_optimizers: SGD momentum 0.9 and Adam with weight decay 0.01, AdamW
   (the paper's) with torch's defaults; StepLR(20, 0.9) stepped per epoch."""
@@ -37,7 +42,7 @@ def make_optimizer(cfg: Config, params) -> tuple[optim.Optimizer, optim.lr_sched
     opt = optim.Adam(params, lr=cfg.lr, weight_decay=0.01)
   else:
     opt = optim.AdamW(params, lr=cfg.lr)
-  return opt, optim.lr_scheduler.StepLR(opt, 20, 0.9)
+  return opt, optim.lr_scheduler.StepLR(opt, SCHEDULE_EPOCHS, SCHEDULE_GAMMA)
 
 
 MODE_FAN = 0.2  # the modes' initial spread: at 10 s, mode k ends (k - 2) * 20% of the distance to the side
@@ -100,7 +105,7 @@ class Chunk(nn.Module):
 
   def __init__(self, net: SequencePlanningNetwork, cfg: Config):
     super().__init__()
-    self.net, self.loss, self.cfg = net, MTPLoss(cfg.loss_space, cfg.smooth_l1_beta, cfg.mode_loss), cfg
+    self.net, self.loss, self.cfg = net, MTPLoss(cfg.loss_space, cfg.smooth_l1_beta, cfg.mode_loss, cfg.near_weight), cfg
 
   def forward(self, imgs: torch.Tensor, labels: torch.Tensor, hidden: torch.Tensor):
     total = cls_sum = reg_sum = imgs.new_zeros(())
@@ -127,6 +132,7 @@ class Trainer:
       self.model = nn.parallel.DistributedDataParallel(self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
                                                        broadcast_buffers=False)
     self.opt, self.sched = make_optimizer(cfg, self.net.parameters())
+    self.ema = self.new_ema()
     self.history: list[dict] = []
     self.epoch = 0
     self.steps = 0
@@ -134,18 +140,35 @@ class Trainer:
     self.quiet = quiet or rank != 0
     self.untrained: dict | None = None  # the validation before the first step
 
+  def new_ema(self) -> AveragedModel | None:
+    """The weights' moving average, started at the network's weights; None without `ema`."""
+    if not self.cfg.ema:
+      return None
+    return AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(self.cfg.ema), use_buffers=True)
+
+  @property
+  def kept(self) -> nn.Module:
+    """The network that is validated and saved: the moving average when there is one."""
+    return self.ema.module if self.ema is not None else self.net
+
   # --- resume ---
 
   def state(self) -> dict:
     return {"net": self.net.state_dict(), "opt": self.opt.state_dict(), "sched": self.sched.state_dict(), "epoch": self.epoch,
             "steps": self.steps, "history": self.history, "wall_s": self.wall_s, "config": asdict(self.cfg),
-            "untrained": self.untrained}
+            "untrained": self.untrained, "ema": self.ema.state_dict() if self.ema is not None else None}
 
   def restore(self, path: Path) -> None:
     st = torch.load(str(path), map_location=self.device, weights_only=False)
     self.net.load_state_dict(st["net"])
     self.opt.load_state_dict(st["opt"])
     self.sched.load_state_dict(st["sched"])
+    for group in self.opt.param_groups:  # the learning rate asked for now, e.g. lower to fine-tune, after StepLR's steps so far
+      group["lr"] = self.cfg.lr * SCHEDULE_GAMMA ** (st["epoch"] // SCHEDULE_EPOCHS)
+    self.sched.base_lrs = [self.cfg.lr] * len(self.opt.param_groups)
+    self.ema = self.new_ema()  # a run that had no average starts one at the weights it resumes
+    if self.ema is not None and st.get("ema") is not None:
+      self.ema.load_state_dict(st["ema"])
     self.epoch, self.steps, self.history, self.wall_s = st["epoch"], st["steps"], st["history"], st["wall_s"]
     self.untrained = st.get("untrained")
 
@@ -177,6 +200,8 @@ class Trainer:
         total_loss.backward()
         nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
         self.opt.step()
+        if self.ema is not None:
+          self.ema.update_parameters(self.net)
         self.steps += 1
         sums["cls"] += float(cls_sum) * len(batch)
         sums["reg"] += float(reg_sum) * len(batch)
@@ -197,8 +222,8 @@ class Trainer:
       record = {"epoch": self.epoch + 1, "lr": self.opt.param_groups[0]["lr"], **self.run_epoch()}
       self.epoch += 1
       if self.rank == 0:
-        save_checkpoint(self.net, self.out / f"epoch_{self.epoch - 1}.pth")  # the repo numbers from 0
-        record["val"] = validate(self.net, self.val, self.device) if self.val else None
+        save_checkpoint(self.kept, self.out / f"epoch_{self.epoch - 1}.pth")  # the repo numbers from 0
+        record["val"] = validate(self.kept, self.val, self.device) if self.val else None
         self.wall_s += time.monotonic() - t0
         record["wall_s"] = self.wall_s
         record["steps"] = self.steps

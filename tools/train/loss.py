@@ -12,11 +12,21 @@ log x) pulls as hard as 0.1 m of lateral error.
 `modes="all"` regresses every mode onto the label, not only the chosen one (the classifier is
 trained as before). On roads with one way ahead the modes then agree, and which one the
 classifier picks no longer changes the plan: a near-uniform classifier otherwise hands the car a
-different mode's path from frame to frame."""
+different mode's path from frame to frame.
+
+`near_weight=S` weighs each of the 33 points by 1 / (1 + t / S), t its time in seconds, scaled
+to a mean of 1. With every point alike, the far points carry most of the loss: their errors are
+large and hard to shed (the speed, the road 250 m ahead). The first second is what steers the car,
+and its errors of a few decimetres then go unlearnt.
+
+The weights start at 1 for t = 0, halve at t = S and fall to about 0.1 at 10 s for S = 1."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
+
+from common.constants import T_IDXS_F64
 
 
 def to_raw(xyz: torch.Tensor) -> torch.Tensor:
@@ -24,10 +34,17 @@ def to_raw(xyz: torch.Tensor) -> torch.Tensor:
   return torch.stack((torch.log(xyz[..., 0].clamp(min=1.0)), torch.asinh(xyz[..., 1]), xyz[..., 2]), dim=-1)
 
 
+def point_weights(near_weight: float) -> torch.Tensor:
+  """(33, 1) weights over the plan's points, mean 1; all ones for 0 (every point alike)."""
+  w = np.ones_like(T_IDXS_F64) if near_weight == 0 else 1.0 / (1.0 + T_IDXS_F64 / near_weight)
+  return torch.tensor(w / w.mean(), dtype=torch.float32)[:, None]
+
+
 class MTPLoss(nn.Module):
-  def __init__(self, space: str = "metres", beta: float = 1.0, modes: str = "best"):
+  def __init__(self, space: str = "metres", beta: float = 1.0, modes: str = "best", near_weight: float = 0.0):
     super().__init__()
     self.space, self.modes = space, modes
+    self.register_buffer("weights", point_weights(near_weight), persistent=False)
     self.cosine = nn.CosineSimilarity(dim=2)
     self.cls_loss = nn.CrossEntropyLoss()
     self.reg_loss = nn.SmoothL1Loss(reduction="none", beta=beta)
@@ -44,5 +61,5 @@ class MTPLoss(nn.Module):
       chosen = pred_traj[torch.arange(len(best), device=best.device), best]  # (B, 33, 3)
     if self.space == "raw":
       chosen, gt = to_raw(chosen), to_raw(gt)
-    reg = self.reg_loss(chosen, gt)
+    reg = self.reg_loss(chosen, gt) * self.weights
     return self.cls_loss(pred_cls, best), reg.reshape(-1, 3).mean(dim=0)
