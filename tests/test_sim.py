@@ -19,7 +19,7 @@ from runtime.lib.oracle import encode_deepdive, encode_supercombo
 from runtime.lib.parse_deepdive import parse as parse_deepdive
 from runtime.lib.parse_supercombo import parse as parse_supercombo
 from tests.conftest import REPO
-from tools.lib.shipped import SHIPPED_DEEPDIVE
+from tools.lib.shipped import MODEL_CARD, SHIPPED_DEEPDIVE, WEIGHTS_TEXT
 from tools.sim.car_can import CarCan
 from tools.sim.road import curvy, from_file, straight
 from tools.sim.vehicle import Vehicle
@@ -140,10 +140,23 @@ def test_off_centre_on_a_curvy_road_the_oracle_loop_comes_back_and_keeps_its_lan
 
 
 @pytest.mark.skipif(not SHIPPED_DEEPDIVE.is_file(), reason="no trained OP-Deepdive is shipped yet (issue 31)")
+def test_the_shipped_op_deepdive_keeps_the_contract_says_what_it_is_and_has_its_card():
+  import onnxruntime as ort
+
+  from runtime.lib.model_contract import DEEPDIVE, WEIGHTS_KEY, check
+  session = ort.InferenceSession(str(SHIPPED_DEEPDIVE), providers=["CPUExecutionProvider"])
+  check(session, DEEPDIVE, SHIPPED_DEEPDIVE)  # raises ContractError unless modeld_deepdive can run it
+  assert session.get_modelmeta().custom_metadata_map[WEIGHTS_KEY] == WEIGHTS_TEXT
+  assert SHIPPED_DEEPDIVE.stat().st_size <= 25 * 2**20  # the rules' limit for a checked-in model
+  card = MODEL_CARD.read_text()
+  assert all(f"## {part}" in card for part in ("Command", "Data", "Wall time", "Metrics", "What it knows", "What it does not know"))
+
+
+@pytest.mark.skipif(not SHIPPED_DEEPDIVE.is_file(), reason="no trained OP-Deepdive is shipped yet (issue 31)")
 def test_the_shipped_op_deepdive_drives_a_road_it_never_saw(tmp_path):
   """`dualpilot sim --oracle supercombo` without --deepdive: OP-Deepdive's plan is the shipped
-  model's (trained on road seeds 1000-1063), started 0.5 m off the centre of another curvy road;
-  lockstep, so the same on every run."""
+  model's (trained on road seeds 6000-6047 and 7000-7047), started 0.5 m off the centre of road
+  seed 11, one of those that chose its checkpoint (its card); lockstep, so the same on every run."""
   run = tmp_path / "run"
   p = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--curvy", "--seed", "11", "--seconds", "40", "--offset", "0.5",
                       "--oracle", "supercombo", "--out", str(run), "--quiet", "--json"], cwd=REPO, capture_output=True, text=True,

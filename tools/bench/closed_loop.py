@@ -5,8 +5,8 @@ departures, disengagements, lateral acceleration, wall time.
 
   python -m tools.bench.closed_loop [--seeds 1,2,3,4,5] [--seconds 60] [--deepdive F.onnx] [--oracle both]
 
-The shipped model was trained on road seeds 1000-1063 (tools/data/models/deepdive-synthetic.md):
-the default seeds are roads it never saw.
+The shipped model was trained on road seeds 6000-6047 and 7000-7047
+(tools/data/models/deepdive-synthetic.md): the default seeds are roads it never saw.
 """
 from __future__ import annotations
 

@@ -1,7 +1,6 @@
-"""Where the model dualpilot ships goes: an OP-Deepdive trained by `dualpilot train` on synthetic
-drives, its model card beside it. `dualpilot sim` drives with it when no OP-Deepdive file is
-given. None is checked in yet: no model trained here has kept a lane in closed loop (issue 31,
-docs/decisions.md), and until one does `sim` uses the stand-in."""
+"""The model dualpilot ships: an OP-Deepdive trained by `dualpilot train` on synthetic drives,
+its model card beside it. `dualpilot sim` drives with it when no OP-Deepdive file is given; the
+card says how it was trained and where it keeps its lane."""
 from __future__ import annotations
 
 from pathlib import Path

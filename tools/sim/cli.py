@@ -5,8 +5,8 @@ next frame (tools/sim/bridge.py). --oracle puts models in the exact contracts wh
 road's true centre line in the models' place, to check the loop without trained weights;
 `--oracle supercombo` gives only Supercombo the truth (perception, as the paper kept the real
 Supercombo), so OP-Deepdive's own plan drives. Without a file, OP-Deepdive is the model dualpilot
-ships when it ships one (tools/lib/shipped.py; none yet), else the stand-in, whose untrained plan
-drifts. Writes OUT/sim.json and the run's report."""
+ships (tools/lib/shipped.py), or the stand-in, whose untrained plan drifts, in a clone without it.
+Writes OUT/sim.json and the run's report."""
 from __future__ import annotations
 
 import argparse
