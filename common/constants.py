@@ -9,3 +9,4 @@ MODEL_FREQ = 20  # Hz
 # lockstep: a frame's plan is stamped, and used by controlsd, this long after its EOF: the dual
 # stack's EOF -> merged modelV2 p50 in realtime here (32.8 ms, BENCHMARKS.md), rounded up
 LOCKSTEP_MODEL_LATENCY = 0.035  # s
+LOCKSTEP_TIMEOUT = 5.0  # s a lockstep daemon waits for its step's answer before it reports a stall

@@ -23,6 +23,7 @@ def log_segment_index(name: str) -> int | None:
 # with its rlog.zst (and the replayed video as fcamera.hevc in the first), as openpilot's loggerd
 # lays them out. openpilot's Route(name, data_dir=RUN) and cabana's --data_dir find them.
 ROUTE_LOG, ROUTE_CAMERA = "rlog.zst", "fcamera.hevc"
+SEGMENT_SECONDS = 60.0  # loggerd starts a new segment this often, as openpilot's does
 DONGLE_ID = "0000000000000000"  # a run's dongle when its drive's route name has none
 DONGLE = re.compile(r"([a-f0-9]{16})[|_]")
 ROUTE_NAME = re.compile(r"[a-f0-9]{16}\|\d{4}-\d\d-\d\d--\d\d-\d\d-\d\d")

@@ -24,9 +24,10 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from typing import TypeVar
 
 from common.comma2k19 import DriveError, Segment, VideoFrame
-from common.constants import MODEL_FREQ
+from common.constants import LOCKSTEP_TIMEOUT, MODEL_FREQ
 from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
@@ -43,6 +44,7 @@ DRAIN_TIMEOUT_S = 5.0  # the decoder thread's last frame, when the replay stops 
 AHEAD_SHARE = 0.25  # realtime decodes the drive ahead when its frames take at most this share of the memory available
 
 LapFrame = tuple[int, float, VideoFrame]  # (frame id, drive time, the frame)
+Item = TypeVar("Item")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -55,7 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                  "frame once each has answered the last one offered")
   p.add_argument("--schedule", choices=SCHEDULES, default="paper",
                  help="realtime: which frames the models are offered (default: every frame; runs pass theirs)")
-  p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for them in lockstep")
+  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="s to wait for them in lockstep")
   p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
   p.add_argument("--laps", type=int, default=1, help="play it this many times over, frame ids and times going on")
@@ -74,7 +76,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   return p.parse_args(argv)
 
 
-def prefetched(frames: Iterator, depth: int = 2) -> Iterator:
+def prefetched(frames: Iterator[Item], depth: int = 2) -> Iterator[Item]:
   """The frames decoded ahead in a thread (PyAV decodes without the GIL): in lockstep frame N+1 is
   ready when the models finish N, instead of being decoded after. The decoder stands for the
   camera's sensor, not for camerad: it gives up camerad's realtime priority (for itself and the

@@ -24,7 +24,7 @@ from typing import Any
 from car.faults import SteerFault, SteerInjector
 from car.interface import DEFAULT_CAR, CanFrame, CarControl, CarError, CarInterface, fill_car_state
 from common.can import is_echo
-from common.constants import LOCKSTEP_MODEL_LATENCY
+from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller, sub_sock
 from runtime.lib.controls import (
   ALERTS,
@@ -60,7 +60,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--lockstep", action="store_true", help="step on the drive's clock: once per `can`, see above")
   p.add_argument("--model-latency", type=float, default=LOCKSTEP_MODEL_LATENCY,
                  help="lockstep: s after its frame's EOF that a plan is stamped (and so used)")
-  p.add_argument("--lockstep-timeout", type=float, default=5.0, help="lockstep: s to wait for a due plan")
+  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="lockstep: s to wait for a due plan")
   p.add_argument("--model-accel", action="store_true",
                  help="follow the model's acceleration output (0.8.10 never used it: by default the slope of its velocity)")
   p.add_argument("--inject-steer", type=SteerFault.parse, default=None, metavar="T:TORQUE[:SECONDS]",

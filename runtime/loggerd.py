@@ -23,7 +23,7 @@ from pathlib import Path
 import zmq
 import zstandard as zstd
 
-from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, route_name, route_segment_name, route_segments
+from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, SEGMENT_SECONDS, route_name, route_segment_name, route_segments
 from common.zstd_frames import stream_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, poller, sub_sock
 from msgs.services import SERVICES
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--route", default=None, help="the route's name, <dongle>|<YYYY-MM-DD--HH-MM-SS> (default: now, "
                  "with dualpilot's dongle id)")
   p.add_argument("--video", type=Path, default=None, help="the replayed video, kept as the first segment's fcamera.hevc")
-  p.add_argument("--segment-seconds", type=float, default=60.0)
+  p.add_argument("--segment-seconds", type=float, default=SEGMENT_SECONDS, help="a new segment this often")
   args = p.parse_args(argv)
   if args.route is not None and not ROUTE_NAME.fullmatch(args.route):
     p.error(f"--route {args.route!r}: not a route name (16 hex digits, '|', then YYYY-MM-DD--HH-MM-SS)")

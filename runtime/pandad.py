@@ -21,6 +21,7 @@ from car.bus import DEFAULT_CAN, BusError, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from car.panda_safety import PandaSafety, SafetyBuildError
 from common.can import ECHO_BUS, REJECTED_BUS, Frame
+from common.constants import LOCKSTEP_TIMEOUT
 from msgs.messaging import PubMaster, drain_sock, new_message, poller, sub_sock
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.frame_out import can_event
@@ -38,7 +39,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--can", default=DEFAULT_CAN, help="socketcan:vcan0 | udp_multicast:GROUP | virtual:NAME")
   p.add_argument("--car", default=DEFAULT_CAR, help="opendbc platform whose safety configuration to enforce")
   p.add_argument("--lockstep", action="store_true", help="on the drive's clock, with its CAN from `can`: see run_lockstep")
-  p.add_argument("--lockstep-timeout", type=float, default=5.0, help="lockstep: s to wait for a step's sendcan")
+  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="lockstep: s to wait for a step's sendcan")
   return p.parse_args(argv)
 
 

@@ -20,7 +20,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.constants import LOCKSTEP_MODEL_LATENCY
+from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
+from common.paths import SEGMENT_SECONDS
 
 MODELS = ("supercombo", "deepdive")  # the model daemons, by their RunConfig field
 
@@ -60,7 +61,7 @@ class RunConfig:
   oracle: list[str] = field(default_factory=list)  # the models (MODELS) that answer with the simulator's truth (`sim --oracle`)
   drive_seconds: float = 0.0          # of the drive that plays (after --seconds, over every lap)
   deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
-  lockstep_timeout: float = 5.0       # camerad's wait for each frame's plan in lockstep
+  lockstep_timeout: float = LOCKSTEP_TIMEOUT       # camerad's wait for each frame's plan in lockstep
   model_latency: float = LOCKSTEP_MODEL_LATENCY  # s after a frame's EOF its plan is stamped in lockstep
   hang_seconds: float = 3.0           # the shortest silence (or stop) that counts as a hang
   ready_timeout: float = 90.0         # s a daemon may take to say it is ready
@@ -68,6 +69,7 @@ class RunConfig:
   slow: float = 1.0                   # this machine runs N times slower (an emulator): see slowed()
   route: str = ""                     # the log's route name, <dongle>|<time> (common/paths.py); set when the run starts
   video: Path | None = None           # the video camerad replays, kept in the route; None when the frames are rendered
+  segment_seconds: float = SEGMENT_SECONDS  # loggerd starts a new segment this often
 
   def to_json(self) -> str:
     """The run's configuration as the manager records it in OUT/run.json (what drive, which models)."""
@@ -147,21 +149,33 @@ def _laps(c: RunConfig) -> list[str]:
 
 
 def _loggerd(c: RunConfig) -> list[str]:
-  return ["--out", str(c.out), "--route", c.route, *(["--video", str(c.video)] if c.video else [])]
+  return ["--out", str(c.out), "--route", c.route, "--segment-seconds", str(c.segment_seconds),
+          *(["--video", str(c.video)] if c.video else [])]
+
+
+def frame_readers(c: RunConfig) -> int:
+  """How many processes read the frames: every one must be connected before the first frame."""
+  return sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
+
+
+def logged_can_readers(c: RunConfig) -> int:
+  """How many processes read the logged `can` that the drive process publishes."""
+  return sum(1 for pc in PROCS if pc.reads_logged_can and pc.enabled(c))
+
+
+def model_outputs(c: RunConfig) -> str:
+  """The services that answer a frame, comma-separated: lockstep waits for each of them."""
+  return ",".join(pc.publishes for pc in PROCS if pc.reads_frames and pc.publishes and pc.enabled(c))
 
 
 def _camerad(c: RunConfig) -> list[str]:
-  # every reader of the frames must be connected before the first one: loggerd and the models
-  readers = sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
   a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file), "--subscribers",
-       str(readers), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c), *_laps(c)]
-  a += ["--schedule", c.schedule, "--model-outputs",
-        ",".join(pc.publishes for pc in PROCS if pc.reads_frames and pc.publishes and pc.enabled(c))]
+       str(frame_readers(c)), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c), *_laps(c)]
+  a += ["--schedule", c.schedule, "--model-outputs", model_outputs(c)]
   if c.lockstep:  # frame N+1 goes once every model has answered frame N
     a += ["--lockstep"]
   if c.can_mode in ("log", "log_tx"):
-    can_readers = sum(1 for pc in PROCS if pc.reads_logged_can and pc.enabled(c))
-    a += ["--can-from-log", c.car, "--can-subscribers", str(can_readers)]
+    a += ["--can-from-log", c.car, "--can-subscribers", str(logged_can_readers(c))]
   return a
 
 

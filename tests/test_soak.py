@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.paths import route_segments
 from msgs.logreader import read_log
 from msgs.visionipc import SHM_DIR
 from tools.bench.soak import soak
@@ -81,8 +82,9 @@ def test_laps_play_the_drive_again_with_frame_ids_and_times_going_on(tmp_path, s
 def test_a_short_soak_finds_the_leak_it_is_shown_and_no_other(tmp_path, synth_drive_10s, tiny_models):
   """Two minutes of the realtime dual stack on a 10 s drive looping, in 15 s windows. Beside it,
   this test leaks a shared-memory segment every 4 s (as a frame ring never unlinked would):
-  the soak must find that figure rising and nothing of the stack's. The first minute is its
-  warm-up: loggerd's memory steps up once, when it seals its first 60 s segment."""
+  the soak must find that figure rising and nothing of the stack's. loggerd starts a segment
+  each window, so each window holds one seal. The first minute is its warm-up: loggerd's memory
+  steps up once, when it seals its first segment."""
   leaked: list[Path] = []
   stop = threading.Event()
 
@@ -103,6 +105,7 @@ def test_a_short_soak_finds_the_leak_it_is_shown_and_no_other(tmp_path, synth_dr
     for path in leaked:
       path.unlink(missing_ok=True)
   assert result["run_rc"] == 0
+  assert len(route_segments(tmp_path / "run")) >= 8  # a segment per window, and the last part one
   windows = result["windows"]
   # 15 s of 20 Hz frames each, laps and all (the drive's frame times jitter by a millisecond)
   assert len(windows) == 8 and all(abs(w["frames"] - 300) <= 1 for w in windows), [w["frames"] for w in windows]

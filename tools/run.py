@@ -63,6 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       "the dual stack's realtime EOF -> modelV2 p50 here)")
   p.add_argument("--slow", type=positive_float, default=1.0, help="this machine is N times slower than a desktop "
                  "(an emulator, a small board): startup, hang and lockstep timeouts and the deadline N times longer")
+  p.add_argument("--segment-seconds", type=positive_float, default=RunConfig.segment_seconds,
+                 help="the log's segment length, s (default: %(default)s, as openpilot's)")
   p.add_argument("--no-report", dest="report", action="store_false",
                  help="write no report at the end (a long run: `dualpilot report OUT` when wanted)")
   p.add_argument("--quiet", action="store_true")
@@ -94,6 +96,7 @@ def resolve(args: argparse.Namespace) -> RunConfig:
   cfg.deadline = args.deadline
   cfg.schedule = args.schedule
   cfg.model_latency = args.model_latency
+  cfg.segment_seconds = args.segment_seconds
   if args.slow != 1.0:
     cfg.slowed(args.slow)
   return cfg

@@ -3,7 +3,9 @@ whether any figure trends upward (a leak, a slow-down, a pile-up).
 
   python -m tools.bench.soak [--minutes 30] [--window 60] [--warmup 60] [--mode dual] [--drive D] [--out DIR]
 
-The drive plays lap after lap (`dualpilot run --laps`), as one long drive. Per window: frames,
+The drive plays lap after lap (`dualpilot run --laps`), as one long drive. loggerd starts a new
+segment each window (`--segment-seconds`): sealing a finished segment is a burst of its CPU, and
+one seal in every window adds the same to each. Per window: frames,
 each model's drops, the stack overhead p50/p99 (from the log), each process's resident memory,
 open files and CPU (the manager's processStats), the frame-ring segments in shared memory, the
 log written, and the machine's CPU steal and load (sampled here: a slower machine raises every
@@ -50,7 +52,7 @@ class Sampler:
 
   def take(self) -> dict[str, Any]:
     log_bytes = 0
-    for p in self.out.rglob("rlog*"):
+    for p in self.out.rglob("rlog*.zst"):  # not a seal's temporary file
       with contextlib.suppress(FileNotFoundError):  # a flush renamed it meanwhile
         log_bytes += p.stat().st_size
     _, memory, files = proc_usage(os.getpid())
@@ -129,7 +131,7 @@ def soak(minutes: float, window_s: float, warmup_s: float, out: Path, mode: str 
   run_dir = out / "run"
   with Sampler(run_dir) as sampler:
     rc = run(p.parse_args(["--drive", str(drive), "--out", str(run_dir), "--mode", mode, "--laps", str(laps),
-                           "--no-report", *(["--quiet"] if quiet else []), *run_args]))
+                           "--segment-seconds", str(window_s), "--no-report", *(["--quiet"] if quiet else []), *run_args]))
   found = list(windows(run_dir, window_s))
   add_samples(found, sampler.samples, int(window_s * 1e9))
   fitted = trends(found, math.ceil(warmup_s / window_s))

@@ -28,7 +28,7 @@ import numpy as np
 from car.bus import BusError, open_bus
 from car.interface import CarInterface
 from common.comma2k19 import Segment
-from common.constants import T_IDXS, X_IDXS
+from common.constants import LOCKSTEP_TIMEOUT, T_IDXS, X_IDXS
 from msgs.messaging import PubMaster, SubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
@@ -55,7 +55,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--subscribers", type=int, default=1)
   p.add_argument("--can-subscribers", type=int, default=1)
   p.add_argument("--model-outputs", default="modelV2Supercombo")
-  p.add_argument("--lockstep-timeout", type=float, default=5.0)
+  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT)
   p.add_argument("--wait-subscriber", type=float, default=30.0)
   p.add_argument("--schedule", choices=SCHEDULES, default="paired", help="realtime: which frames the models are offered")
   return p.parse_args(argv)

@@ -18,7 +18,7 @@ import numpy as np
 
 from runtime.lib.frame_schedule import SCHEDULES
 from runtime.lib.merge import MODES
-from runtime.process_config import PROCS, ProcessConfig, RunConfig
+from runtime.process_config import PROCS, ProcessConfig, RunConfig, frame_readers, logged_can_readers, model_outputs
 from tools.lib.argtypes import non_negative_float, positive_float
 from tools.sim.road import Road, curvy, from_file, from_points, straight
 
@@ -82,11 +82,9 @@ def local_plane(ecef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def simulator(config: Path, realtime: bool) -> ProcessConfig:
   """The bridge as the run's drive process, in camerad's place."""
   def args(c: RunConfig) -> list[str]:
-    readers = sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
-    can_readers = sum(1 for pc in PROCS if pc.reads_logged_can and pc.enabled(c))
-    outputs = ",".join(pc.publishes for pc in PROCS if pc.reads_frames and pc.publishes and pc.enabled(c))
-    return ["--config", str(config), "--can", c.can, "--sync-file", str(c.sync_file), "--subscribers", str(readers),
-            "--can-subscribers", str(can_readers), "--model-outputs", outputs, "--lockstep-timeout", repr(c.lockstep_timeout),
+    return ["--config", str(config), "--can", c.can, "--sync-file", str(c.sync_file), "--subscribers", str(frame_readers(c)),
+            "--can-subscribers", str(logged_can_readers(c)), "--model-outputs", model_outputs(c),
+            "--lockstep-timeout", repr(c.lockstep_timeout),
             "--schedule", c.schedule]
   module = "tools.sim.realtime" if realtime else "tools.sim.bridge"
   return ProcessConfig("simulator", module, args, drive=True, netns=True, nice=-10, publishes="roadCameraState",
