@@ -42,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                  help="checkpoints hold the weights' moving average, DECAY per optimiser step, e.g. 0.995 (0: the last step's, the repo's)")
   p.add_argument("--near-weight", type=non_negative_float, default=DEFAULTS["near_weight"], metavar="S",
                  help="weigh each plan point 1 / (1 + t / S), so the first seconds count most (0: every point alike, the repo's)")
+  p.add_argument("--steer-weight", type=non_negative_float, default=DEFAULTS["steer_weight"], metavar="W",
+                 help="add W x the error of the path's lateral acceleration 0.32 s ahead, what controlsd steers by (0: none, the repo's)")
   p.add_argument("--optimize-per-n-step", type=int, default=DEFAULTS["optimize_per_n_step"],
                  help="frames between optimiser steps (truncated back-propagation through the GRU)")
   p.add_argument("--seq-len", type=int, default=DEFAULTS["seq_len"], help="frames in a window (the GRU state starts at zero)")

@@ -25,6 +25,7 @@ class Config:
   mode_loss: str = "best"     # the regression on the mode nearest the label (the repo's), or on every mode
   ema: float = 0.0            # d in (0, 1): keep the weights' moving average, decay d per step; 0: the last step's (the repo's)
   near_weight: float = 0.0    # S > 0 weighs each point 1 / (1 + t / S); 0 weighs every point alike (the repo's)
+  steer_weight: float = 0.0   # W > 0 adds W x the error of what controlsd steers by (loss.py); 0: none (the repo's)
   optimize_per_n_step: int = 40
   seq_len: int = 800          # the repo's fix_seq_length
   sampling: str = "random"

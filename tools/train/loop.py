@@ -105,7 +105,8 @@ class Chunk(nn.Module):
 
   def __init__(self, net: SequencePlanningNetwork, cfg: Config):
     super().__init__()
-    self.net, self.loss, self.cfg = net, MTPLoss(cfg.loss_space, cfg.smooth_l1_beta, cfg.mode_loss, cfg.near_weight), cfg
+    self.net, self.loss, self.cfg = net, MTPLoss(cfg.loss_space, cfg.smooth_l1_beta, cfg.mode_loss, cfg.near_weight,
+                                                  cfg.steer_weight), cfg
 
   def forward(self, imgs: torch.Tensor, labels: torch.Tensor, hidden: torch.Tensor):
     total = cls_sum = reg_sum = imgs.new_zeros(())

@@ -19,7 +19,14 @@ to a mean of 1. With every point alike, the far points carry most of the loss: t
 large and hard to shed (the speed, the road 250 m ahead). The first second is what steers the car,
 and its errors of a few decimetres then go unlearnt.
 
-The weights start at 1 for t = 0, halve at t = S and fall to about 0.1 at 10 s for S = 1."""
+The weights start at 1 for t = 0, halve at t = S and fall to about 0.1 at 10 s for S = 1.
+
+`steer_weight=W` adds W times the SmoothL1 of the path's lateral acceleration at STEER_AT_S to the
+lateral axis' loss, in m/s^2. That is what controlsd steers by: planmerger fits a cubic to the
+plan's first 2 s, and openpilot's lag-adjusted curvature of a cubic path is its lateral
+acceleration at the actuator delay over v^2. It is one fixed linear sum of the plan's y, the
+same for the plan and its label. A plan can be close point by point and still ask for too little
+there: one that turns hard at first and eases by then (BENCHMARKS.md)."""
 from __future__ import annotations
 
 import numpy as np
@@ -27,6 +34,10 @@ import torch
 from torch import nn
 
 from common.constants import T_IDXS_F64
+from runtime.lib.controls import lateral_delay
+from runtime.lib.merge import near_derivatives
+
+STEER_AT_S = lateral_delay(0.12)  # a Toyota's steerActuatorDelay (opendbc): the sim's RAV4, the paper's Lexus
 
 
 def to_raw(xyz: torch.Tensor) -> torch.Tensor:
@@ -40,11 +51,25 @@ def point_weights(near_weight: float) -> torch.Tensor:
   return torch.tensor(w / w.mean(), dtype=torch.float32)[:, None]
 
 
+def steer_sum(at_s: float = STEER_AT_S) -> torch.Tensor:
+  """(33,) w such that w . y is the lateral acceleration at `at_s` of planmerger's near fit of a
+  path with lateral points y (runtime/lib/merge.py's near_derivatives, which is linear in y)."""
+  w = np.zeros(len(T_IDXS_F64))
+  for k in range(len(w)):
+    xyz = np.zeros((len(w), 3))
+    xyz[k, 1] = 1.0
+    use, _, acc = near_derivatives(xyz, T_IDXS_F64)
+    w[k] = np.interp(at_s, T_IDXS_F64[use], acc[:, 1])  # the cubic's acceleration is linear in t: exact
+  return torch.tensor(w, dtype=torch.float32)
+
+
 class MTPLoss(nn.Module):
-  def __init__(self, space: str = "metres", beta: float = 1.0, modes: str = "best", near_weight: float = 0.0):
+  def __init__(self, space: str = "metres", beta: float = 1.0, modes: str = "best", near_weight: float = 0.0,
+               steer_weight: float = 0.0):
     super().__init__()
-    self.space, self.modes = space, modes
+    self.space, self.modes, self.steer_weight = space, modes, steer_weight
     self.register_buffer("weights", point_weights(near_weight), persistent=False)
+    self.register_buffer("steer", steer_sum(), persistent=False)
     self.cosine = nn.CosineSimilarity(dim=2)
     self.cls_loss = nn.CrossEntropyLoss()
     self.reg_loss = nn.SmoothL1Loss(reduction="none", beta=beta)
@@ -59,7 +84,12 @@ class MTPLoss(nn.Module):
       chosen, gt = pred_traj, gt[:, None].expand_as(pred_traj)  # (B, M, 33, 3) each
     else:
       chosen = pred_traj[torch.arange(len(best), device=best.device), best]  # (B, 33, 3)
+    steer = None
+    if self.steer_weight:  # in metres, before any change of space
+      steer = self.reg_loss(chosen[..., 1] @ self.steer, gt[..., 1] @ self.steer).mean()
     if self.space == "raw":
       chosen, gt = to_raw(chosen), to_raw(gt)
-    reg = self.reg_loss(chosen, gt) * self.weights
-    return self.cls_loss(pred_cls, best), reg.reshape(-1, 3).mean(dim=0)
+    reg = (self.reg_loss(chosen, gt) * self.weights).reshape(-1, 3).mean(dim=0)
+    if steer is not None:
+      reg = reg + torch.stack((torch.zeros_like(steer), self.steer_weight * steer, torch.zeros_like(steer)))
+    return self.cls_loss(pred_cls, best), reg
