@@ -61,7 +61,7 @@ class RunConfig:
   oracle: list[str] = field(default_factory=list)  # the models (MODELS) that answer with the simulator's truth (`sim --oracle`)
   drive_seconds: float = 0.0          # of the drive that plays (after --seconds, over every lap)
   deadline: float | None = None       # s the whole drive may take; None: derived (see drive_deadline)
-  lockstep_timeout: float = LOCKSTEP_TIMEOUT       # camerad's wait for each frame's plan in lockstep
+  lockstep_timeout: float = LOCKSTEP_TIMEOUT  # camerad's wait for each frame's plan in lockstep
   model_latency: float = LOCKSTEP_MODEL_LATENCY  # s after a frame's EOF its plan is stamped in lockstep
   hang_seconds: float = 3.0           # the shortest silence (or stop) that counts as a hang
   ready_timeout: float = 90.0         # s a daemon may take to say it is ready
