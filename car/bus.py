@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import can
 
+from car.bus_sockets import RawFrame, SocketReader, socket_reader
+
 DEFAULT_CAN = "socketcan:vcan0"
 VCAN_HOWTO = "modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0"
 
@@ -60,6 +62,12 @@ class CanBus:
   # controller never receives what it sent, so those are recognised and dropped
   own: dict = field(default_factory=dict)  # (address, data, bus) -> send times still expecting their echo
   sends: int = 0
+  readers: list[SocketReader | None] = field(default_factory=list)  # bulk reads of each bus's socket
+  reads: bool = True  # False: a sender that never reads (the CAN replay) expects no echoes
+
+  def __post_init__(self) -> None:
+    if not self.readers:
+      self.readers = [socket_reader(b) if self.reads else None for b in self.buses]
 
   @property
   def channels(self) -> int | None:
@@ -68,10 +76,10 @@ class CanBus:
 
   def send(self, address: int, dat: bytes, bus: int) -> None:
     msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
-    if self.shared:  # the echo to expect (every user sends and receives in one thread)
+    if self.shared and self.reads:  # the echo to expect (every reader sends and receives in one thread)
       now = time.monotonic()
       times = self.own.setdefault((address, bytes(dat), bus), deque())
-      while times and now - times[0] > OWN_ECHO_S:  # a sender that never reads (the CAN replay) keeps none for long
+      while times and now - times[0] > OWN_ECHO_S:  # a bus that seldom reads keeps none for long
         times.popleft()
       times.append(now)
       self.sends += 1
@@ -83,9 +91,10 @@ class CanBus:
                      f"e.g. socketcan:vcan0,vcan1,vcan2")
     (self.buses[0] if self.shared else self.buses[bus]).send(msg)
 
-  def _is_own(self, key: tuple[int, bytes, int]) -> bool:
-    now = time.monotonic()
+  def _is_own(self, key: tuple[int, bytes, int], now: float) -> bool:
     times = self.own.get(key)
+    if not times:
+      return False
     while times and now - times[0] > OWN_ECHO_S:
       times.popleft()
     if times:
@@ -93,49 +102,65 @@ class CanBus:
       return True
     return False
 
-  def _frame(self, msg: can.Message, index: int, to_mono_ns: int) -> Received | None:
-    """What bus `index` received; None for an error frame or, on a shared bus, our own frame
-    coming back. python-can stamps each frame with the kernel's receive time (SO_TIMESTAMPNS on
-    socketcan and udp_multicast), on the wall clock: a reader that drains every 10 ms keeps each
-    frame's own arrival this way, as the panda stamps each frame it receives. (The kernel turns
-    the stamps on a moment after the first socket asks: a frame before that is stamped when read.)"""
-    if msg.is_error_frame:
-      return None
-    bus, dat = index, bytes(msg.data)
+  def _received(self, frame: RawFrame, index: int, to_mono_ns: int, now: int) -> Received | None:
+    """What bus `index` received; None when, on a shared bus, it is our own frame coming back.
+    python-can has the kernel stamp each frame's receive time (SO_TIMESTAMPNS on socketcan and
+    udp_multicast), on the wall clock: a reader that drains every 10 ms keeps each frame's own
+    arrival this way, as the panda stamps each frame it receives. (The kernel turns the stamps on
+    a moment after the first socket asks: a frame before that is stamped when read.)"""
+    address, dat, channel, stamp_ns = frame
+    bus = index
     if self.shared:
-      bus = msg.channel if isinstance(msg.channel, int) else 0
-      if self._is_own((msg.arbitration_id, dat, bus)):
+      bus = channel if channel is not None else 0
+      if self._is_own((address, dat, bus), now / 1e9):  # monotonic s, as the send times
         return None
-    now = time.monotonic_ns()
-    arrival = int(msg.timestamp * 1e9) + to_mono_ns if msg.timestamp > 0 else now
-    return msg.arbitration_id, dat, bus, min(arrival, now)  # never ahead: the wall clock may step
+    arrival = stamp_ns + to_mono_ns if stamp_ns > 0 else now
+    return address, dat, bus, min(arrival, now)  # never ahead: the wall clock may step
 
   def recv(self, timeout: float) -> Received | None:
     """The next frame, or None."""
     share = timeout / len(self.buses)  # several socketcan channels: polled in turn
     for i, b in enumerate(self.buses):
-      if (msg := b.recv(share)) is not None:
-        return self._frame(msg, i, _wall_to_mono_ns())
+      if (msg := b.recv(share)) is not None and (frame := _raw(msg)) is not None:
+        return self._received(frame, i, _wall_to_mono_ns(), time.monotonic_ns())
     return None
 
   def drain(self, limit: int) -> list[Received]:
     """The frames already received, up to `limit` taken off each channel (a flood's rest waits in
     its socket buffer for the next call), without waiting; each with the time it arrived."""
-    out, to_mono_ns = [], _wall_to_mono_ns()
-    for i, b in enumerate(self.buses):
-      taken = 0
-      while taken < limit and (msg := b.recv(0)) is not None:
-        taken += 1
-        if (frame := self._frame(msg, i, to_mono_ns)) is not None:
-          out.append(frame)
-    return out
+    taken = [reader.read(limit) if reader is not None else _recv_now(b, limit)
+             for b, reader in zip(self.buses, self.readers, strict=True)]
+    to_mono_ns, now = _wall_to_mono_ns(), time.monotonic_ns()
+    return [r for i, frames in enumerate(taken) for f in frames if (r := self._received(f, i, to_mono_ns, now)) is not None]
 
   def close(self) -> None:
+    for reader in self.readers:
+      if reader is not None:
+        reader.close()
     for b in self.buses:
       b.shutdown()
 
 
-def open_bus(spec: str, receive_own_messages: bool = False) -> CanBus:
+def _raw(msg: can.Message) -> RawFrame | None:
+  """python-can's Message as the bulk readers give frames; None for an error frame."""
+  if msg.is_error_frame:
+    return None
+  channel = msg.channel if isinstance(msg.channel, int) else None
+  return msg.arbitration_id, bytes(msg.data), channel, int(msg.timestamp * 1e9) if msg.timestamp > 0 else 0
+
+
+def _recv_now(bus: can.BusABC, limit: int) -> list[RawFrame]:
+  """Up to `limit` frames through recv(0), for a bus without a bulk reader (python-can's virtual)."""
+  out: list[RawFrame] = []
+  for _ in range(limit):
+    if (msg := bus.recv(0)) is None:
+      break
+    if (frame := _raw(msg)) is not None:
+      out.append(frame)
+  return out
+
+
+def open_bus(spec: str, receive_own_messages: bool = False, reads: bool = True) -> CanBus:
   kind, _, channel = spec.partition(":")
   if kind == "socketcan":
     channels = [c for c in (channel or "vcan0").split(",") if c]
@@ -147,15 +172,15 @@ def open_bus(spec: str, receive_own_messages: bool = False) -> CanBus:
     if missing:
       raise BusError(f"{spec}: no CAN interface {', '.join(missing)}; create it with `{VCAN_HOWTO}`")
     return CanBus(spec, [can.Bus(interface="socketcan", channel=c, receive_own_messages=receive_own_messages)
-                         for c in channels], shared=False)
+                         for c in channels], shared=False, reads=reads)
   if kind == "udp_multicast":
     try:
       bus = can.Bus(interface="udp_multicast", channel=channel or "239.74.163.2", receive_own_messages=receive_own_messages)
     except (OSError, can.CanError) as e:
       raise BusError(f"{spec}: cannot join the multicast group ({e}); inside a network namespace add "
                      f"`ip route add 224.0.0.0/4 dev lo`") from None
-    return CanBus(spec, [bus], shared=True)
+    return CanBus(spec, [bus], shared=True, reads=reads)
   if kind == "virtual":
     return CanBus(spec, [can.Bus(interface="virtual", channel=channel or "dualpilot",
-                                 receive_own_messages=receive_own_messages)], shared=True)
+                                 receive_own_messages=receive_own_messages)], shared=True, reads=reads)
   raise BusError(f"{spec}: unknown bus; use socketcan:vcan0, udp_multicast:GROUP or virtual:NAME")

@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"can-replay: {args.source}: no frames to replay (check --start/--seconds/--bus-map)", file=sys.stderr)
     return 1
   try:
-    bus = open_bus(args.can)
+    bus = open_bus(args.can, reads=False)  # it only sends
   except BusError as e:
     print(f"can-replay: {e}", file=sys.stderr)
     return 1

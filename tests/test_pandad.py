@@ -513,10 +513,58 @@ def test_a_drain_takes_at_most_its_limit_and_leaves_the_rest_for_the_next():
   assert [int.from_bytes(d, "big") for _, d, _, _ in first + rest] == list(range(1500))
 
 
+def test_a_bulk_drain_of_udp_multicast_reads_what_python_can_reads(netns):
+  """pandad drains python-can's udp_multicast socket itself (car/bus_sockets.py). The same frames
+  must come out as python-can's own recv gives them: each address, payload and panda bus, in
+  order, error frames dropped, at most `limit` per call and the rest left for the next."""
+  code = """
+import time
+import can
+from car.bus import open_bus
+a, b, ref = (open_bus("udp_multicast:239.74.163.2") for _ in range(3))
+time.sleep(0.2)
+sent = [(0x100 + i, bytes([i % 256]) * (i % 9), i % 3) for i in range(150)] + [(0x18DAF110, b"\\x02\\x10", 1)]
+for address, dat, bus in sent:
+  b.send(address, dat, bus)
+b.buses[0].send(can.Message(arbitration_id=0x123, is_error_frame=True, channel=0))
+time.sleep(0.2)
+first, rest, after = a.drain(100), a.drain(100), a.drain(100)
+by_recv = []
+while (f := ref.recv(0.05)) is not None:
+  by_recv.append(f[:3])
+print(repr((len(first), len(rest), after, [f[:3] for f in first + rest] == sent == by_recv)))
+for bus in (a, b, ref):
+  bus.close()
+"""
+  r = subprocess.run(in_netns(netns, sys.executable, "-c", code), cwd=REPO, capture_output=True, text=True, timeout=60)
+  assert r.returncode == 0, r.stderr
+  # 101 datagrams in the first call: 100 taken, of which none is the error frame (it was sent last)
+  assert eval(r.stdout) == (100, 51, [], True)
+
+
+def test_socketcan_frames_parse_as_python_can_builds_them():
+  """The bulk reader parses SocketCAN's struct can_frame with python-can's own code. Here the
+  frames are built by python-can too: this kernel has no SocketCAN, and the VM suite reads a real
+  vcan0 through pandad (tests/test_vm.py)."""
+  import can
+  from can.interfaces.socketcan.socketcan import build_can_frame
+
+  from car.bus_sockets import _socketcan_frame
+  standard = can.Message(arbitration_id=0x2E4, data=b"\x01\x02\x03", is_extended_id=False)
+  extended = can.Message(arbitration_id=0x18DAF110, data=b"\xff" * 8, is_extended_id=True)
+  fd = can.Message(arbitration_id=0x7FF, data=bytes(range(24)), is_extended_id=False, is_fd=True)
+  error = can.Message(arbitration_id=0x4, is_error_frame=True, is_extended_id=False)
+  assert _socketcan_frame(build_can_frame(standard), 7) == (0x2E4, b"\x01\x02\x03", None, 7)
+  assert _socketcan_frame(build_can_frame(extended), 0) == (0x18DAF110, b"\xff" * 8, None, 0)
+  assert _socketcan_frame(build_can_frame(fd), 0) == (0x7FF, bytes(range(24)), None, 0)
+  assert _socketcan_frame(build_can_frame(error), 0) is None
+
+
 def test_a_sender_that_never_reads_keeps_no_echo_longer_than_an_echo_takes(monkeypatch):
-  """The CAN replay only sends. On a shared bus each send is remembered until its echo comes back,
-  and only a read forgets it: a frame sent again and again (a constant message, or a drive played
-  in laps) piled up, the leak a 30-minute soak found. A real python-can virtual bus."""
+  """On a shared bus each send is remembered until its echo comes back, and only a read forgot it:
+  the CAN replay, which only sends, piled up a frame sent again and again (the leak a 30-minute
+  soak found). A bus still forgets echoes older than an echo takes, and the CAN replay now opens
+  its bus as a sender that expects none. A real python-can virtual bus."""
   import car.bus
   monkeypatch.setattr(car.bus, "OWN_ECHO_S", 0.05)
   bus = car.bus.open_bus(f"virtual:echo{os.getpid()}")
@@ -529,3 +577,10 @@ def test_a_sender_that_never_reads_keeps_no_echo_longer_than_an_echo_takes(monke
     assert 0 < len(kept) <= 0.05 / 0.005 + 2  # the last 50 ms of sends, not all 80
   finally:
     bus.close()
+  sender = car.bus.open_bus(f"virtual:echo{os.getpid()}", reads=False)  # as the CAN replay opens it
+  try:
+    for _ in range(10):
+      sender.send(0x2E4, b"\x00" * 8, 0)
+    assert sender.own == {}  # nothing to forget: it expects no echo at all
+  finally:
+    sender.close()
