@@ -62,12 +62,11 @@ class CanBus:
   # controller never receives what it sent, so those are recognised and dropped
   own: dict = field(default_factory=dict)  # (address, data, bus) -> send times still expecting their echo
   sends: int = 0
-  readers: list[SocketReader | None] = field(default_factory=list)  # bulk reads of each bus's socket
   reads: bool = True  # False: a sender that never reads (the CAN replay) expects no echoes
+  readers: list[SocketReader | None] = field(init=False)  # bulk reads of each bus's socket
 
   def __post_init__(self) -> None:
-    if not self.readers:
-      self.readers = [socket_reader(b) if self.reads else None for b in self.buses]
+    self.readers = [socket_reader(b) if self.reads else None for b in self.buses]
 
   @property
   def channels(self) -> int | None:

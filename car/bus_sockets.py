@@ -58,7 +58,7 @@ class SocketReader:
     self.sock, self.size, self.parse, self.owned = sock, size, parse, owned
 
   def read(self, limit: int) -> list[RawFrame]:
-    """Up to `limit` datagrams off the socket (error frames among them are counted, then dropped)."""
+    """Up to `limit` datagrams off the socket; an error frame counts toward the limit, then is dropped."""
     out: list[RawFrame] = []
     recvmsg = self.sock.recvmsg
     for _ in range(limit):

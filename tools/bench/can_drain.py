@@ -24,6 +24,7 @@ from car.bus import open_bus
 frames, rounds = int(sys.argv[1]), int(sys.argv[2])
 group = "udp_multicast:239.74.163.2"
 sender, bulk, plain = open_bus(group), open_bus(group), open_bus(group)
+plain.readers[0].close()
 plain.readers = [None]  # python-can's recv(0), as the drain read before the bulk reader
 time.sleep(0.2)
 cpu, n = {"bulk": 0.0, "recv": 0.0}, {"bulk": 0, "recv": 0}
