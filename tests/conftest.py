@@ -1,3 +1,4 @@
+import itertools
 import os
 import shutil
 import subprocess
@@ -159,11 +160,16 @@ class Connected:
   """A handshake for a test's subscriber of a daemon it just started: ZeroMQ reports on the SUB
   socket when its connection to the publisher is up (the ZMTP handshake, after which its
   subscription is on the wire), so nothing the daemon publishes afterwards is lost. Watch each
-  socket right after making it, before the daemon can have bound its publisher."""
+  socket right after making it, before the daemon can have bound its publisher. Each monitor has
+  its own address: pyzmq's default names it by the socket's descriptor, which a socket closed
+  earlier (libzmq closes in the background) may still hold."""
+
+  made = itertools.count()
 
   def __init__(self, *socks):
     import zmq
-    self.monitors = [s.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED) for s in socks]
+    self.monitors = [s.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED, f"inproc://connected-{next(self.made)}")
+                     for s in socks]
 
   def wait(self, timeout: float = 30.0) -> None:
     for m in self.monitors:
