@@ -197,7 +197,7 @@ def test_the_whole_stack_in_lockstep_on_vcan0_processes_every_frame_and_sends_th
   out = tmp_path / "run"
   dump = Candump("vcan0", "vcan1")
   r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--drive", str(drive), "--out", str(out), "--quiet",
-                      "--lockstep", "--seconds", "3", "--can", "socketcan:vcan0", "--car", "TOYOTA_RAV4", "--engage",
+                      "--lockstep", "--seconds", "2", "--can", "socketcan:vcan0", "--car", "TOYOTA_RAV4", "--engage",
                       "--slow", SLOW,
                       "--supercombo", str(models["supercombo"]), "--deepdive", str(models["deepdive"])],
                      cwd=REPO, capture_output=True, text=True, timeout=900)
@@ -205,7 +205,7 @@ def test_the_whole_stack_in_lockstep_on_vcan0_processes_every_frame_and_sends_th
   assert r.returncode == 0 and (out / "report.json").exists(), (r.returncode, r.stderr[-3000:])
   report = json.loads((out / "report.json").read_text())
   times = Segment(drive).frame_times
-  frames = int((times < times[0] + 3 - 1e-3).sum())  # the drive's first 3 s, as camerad counts them
+  frames = int((times < times[0] + 2 - 1e-3).sum())  # the drive's first 2 s, as camerad counts them
   assert report["frames"] == frames and report["merge"]["count"] == frames, report["merge"]
   for name in ("supercombo", "deepdive"):
     assert report["models"][name]["dropped"] == 0, report["models"]

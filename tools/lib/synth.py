@@ -68,10 +68,15 @@ class RoadRenderer:
     assert (self.gx == self.gx[:, :1]).all(), "render() takes one distance per row"
     self.gy = gy.astype(np.float32)
     self.texture = np.random.default_rng(look.texture_seed).uniform(-look.grain, look.grain, (4096, 256)).astype(np.float32)
-    self.footprint = (self.gx / EON_FOCAL).astype(np.float32)  # metres one pixel spans across, at that range
-    self.haze = np.clip((gx - 120.0) / (MAX_RANGE - 120.0), 0.0, 1.0).astype(np.float32)
+    # per row: metres one pixel spans across at that range, and the haze there
+    self.footprint = (self.gx[:, :1] / EON_FOCAL).astype(np.float32)
+    haze = np.clip((gx - 120.0) / (MAX_RANGE - 120.0), 0.0, 1.0).astype(np.float32)
+    assert (haze == haze[:, :1]).all()
+    self.haze = haze[:, :1]
+    self.hazy_from = int(np.count_nonzero(self.haze[:, 0] > 0))  # rows run from the horizon down
+    assert (self.haze[self.hazy_from:] == 0).all()
     sky_rows = np.arange(self.top, dtype=np.float64)
-    self.sky = (look.sky + 40.0 * (1 - sky_rows / max(self.top, 1)))[:, None] * np.ones((1, width))
+    self.sky_y = ((look.sky + 40.0 * (1 - sky_rows / max(self.top, 1)))[:, None] * np.ones((1, width))).astype(np.uint8)
 
   def render(self, path_xy: np.ndarray, s0: float) -> np.ndarray:
     """One frame as yuv420p (H*3/2, W) uint8. `path_xy`: (N,2) driven path ahead in this frame's
@@ -83,35 +88,57 @@ class RoadRenderer:
     d = self.gy - np.interp(ahead, px, py).astype(np.float32)[:, None]  # lateral distance from the lane centre
     s = (s0 + np.interp(ahead, px, ps)).astype(np.float32)[:, None]      # distance along the road
     abs_d = np.abs(d)
-
-    grain = self.texture[(s * 6.0).astype(np.int32) & (self.texture.shape[0] - 1),
-                         (d * 6.0).astype(np.int32) & (self.texture.shape[1] - 1)]
     look = self.look
-    lum = look.asphalt + grain
+
+    texture_rows = ((s * 6.0).astype(np.int32) & (self.texture.shape[0] - 1)) * self.texture.shape[1]
+    d *= 6.0
+    cols = d.astype(np.int32)
+    cols &= self.texture.shape[1] - 1
+    cols += texture_rows
+    grain = self.texture.ravel().take(cols)
     on_road = abs_d < self.road_edges[1] + 0.3
-    lum = np.where(on_road, lum, look.grass + 0.5 * grain)
+    lum = np.multiply(grain, 0.5)
+    lum += look.grass                                  # the verge
+    np.copyto(lum, np.add(grain, look.asphalt, out=grain), where=on_road)  # the road
 
-    # the road is symmetric about its centre line: one distance per kind of marking
+    # the road is symmetric about its centre line: one distance per kind of marking. Paint covers
+    # a few pixels of each row: mixed only there (elsewhere its share is exactly 0)
     dashed = np.fmod(s, look.dash + look.gap) < look.dash
-    lines = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - self.lane_lines[1])) / self.footprint, 0.0, 1.0)
-    edges = np.clip((LINE_WIDTH / 2 + self.footprint / 2 - np.abs(abs_d - self.road_edges[1])) / self.footprint, 0.0, 1.0)
-    paint = np.maximum(lines * dashed, edges)
-    lum = lum * (1 - paint) + look.paint * paint
-    lum = lum * (1 - self.haze) + look.haze * self.haze
+    reach = LINE_WIDTH / 2 + self.footprint / 2
+    lines = self._coverage(abs_d, self.lane_lines[1], reach)
+    lines *= dashed
+    paint = np.maximum(lines, self._coverage(abs_d, self.road_edges[1], reach, out=d), out=lines)
+    painted = paint > 0
+    share = paint[painted]
+    lum[painted] = lum[painted] * (1 - share) + look.paint * share
+    # the haze is 0 but for the few farthest rows
+    far = self.hazy_from
+    lum[:far] = lum[:far] * (1 - self.haze[:far]) + look.haze * self.haze[:far]
 
-    y = np.empty((self.h, self.w), np.uint8)
-    y[:self.top] = self.sky.astype(np.uint8)
-    y[self.top:] = np.clip(lum, 0, 255).astype(np.uint8)
+    frame = np.empty((self.h * 3 // 2, self.w), np.uint8)  # yuv420p: Y, then U and V planes back to back
+    y = frame[:self.h]
+    y[:self.top] = self.sky_y
+    np.clip(lum, 0, 255, out=lum)
+    y[self.top:] = lum
 
-    # chroma at half resolution: green verge, grey road, pale blue sky
-    u = np.full((self.h // 2, self.w // 2), 128, np.uint8)
-    v = np.full((self.h // 2, self.w // 2), 128, np.uint8)
-    grass = np.zeros((self.h, self.w), bool)
-    grass[self.top:] = ~on_road & (self.haze < 0.5)
-    grass_half = grass[::2, ::2]
-    u[grass_half], v[grass_half] = look.grass_uv
+    # chroma at half resolution, sampled at the even rows and columns: green verge, grey road, pale blue sky
+    chroma = frame.reshape(-1)[self.h * self.w:].reshape(2, self.h // 2, self.w // 2)
+    chroma.fill(128)
+    u, v = chroma
+    first = (self.top + 1) // 2  # the first half row whose full row is below the horizon
+    grass_half = ~on_road[2 * first - self.top::2, ::2] & (self.haze[2 * first - self.top::2] < 0.5)
+    u[first:][grass_half], v[first:][grass_half] = look.grass_uv
     u[: self.top // 2] = 140
-    return np.concatenate([y, np.concatenate([u.ravel(), v.ravel()]).reshape(-1, self.w)], axis=0)
+    return frame
+
+  def _coverage(self, abs_d: np.ndarray, at: float, reach: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """How much of each pixel a marking centred `at` m either side of the centre line covers, 0-1:
+    its half width plus half a pixel (`reach`) less the pixel's distance from it, in pixels."""
+    c = np.subtract(abs_d, at, out=out)
+    np.abs(c, out=c)
+    np.subtract(reach, c, out=c)
+    c /= self.footprint
+    return np.clip(c, 0.0, 1.0, out=c)
 
 
 def path_ahead(local: np.ndarray, extend_m: float = MAX_RANGE + 20.0) -> np.ndarray:
