@@ -33,10 +33,11 @@ def dualpilot(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def drives(tmp_path_factory) -> Path:
-  """Three 11 s training drives (20 labelled frames each) at one speed, rendered once for the
-  module: two drives cannot teach a network speeds, roads, looks and recoveries all at once."""
+  """Two 11 s training drives (20 labelled frames each) at one speed, rendered once for the
+  module, one on each core: two drives cannot teach a network speeds, roads, looks and
+  recoveries all at once."""
   out = tmp_path_factory.mktemp("drives")
-  p = dualpilot("synth-drives", str(out), "--count", "3", "--seconds", "11", "--seed", "31", "--speed", "25", "--quiet")
+  p = dualpilot("synth-drives", str(out), "--count", "2", "--seconds", "11", "--seed", "31", "--speed", "25", "--quiet")
   assert p.returncode == 0, p.stderr
   return out
 
@@ -91,6 +92,51 @@ def test_a_checkpoint_from_train_exports_and_onnxruntime_reproduces_torch_over_t
     plan, h_onnx = sess.run(None, {"input_imgs": x, "hidden_state": h_onnx})
     np.testing.assert_allclose(plan, raw.numpy(), atol=1e-4)
     np.testing.assert_allclose(h_onnx, h_torch.numpy(), atol=1e-4)
+
+
+def test_a_run_from_an_exported_model_starts_where_the_model_is(trained: Path, drives: Path, tmp_path):
+  """The export folds BatchNorm into the convolutions; --init-from measures it again. The new
+  run's network before its first step validates as the checkpoint did."""
+  r = json.loads((trained / "train.json").read_text())
+  ckpt = trained / f"epoch_{r['epochs_done'] - 1}.pth"
+  onnx_path = tmp_path / "dd.onnx"
+  assert dualpilot("models", "export-deepdive", str(onnx_path), "--checkpoint", str(ckpt)).returncode == 0
+  names = [str(d) for d in sorted(d for d in drives.iterdir() if d.is_dir())[:2]]
+  out = tmp_path / "fine"
+  p = dualpilot("train", *names, "--val", *names, "--out", str(out), "--epochs", "1", "--max-steps", "1", *SMALL,
+                "--init-from", str(onnx_path))
+  assert p.returncode == 0, p.stderr
+  fine = json.loads((out / "train.json").read_text())
+  assert fine["config"]["init_from"] == str(onnx_path)
+  assert fine["untrained_val"]["de_mean"] == pytest.approx(r["history"][-1]["val"]["de_mean"], rel=1e-4)
+  assert fine["untrained_val"]["de_mean"] < 0.5 * r["untrained_val"]["de_mean"]  # not a fresh network's
+
+
+@pytest.mark.parametrize("bad", ["other_width", "not_onnx", "with_resume"])
+def test_a_model_train_cannot_start_from_gets_one_line(drives: Path, tmp_path, bad: str):
+  seg = str(sorted(d for d in drives.iterdir() if d.is_dir())[0])
+  model = Path(__file__).parent.parent / "tools" / "data" / "models" / "deepdive-synthetic.onnx"  # tip width 512, SMALL's is 64
+  if bad == "not_onnx":
+    model = tmp_path / "x.onnx"
+    model.write_text("not a model")
+  extra = ["--resume"] if bad == "with_resume" else []
+  p = dualpilot("train", seg, "--out", str(tmp_path / "o"), *SMALL, "--init-from", str(model), *extra)
+  assert p.returncode == 1
+  lines = p.stderr.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith("train: ") and "Traceback" not in p.stderr, p.stderr
+  expected = {"other_width": "--tip-width", "not_onnx": "not an ONNX file", "with_resume": "give one of them"}[bad]
+  assert expected in lines[0], lines[0]
+
+
+def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does():
+  from tools.lib.deepdive_torch import SequencePlanningNetwork
+  from tools.train.from_onnx import start_from
+  model = Path(__file__).parent.parent / "tools" / "data" / "models" / "deepdive-synthetic.onnx"
+  net = SequencePlanningNetwork(backbone="convnet", tip_width=512)
+  imgs = torch.from_numpy(np.random.default_rng(5).standard_normal((8, 6, 128, 256)).astype(np.float32))
+  assert start_from(net, model, imgs) < 1e-5
+  bn = net.backbone.stages[0][1]
+  assert torch.all(bn.running_var > 0) and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
 
 
 def test_training_inputs_are_what_modeld_deepdive_feeds_the_network(drives: Path):
@@ -243,6 +289,23 @@ def test_a_jumping_drive_is_put_elsewhere_in_its_lane_and_returns_each_time():
     assert abs(e[np.searchsorted(t, tk + back + 0.05)]) < 1e-9
   poses = drive_poses(spec, straight(1000), 600)  # each piece has its own tangent: no spike where it jumps
   assert np.all(np.abs(np.degrees(poses.yaw)) < 10.0)
+
+
+def test_a_drive_of_changing_speed_keeps_within_its_bounds_and_its_poses_follow_it():
+  from tools.sim.drives import ACCEL_MAX, FPS, distance, speed_profile
+  spec = DriveSpec(seed=9, seconds=30, speed=22.0, min_radius=0.0, start_s=10.0, offset=0.0, heading=0.0, return_s=2.0,
+                   speed_change=8.0)
+  t = np.arange(30 * FPS * 10 + 1) / (FPS * 10)
+  v = speed_profile(spec, t)
+  assert v[0] == 22.0 and v.min() >= 14.0 and v.max() <= 30.0 and v.max() - v.min() > 3.0
+  assert np.abs(np.gradient(v, t)).max() <= ACCEL_MAX * 1.01  # a brisk change, never a jolt
+  np.testing.assert_array_equal(speed_profile(spec, t), v)  # the drive's seed fixes it
+  poses = drive_poses(spec, straight(1500), 600)
+  frame_v = np.hypot(np.diff(poses.x), np.diff(poses.y)) * FPS  # what global_pose's velocities will say
+  np.testing.assert_allclose(frame_v, 0.5 * (v[::10][:599] + v[::10][1:600]), atol=0.02)
+  assert poses.s[0] == 10.0 and np.all(np.diff(poses.s) > 0)
+  steady = DriveSpec(**{**spec.__dict__, "speed_change": 0.0})
+  assert not np.any(speed_profile(steady, t) - 22.0) and np.array_equal(distance(steady, t), 10.0 + 22.0 * t)
 
 
 def test_the_recovery_label_from_global_pose_returns_to_the_lane_centre(drives: Path, tmp_path):

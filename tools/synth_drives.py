@@ -21,6 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--seed", type=int, default=0, help="the first drive's seed; drive k has seed + k")
   p.add_argument("--seconds", type=positive_float, default=25.0, help="each drive's length (at most the bundled drive's 30 s)")
   p.add_argument("--speed", type=positive_float, default=None, help="m/s of every drive (default: each its own, 15-33)")
+  p.add_argument("--speed-change", type=float, default=0.0, metavar="M/S", help="change each drive's speed every 3-7 s, "
+                 "up to this far either side of its own (at most 2 m/s^2): the speed must then be read from the motion, "
+                 "not the look (default: 0, one speed a drive)")
   p.add_argument("--recover", type=float, default=0.75, help="the share of drives that start off centre and recover")
   p.add_argument("--max-offset", type=positive_float, default=1.3, help="m: the furthest off centre a drive starts")
   p.add_argument("--max-heading", type=positive_float, default=4.0, help="degrees: the furthest off the road's heading")
@@ -38,12 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--quiet", action="store_true")
 
 
-def _one(job: tuple[Path, int, float, bool, float | None, float, float, float, float, float, tuple[float, float], float]) -> str:
+def _one(job: tuple[Path, int, float, bool, float | None, float, float, float, float, float, tuple[float, float], float,
+                    float]) -> str:
   from tools.sim.drives import make_drive
   from tools.synth_drive import DEFAULT_DRIVE
-  out, seed, seconds, default_look, speed, recover, max_offset, max_heading, wander, kicks, returns, jumps = job
+  out, seed, seconds, default_look, speed, recover, max_offset, max_heading, wander, kicks, returns, jumps, change = job
   make_drive(out, seed, seconds, DEFAULT_DRIVE, default_look, speed=speed, recover=recover, max_offset=max_offset,
-             max_heading=max_heading, wander=wander, kick_every=kicks, returns=returns, jump_every=jumps)
+             max_heading=max_heading, wander=wander, kick_every=kicks, returns=returns, jump_every=jumps, speed_change=change)
   return out.name
 
 
@@ -54,15 +58,16 @@ def run(args: argparse.Namespace) -> int:
   if not 0 < args.returns[0] <= args.returns[1]:
     print("synth-drives: --returns MIN MAX needs 0 < MIN <= MAX (s)", file=sys.stderr)
     return 1
-  if args.wander < 0 or args.kicks < 0 or args.jumps < 0:
-    print("synth-drives: --wander, --kicks and --jumps must be 0 or more", file=sys.stderr)
+  if args.wander < 0 or args.kicks < 0 or args.jumps < 0 or args.speed_change < 0:
+    print("synth-drives: --wander, --kicks, --jumps and --speed-change must be 0 or more", file=sys.stderr)
     return 1
   if args.seconds > 30.0:
     print("synth-drives: --seconds is at most 30 (the bundled drive's CAN and clock)", file=sys.stderr)
     return 1
   args.out.mkdir(parents=True, exist_ok=True)
   jobs = [(args.out / f"drive-{args.seed + k:05d}", args.seed + k, args.seconds, args.default_look, args.speed, args.recover,
-           args.max_offset, args.max_heading, args.wander, args.kicks, tuple(args.returns), args.jumps) for k in range(args.count)]
+           args.max_offset, args.max_heading, args.wander, args.kicks, tuple(args.returns), args.jumps, args.speed_change)
+          for k in range(args.count)]
   done: list[str] = []
   t0 = time.monotonic()
   with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:

@@ -1,12 +1,13 @@
 """Training drives for OP-Deepdive: comma2k19-layout segments rendered on the simulator's roads.
 
-Each drive is one car on one road (generated curves and S-bends, or straight) at one speed, in
-one `Look` (lane width, paint, asphalt, light, grain). Most drives start off the lane centre and
-yawed, and return to the centre along a minimum-jerk path: the car's own future path is then the
-way back, so a model trained open-loop on these labels learns to recover, not only to hold the
-centre it always saw. The poses are written as comma2k19's global_pose (ECEF, device -> ECEF
-quaternions), so the labels come from global_pose as for any comma2k19 segment; the CAN and the
-drive clock are the bundled drive's, so a drive also runs through the whole stack.
+Each drive is one car on one road (generated curves and S-bends, or straight) at one speed, or with
+`speed_change` at a speed that changes every few seconds, in one `Look` (lane width, paint, asphalt,
+light, grain). Most drives start off the lane centre and yawed, and return to the centre along a
+minimum-jerk path: the car's own future path is then the way back, so a model trained open-loop on
+these labels learns to recover, not only to hold the centre it always saw. The poses are written as
+comma2k19's global_pose (ECEF, device -> ECEF quaternions), so the labels come from global_pose as
+for any comma2k19 segment; the CAN and the drive clock are the bundled drive's, so a drive also runs
+through the whole stack.
 """
 from __future__ import annotations
 
@@ -26,6 +27,8 @@ from tools.sim.view import centre_ahead, picture, renderer_for
 FPS = 20
 KICK_DEGREES = 2.5  # the largest nudge off the car's heading
 DEFAULT_LOOK_SHARE = 0.25  # drives in the closed loop's own look; the rest in a random one
+ACCEL_MAX = 2.0  # m/s^2: the firmest change of speed a drive makes (brisk, not an emergency)
+MIN_SPEED = 5.0  # m/s: the slowest a changing speed goes
 
 
 @dataclass(frozen=True)
@@ -46,18 +49,21 @@ class DriveSpec:
   jump_every: float = 0.0   # s between the moves that put the car elsewhere in its lane, on average; 0: none
   jump_offset: float = 0.0  # m: the furthest off centre a move puts it ...
   jump_heading: float = 0.0  # rad: ... and off the road's heading
+  speed_change: float = 0.0  # m/s: how far either side of `speed` its changes go; 0 keeps it
 
   @classmethod
   def random(cls, seed: int, seconds: float, recover: float = 0.75, speed: float | None = None,
              max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0,
-             kick_every: float = 0.0, returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0) -> DriveSpec:
+             kick_every: float = 0.0, returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0,
+             speed_change: float = 0.0) -> DriveSpec:
     """A drive of this seed: speed 15-33 m/s (unless given), bends down to 250 m radius (a
     straight road one time in seven), and with probability `recover` a start up to `max_offset`
     m off centre and `max_heading` degrees off the road's heading, back within `returns` s. With
     `wander`, the car then drifts about the centre all drive long (`wander_path`), turning back
     within 4-8 s. With `kick_every`, it is nudged off its heading that often and each time
     returns again (`kicks`). With `jump_every`, it is put elsewhere in its lane that often, as
-    far off as a start may be, and returns from there (`jumps`)."""
+    far off as a start may be, and returns from there (`jumps`). With `speed_change`, its speed
+    changes every few seconds (`speed_profile`)."""
     rng = np.random.default_rng(seed)
     off = rng.random() < recover
     drawn = float(rng.uniform(15.0, 33.0))
@@ -69,10 +75,10 @@ class DriveSpec:
                return_s=float(rng.uniform(*returns)),
                wander=float(wander), wander_rate=float(2 * np.pi / rng.uniform(4.0, 8.0)), kick_every=float(kick_every),
                return_min=float(returns[0]), return_max=float(returns[1]), jump_every=float(jump_every),
-               jump_offset=float(max_offset), jump_heading=float(np.radians(max_heading)))
+               jump_offset=float(max_offset), jump_heading=float(np.radians(max_heading)), speed_change=float(speed_change))
 
   def road(self, look: Look) -> Road:
-    length = self.start_s + self.speed * self.seconds + 500.0
+    length = self.start_s + (self.speed + self.speed_change) * self.seconds + 500.0
     road = curvy(length, self.min_radius, self.seed) if self.min_radius > 0 else straight(length)
     road.lane_width = look.lane_width
     return road
@@ -130,6 +136,36 @@ def wander_path(spec: DriveSpec, n: int) -> np.ndarray:
   return out
 
 
+def speed_profile(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
+  """m/s at times t (increasing from 0): `spec.speed` throughout, or with `speed_change` a new
+  speed every 3-7 s, up to that far either side (at least MIN_SPEED), reached along a
+  minimum-jerk curve that keeps within ACCEL_MAX. A model that sees such drives cannot tell
+  its speed from the look of the road: it must read it from the motion between its frames."""
+  v = np.full(len(t), float(spec.speed))
+  if spec.speed_change <= 0 or len(t) == 0:
+    return v
+  rng = np.random.default_rng([spec.seed, 5])
+  start, v0 = 0.0, float(spec.speed)
+  while start <= t[-1]:
+    span = float(rng.uniform(3.0, 7.0))
+    target = max(MIN_SPEED, spec.speed + float(rng.uniform(-1.0, 1.0)) * spec.speed_change)
+    most = ACCEL_MAX * span / 1.875  # a minimum-jerk change of dv over T peaks at 1.875 dv / T
+    dv = float(np.clip(target - v0, -most, most))
+    piece = (t >= start) & (t < start + span)
+    tau = (t[piece] - start) / span
+    v[piece] = v0 + dv * tau**3 * (10 - 15 * tau + 6 * tau**2)
+    start, v0 = start + span, v0 + dv
+  return v
+
+
+def distance(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
+  """m along the road at times t (increasing from 0): the speed profile's integral."""
+  if spec.speed_change <= 0:
+    return spec.start_s + spec.speed * t
+  v = speed_profile(spec, t)
+  return spec.start_s + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+
+
 def kicks(spec: DriveSpec, seconds: float) -> list[tuple[float, float, float]]:
   """(time s, heading change rad, s to return) of each nudge: 0.6-1.4 times `kick_every` apart,
   up to KICK_DEGREES either way, back within return_min-return_max s."""
@@ -165,8 +201,10 @@ def lateral_path(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
   offset and heading; at each nudge the car's heading turns and a new return starts from where
   it is, and at each jump it starts from where the jump put it; so every frame's label is a way
   back. The labels of a frame before a nudge or a jump hold that too (it comes within their
-  10 s), but their first seconds, which the car steers by, do not."""
-  e = return_path(t, spec.offset, spec.speed * np.sin(spec.heading), spec.return_s)
+  10 s), but their first seconds, which the car steers by, do not. A heading's sideways speed
+  is the car's speed there times its sine."""
+  v = speed_profile(spec, t)
+  e = return_path(t, spec.offset, v[0] * np.sin(spec.heading), spec.return_s)
   events = [(tk, "kick", turn, back) for tk, turn, back in kicks(spec, float(t[-1]))]
   events += [(tk, "jump", (left, heading), back) for tk, left, heading, back in jumps(spec, float(t[-1]))]
   for tk, kind, what, back in sorted(events, key=lambda ev: ev[0]):
@@ -175,10 +213,10 @@ def lateral_path(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
       continue
     if kind == "jump":
       left, heading = what
-      e[k:] = return_path(t[k:] - t[k], left, spec.speed * np.sin(heading), back)
+      e[k:] = return_path(t[k:] - t[k], left, v[k] * np.sin(heading), back)
       continue
     sideways = (e[k - 1] - e[k - 2]) / (t[k - 1] - t[k - 2]) if k > 1 else 0.0
-    e[k:] = return_path(t[k:] - t[k - 1], e[k - 1], sideways + spec.speed * np.sin(what), back)
+    e[k:] = return_path(t[k:] - t[k - 1], e[k - 1], sideways + v[k - 1] * np.sin(what), back)
   return e
 
 
@@ -188,14 +226,15 @@ def jump_indices(spec: DriveSpec, t: np.ndarray) -> np.ndarray:
 
 
 def drive_poses(spec: DriveSpec, road: Road, n: int) -> Poses:
-  """The car's pose at each frame: along the road at its speed, its offset from the centre the
+  """The car's pose at each frame: along the road at its speed (`distance`), its offset from the centre the
   minimum-jerk returns (`lateral_path`) plus its wandering; yaw along the path it drives."""
   t = np.arange(n) / FPS
-  s = spec.start_s + spec.speed * t
   # the path is drawn finely, so its heading at each frame is its own tangent
   fine_t = np.arange(n * 10 + 1) / (FPS * 10)
+  fine_s = distance(spec, fine_t)
+  s = fine_s[::10][:n] if spec.speed_change > 0 else distance(spec, t)
   fine_left = lateral_path(spec, fine_t) + np.interp(fine_t, t, wander_path(spec, n))
-  x, y = road.points(spec.start_s + spec.speed * fine_t, fine_left).T
+  x, y = road.points(fine_s, fine_left).T
   # each piece between jumps has its own tangent: a jump is a new place, not a sideways dash
   pieces = np.split(np.arange(len(fine_t)), jump_indices(spec, fine_t))
   yaw = np.unwrap(np.concatenate([np.arctan2(np.gradient(y[p]), np.gradient(x[p])) for p in pieces if len(p)]))
@@ -234,12 +273,13 @@ def render(out: Path, spec: DriveSpec, road: Road, look: Look, poses: Poses) -> 
 def make_drive(out: Path, seed: int, seconds: float, template: Path, default_look: bool = False,
                spec: DriveSpec | None = None, speed: float | None = None, recover: float = 0.75,
                max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0, kick_every: float = 0.0,
-               returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0) -> DriveSpec:
+               returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0, speed_change: float = 0.0) -> DriveSpec:
   """One training drive into `out` (a comma2k19 segment folder); the spec and look in drive.json.
   A quarter of the drives (all with `default_look`) keep the closed loop's look; `spec` is this
   seed's random one unless given."""
   from tools.synth_drive import copy_can
-  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every, returns, jump_every)
+  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every, returns, jump_every,
+                                  speed_change)
   rng = np.random.default_rng([seed, 1])
   look = Look() if default_look or rng.random() < DEFAULT_LOOK_SHARE else Look.random(rng)
   road = spec.road(look)

@@ -58,6 +58,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--init-bias", choices=INIT_BIAS, default=DEFAULTS["init_bias"],
                  help="labels: the plan's output bias starts at the training labels' mean, one fan of headings over the "
                       "modes (a plan from step 0); torch: PyTorch's own init, as the repo")
+  p.add_argument("--init-from", type=Path, default=None, metavar="MODEL.onnx",
+                 help="start from the weights of a file `dualpilot models export-deepdive` wrote, e.g. the shipped model, to fine-tune it")
   p.add_argument("--seed", type=int, default=DEFAULTS["seed"])
   p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads in all, shared by the workers")
   p.add_argument("--workers", type=int, default=1, help="DDP processes on this machine")
@@ -77,8 +79,23 @@ def check_args(args: argparse.Namespace) -> str | None:
     return "--nodes needs --address HOST:PORT (the rendezvous of rank 0's machine)"
   if not 0 <= args.node_rank < args.nodes:
     return f"--node-rank must be in 0..{args.nodes - 1}"
+  if args.init_from is not None and args.resume:
+    return "--init-from starts a run and --resume goes on with one: give one of them"
+  if args.init_from is not None and not args.init_from.is_file():
+    return f"--init-from: {args.init_from} not found"
   if args.resume and not (args.out / "resume.pth").exists():
     return f"--resume: {args.out / 'resume.pth'} not found; start without --resume"
+  return None
+
+
+def init_problem(cfg: Config) -> str | None:
+  """Why the network cannot start from `cfg.init_from`, found before any frame is prepared."""
+  from tools.lib.deepdive_torch import SequencePlanningNetwork
+  from tools.train.from_onnx import InitError, load_weights
+  try:
+    load_weights(SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width), Path(cfg.init_from))
+  except InitError as e:
+    return str(e)
   return None
 
 
@@ -107,8 +124,12 @@ def run(args: argparse.Namespace) -> int:
       val_paths, note = list(train_paths), "fewer than 5 segments and no --val: validating on the training segments"
   if note and not args.quiet:
     print(f"train: {note}", file=sys.stderr)
-  cfg = Config(**{f.name: getattr(args, f.name) for f in fields(Config) if hasattr(args, f.name)})
+  cfg = Config(**{f.name: getattr(args, f.name) for f in fields(Config) if hasattr(args, f.name) and f.name != "init_from"})
+  cfg.init_from = str(args.init_from or "")
   cfg.threads = max(1, args.threads // args.workers)
+  if cfg.init_from and (msg := init_problem(cfg)) is not None:
+    print(f"train: --init-from {cfg.init_from}: {msg}", file=sys.stderr)
+    return 1
   args.out.mkdir(parents=True, exist_ok=True)
 
   def shown(k: int, n: int) -> None:

@@ -34,6 +34,7 @@ class Config:
   backbone: str = "efficientnet-b2"
   tip_width: int = 4096
   init_bias: str = "labels"   # the plan's output bias: the training labels' mean (fanned out per mode), or torch's
+  init_from: str = ""         # an exported OP-Deepdive ONNX file whose weights the run starts from ("": fresh weights)
   seed: int = 0
   threads: int = 2            # torch threads of each worker
   max_steps: int = 0          # stop after this many optimiser steps (0: run every epoch)

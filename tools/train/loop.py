@@ -23,6 +23,7 @@ from tools.lib.deepdive_torch import SequencePlanningNetwork
 from tools.lib.metrics import imitation, imitation_paper, straight_ahead
 from tools.train.config import Config
 from tools.train.data import Drive, Window, batches, step_inputs, windows
+from tools.train.from_onnx import start_from
 from tools.train.loss import MTPLoss
 from tools.train.progress import Progress
 
@@ -64,6 +65,19 @@ def init_plan_bias(net: SequencePlanningNetwork, drives: list[Drive]) -> None:
   bias[:m] = 0.0
   with torch.no_grad():
     last.bias.copy_(torch.from_numpy(bias.astype(np.float32)))
+
+
+CALIBRATION_FRAMES = 64  # the frames a fine-tune measures the folded BatchNorms on (tools/train/from_onnx.py)
+
+
+def spread_frames(drives: list[Drive], n: int) -> np.ndarray:
+  """n network inputs (n, 6, 128, 256) spread evenly over the drives and through each."""
+  wins = []
+  for k in range(n):
+    d = k % len(drives)
+    i = (k // len(drives) * 2 + 1) * drives[d].labelled // (2 * -(-n // len(drives)))
+    wins.append(Window(d, min(i, drives[d].labelled - 1), 1))
+  return step_inputs(drives, wins, 0)[0]
 
 
 def plans_of(net: nn.Module, drive: Drive, device: torch.device) -> np.ndarray:
@@ -125,7 +139,9 @@ class Trainer:
     self.device = torch.device("cuda", rank % max(torch.cuda.device_count(), 1)) if torch.cuda.is_available() else torch.device("cpu")
     torch.manual_seed(cfg.seed)
     self.net = SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width)
-    if cfg.init_bias == "labels":
+    if cfg.init_from:  # every rank the same: the frames measured are
+      start_from(self.net, Path(cfg.init_from), torch.from_numpy(spread_frames(train, CALIBRATION_FRAMES)))
+    elif cfg.init_bias == "labels":
       init_plan_bias(self.net, train)  # every rank the same: the labels are
     self.net.to(self.device)
     self.model: nn.Module = Chunk(self.net, cfg)

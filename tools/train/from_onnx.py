@@ -1,0 +1,181 @@
+"""Start a network from an OP-Deepdive ONNX file that `dualpilot models export-deepdive` wrote,
+such as the shipped model, so that `dualpilot train --init-from` fine-tunes it.
+
+The export folds each BatchNorm that follows a convolution into that convolution. The folded
+statistics cannot be split apart again, so they are measured anew on training frames. The network
+then computes what the file computes: exactly in eval mode, and in train mode its batch statistics
+start where the measured ones are."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from tools.lib.deepdive_torch import SequencePlanningNetwork, _RawExport
+
+NAMED_PREFIX = "net."  # the export's own names for the tensors it did not fold (_RawExport holds the network as `.net`)
+MIN_VARIANCE = 1e-6  # a channel that hardly varies on the frames measured keeps a usable scale
+MATCH_TOLERANCE = 1e-3  # the largest difference from the file's raw outputs, relative to their largest magnitude
+
+
+class InitError(ValueError):
+  """The file is not an OP-Deepdive export of this network."""
+
+
+def conv_bn_pairs(net: nn.Module) -> list[tuple[nn.Conv2d, nn.BatchNorm2d | None]]:
+  """Each convolution in the order the network runs them, with the BatchNorm right after it."""
+  modules = list(net.modules())
+  pairs = []
+  for i, m in enumerate(modules):
+    if isinstance(m, nn.Conv2d):
+      after = modules[i + 1] if i + 1 < len(modules) else None
+      pairs.append((m, after if isinstance(after, nn.BatchNorm2d) else None))
+  return pairs
+
+
+def _gru_gates(a: np.ndarray) -> np.ndarray:
+  """ONNX orders a GRU's gates z, r, h; torch r, z, n: swapping the first two blocks maps either way."""
+  z, r, h = np.split(a, 3, axis=0)
+  return np.concatenate([r, z, h], axis=0)
+
+
+def _put(tensor: torch.Tensor, value: np.ndarray, what: str) -> None:
+  if tuple(tensor.shape) != value.shape:
+    raise InitError(f"{what} is {value.shape} in the file, {tuple(tensor.shape)} in the network; "
+                    f"give the --backbone and --tip-width it was trained with")
+  with torch.no_grad():
+    tensor.copy_(torch.from_numpy(np.array(value, np.float32)))  # a copy: the file's arrays are read-only
+
+
+def load_weights(net: SequencePlanningNetwork, path: Path) -> list[tuple[nn.Conv2d, nn.BatchNorm2d]]:
+  """Copy the file's weights into `net`. A BatchNorm the export folded becomes the identity with the
+  folded bias; the folded pairs are returned for `measure_folded`."""
+  import onnx
+  from onnx import numpy_helper
+  try:
+    graph = onnx.load(str(path)).graph
+  except Exception as e:  # onnx raises DecodeError, OSError and others for a file that is not a model
+    raise InitError(f"not an ONNX file ({e})") from None
+  tensors = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+  done: set[str] = set()
+  state = dict(net.named_parameters()) | dict(net.named_buffers())
+  for name, value in tensors.items():
+    key = name.removeprefix(NAMED_PREFIX)
+    if name.startswith(NAMED_PREFIX) and key in state:
+      _put(state[key], value, key)
+      done.add(key)
+  names = {id(m): n for n, m in net.named_modules()}
+  convs = [n for n in graph.node if n.op_type == "Conv"]
+  pairs = conv_bn_pairs(net)
+  if len(convs) != len(pairs):
+    raise InitError(f"{len(convs)} convolutions, the network has {len(pairs)}; "
+                    f"give the --backbone and --tip-width it was trained with")
+  folded = []
+  for node, (conv, bn) in zip(convs, pairs, strict=True):
+    prefix = names[id(conv)]
+    _put(conv.weight, tensors[node.input[1]], f"{prefix}.weight")
+    bias = tensors[node.input[2]] if len(node.input) > 2 and node.input[2] else np.zeros(conv.out_channels, np.float32)
+    done.add(f"{prefix}.weight")
+    if bn is None:
+      if conv.bias is None:
+        raise InitError(f"{prefix} has a bias in the file and none in the network")
+      _put(conv.bias, bias, f"{prefix}.bias")
+    else:
+      bn_prefix = names[id(bn)]
+      with torch.no_grad():
+        if conv.bias is not None:
+          conv.bias.zero_()
+        bn.weight.fill_(1.0)
+        bn.running_mean.zero_()
+        bn.running_var.fill_(1.0 - bn.eps)  # sqrt(var + eps) = 1: the identity before the bias
+      _put(bn.bias, bias, f"{bn_prefix}.bias")
+      folded.append((conv, bn))
+      done |= {f"{bn_prefix}.{k}" for k in ("weight", "bias", "running_mean", "running_var")}
+    if conv.bias is not None:
+      done.add(f"{prefix}.bias")
+  _load_gru(net.gru, graph, tensors)
+  done |= {k for k in state if k.startswith("gru.")}
+  missing = [k for k in state if k not in done and not k.endswith("num_batches_tracked")]
+  if missing:
+    raise InitError(f"nothing in the file for {len(missing)} of the network's tensors, first {missing[0]}")
+  return folded
+
+
+def _load_gru(gru: nn.GRU, graph, tensors: dict[str, np.ndarray]) -> None:
+  nodes = [n for n in graph.node if n.op_type == "GRU"]
+  if len(nodes) != 1 or gru.num_layers != 1:
+    raise InitError(f"{len(nodes)} GRU nodes in the file; the network has one GRU of one layer")
+  w, r, b = (tensors[name] for name in nodes[0].input[1:4])
+  if w.shape[0] != (2 if gru.bidirectional else 1):
+    raise InitError(f"the file's GRU has {w.shape[0]} directions")
+  for d, suffix in enumerate(["_l0", "_l0_reverse"][:w.shape[0]]):
+    wb, rb = np.split(b[d], 2)
+    _put(getattr(gru, f"weight_ih{suffix}"), _gru_gates(w[d]), f"gru.weight_ih{suffix}")
+    _put(getattr(gru, f"weight_hh{suffix}"), _gru_gates(r[d]), f"gru.weight_hh{suffix}")
+    _put(getattr(gru, f"bias_ih{suffix}"), _gru_gates(wb), f"gru.bias_ih{suffix}")
+    _put(getattr(gru, f"bias_hh{suffix}"), _gru_gates(rb), f"gru.bias_hh{suffix}")
+
+
+def measure_folded(net: SequencePlanningNetwork, folded: list[tuple[nn.Conv2d, nn.BatchNorm2d]], imgs: torch.Tensor) -> None:
+  """Give each folded BatchNorm the statistics of its convolution's output on `imgs`. Its eval
+  output stays what it was: (x - mean) / sqrt(var + eps) * sqrt(var + eps) + bias + mean."""
+  sums: dict[int, list] = {}
+
+  def measured(conv: nn.Module, _inputs, output: torch.Tensor) -> None:
+    o = output.detach().double()
+    acc = sums.setdefault(id(conv), [0.0, 0.0, 0])
+    acc[0] = acc[0] + o.sum(dim=(0, 2, 3))
+    acc[1] = acc[1] + (o * o).sum(dim=(0, 2, 3))
+    acc[2] += o.shape[0] * o.shape[2] * o.shape[3]
+
+  hooks = [conv.register_forward_hook(measured) for conv, _ in folded]
+  was_training = net.training
+  net.eval()
+  try:
+    with torch.no_grad():
+      for chunk in torch.split(imgs, 16):
+        net.raw(chunk, torch.zeros((2, len(chunk), 512)))
+  finally:
+    for h in hooks:
+      h.remove()
+  with torch.no_grad():
+    for conv, bn in folded:
+      total, squares, n = sums[id(conv)]
+      mean = total / n
+      var = torch.clamp(squares / n - mean * mean, min=MIN_VARIANCE)
+      bn.running_mean.copy_(mean.float())
+      bn.running_var.copy_(var.float())
+      bn.weight.copy_(torch.sqrt(var + bn.eps).float())
+      bn.bias.add_(mean.float())
+  net.train(was_training)
+
+
+def check_matches(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> float:
+  """The largest difference of the network's raw outputs from the file's, run by onnxruntime on
+  `imgs`, relative to the outputs' largest magnitude; InitError when it is not close."""
+  import onnxruntime as ort
+  sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+  was_training = net.training
+  net.eval()
+  worst = 0.0
+  with torch.no_grad():
+    for img in imgs[:4]:
+      x, h = img[None], torch.zeros((2, 1, 512))
+      ours = _RawExport(net)(x, h)[0].numpy()
+      theirs = sess.run(None, {sess.get_inputs()[0].name: x.numpy(), sess.get_inputs()[1].name: h.numpy()})[0]
+      worst = max(worst, float(np.abs(ours - theirs).max() / max(np.abs(theirs).max(), 1e-6)))
+  net.train(was_training)
+  if worst > MATCH_TOLERANCE:
+    raise InitError(f"the network loaded from it differs from it by {worst:.2g} (relative); it is not an "
+                    f"export of this network")
+  return worst
+
+
+def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> float:
+  """`net` set to the file's weights, its folded BatchNorms measured on `imgs` (N, 6, 128, 256);
+  returns how closely it computes what the file does."""
+  folded = load_weights(net, path)
+  measure_folded(net, folded, imgs)
+  return check_matches(net, path, imgs)
