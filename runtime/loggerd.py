@@ -16,6 +16,7 @@ import argparse
 import contextlib
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, SEG
 from common.zstd_frames import stream_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, poller, sub_sock
 from msgs.services import SERVICES
-from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready
+from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready, signals_held
 
 DAEMON = "loggerd"
 BEAT_S = 0.5  # the loop tells the manager it turns this often (the manager's hang limit is seconds)
@@ -118,6 +119,12 @@ class Logger:
     if not self.buffer or self.fd is None:
       return
     frame = self.compressor.compress(b"".join(self.buffer))  # one whole zstd frame
+    with signals_held(signal.SIGTERM):  # a stop between the write and the clear would log these events twice
+      self._write_frame(frame)
+
+  def _write_frame(self, frame: bytes) -> None:
+    """The frame of the buffered events onto the disk, and the buffer cleared; or, on a write
+    error, the file as it was and the events kept for the next flush."""
     start = os.lseek(self.fd, 0, os.SEEK_CUR)
     try:
       write_all(self.fd, frame)

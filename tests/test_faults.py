@@ -354,6 +354,30 @@ def _car_states(logger: Logger, values) -> None:
     logger.write("carState", m.to_bytes())
 
 
+def test_a_stop_during_a_flush_logs_each_event_once(tmp_path, monkeypatch):
+  """SIGTERM raises SystemExit in loggerd (daemon_setup), and its exit path flushes what it holds.
+  A real SIGTERM sent while a flush syncs to disk must not leave those events held, to be
+  written a second time."""
+  logger = Logger(tmp_path / "log", 60.0)
+  _car_states(logger, range(50))
+  real_fsync = os.fsync
+
+  def fsync_stopped(fd: int) -> None:
+    os.kill(os.getpid(), signal.SIGTERM)  # the manager's stop, in the middle of the flush
+    real_fsync(fd)
+
+  before = signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+  try:
+    monkeypatch.setattr(os, "fsync", fsync_stopped)
+    with pytest.raises(SystemExit):
+      logger.flush()
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    logger.close()  # as loggerd's exit path does
+  finally:
+    signal.signal(signal.SIGTERM, before)
+  assert [e.carState.vEgo for e in read_log(tmp_path / "log")] == [float(k) for k in range(50)]
+
+
 def test_a_restarted_logger_continues_in_a_new_segment_and_never_follows_a_symlink(tmp_path):
   out = tmp_path / "run"
   route = route_name()

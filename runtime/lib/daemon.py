@@ -8,6 +8,7 @@ import gc
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, NoReturn
@@ -42,6 +43,27 @@ def daemon_setup(daemon: str, realtime: bool = False) -> None:
     default_hook(kind, value, tb)
 
   sys.excepthook = hook
+
+
+@contextlib.contextmanager
+def signals_held(*signums: int):
+  """Hold these signals back until the block ends. SIGTERM's handler raises SystemExit, and a block
+  cut in half by it (bytes written, the note that they were not yet made) would be done twice.
+  Python runs signal handlers in the main thread, whichever thread the kernel chose, so the
+  handlers are swapped for ones that only note the signal; it is raised again at the end. Off
+  the main thread no handler can be set, and none runs there either."""
+  if threading.current_thread() is not threading.main_thread():
+    yield
+    return
+  caught: list[int] = []
+  before = {n: signal.signal(n, lambda signum, _frame: caught.append(signum)) for n in signums}
+  try:
+    yield
+  finally:
+    for n, handler in before.items():
+      signal.signal(n, handler)
+    for n in dict.fromkeys(caught):
+      signal.raise_signal(n)  # now to its own handler
 
 
 def fatal(daemon: str, message: str, code: int = EXIT_CONFIG) -> NoReturn:
