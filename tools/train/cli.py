@@ -124,8 +124,8 @@ def run(args: argparse.Namespace) -> int:
       val_paths, note = list(train_paths), "fewer than 5 segments and no --val: validating on the training segments"
   if note and not args.quiet:
     print(f"train: {note}", file=sys.stderr)
-  cfg = Config(**{f.name: getattr(args, f.name) for f in fields(Config) if hasattr(args, f.name) and f.name != "init_from"})
-  cfg.init_from = str(args.init_from or "")
+  given = {f.name: getattr(args, f.name) for f in fields(Config) if hasattr(args, f.name)}
+  cfg = Config(**{**given, "init_from": str(args.init_from or "")})  # a path in train.json as text
   cfg.threads = max(1, args.threads // args.workers)
   if cfg.init_from and (msg := init_problem(cfg)) is not None:
     print(f"train: --init-from {cfg.init_from}: {msg}", file=sys.stderr)

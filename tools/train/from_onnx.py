@@ -13,9 +13,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from tools.lib.deepdive_torch import SequencePlanningNetwork, _RawExport
+from tools.lib.deepdive_torch import SequencePlanningNetwork
 
-NAMED_PREFIX = "net."  # the export's own names for the tensors it did not fold (_RawExport holds the network as `.net`)
+NAMED_PREFIX = "net."  # the export's own names for the tensors it did not fold (its wrapper holds the network as `.net`)
 MIN_VARIANCE = 1e-6  # a channel that hardly varies on the frames measured keeps a usable scale
 MATCH_TOLERANCE = 1e-3  # the largest difference from the file's raw outputs, relative to their largest magnitude
 
@@ -163,7 +163,7 @@ def check_matches(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) 
   with torch.no_grad():
     for img in imgs[:4]:
       x, h = img[None], torch.zeros((2, 1, 512))
-      ours = _RawExport(net)(x, h)[0].numpy()
+      ours = net.raw(x, h)[0].numpy()  # what the export holds
       theirs = sess.run(None, {sess.get_inputs()[0].name: x.numpy(), sess.get_inputs()[1].name: h.numpy()})[0]
       worst = max(worst, float(np.abs(ours - theirs).max() / max(np.abs(theirs).max(), 1e-6)))
   net.train(was_training)
