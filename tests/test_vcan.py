@@ -2,12 +2,11 @@
 the VM by tests/test_vm.py (tools/vm.py), which boots a kernel with SocketCAN; skipped, saying
 so, on a kernel without it (these machines' own)."""
 import contextlib
-import io
-import json
 import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -22,6 +21,7 @@ from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
 from tests.conftest import REPO
 from tests.test_can_logs import FRAMES, _rlog_bytes
 from tests.test_pandad import lka, sendcan_msg
+from tools.report import analyse
 
 pytestmark = pytest.mark.skipif(not vcan0_exists() or shutil.which("candump") is None,
                                 reason="no SocketCAN vcan0 (or can-utils) here: tests/test_vm.py runs these in a VM")
@@ -68,14 +68,19 @@ class Candump:
     return out
 
 
-def replay(source, can_spec: str, *extra: str) -> subprocess.CompletedProcess:
-  """`dualpilot can-replay`, in this process: under emulation a new interpreter's imports cost
-  ~30 s a replay (the command line itself is tested on the host)."""
+def dualpilot_here(*argv: str) -> subprocess.CompletedProcess:
+  """A `dualpilot` command, in this process: under emulation a new interpreter's imports cost
+  ~20 s a call (the command line itself is tested on the host)."""
   from tools.cli import main
-  err = io.StringIO()
-  with contextlib.redirect_stderr(err):
-    rc = main(["can-replay", str(source), "--can", can_spec, *extra])
-  return subprocess.CompletedProcess(["can-replay"], rc, "", err.getvalue())
+  with tempfile.TemporaryFile("w+") as err:  # a real file: a run hands its stderr on to a child
+    with contextlib.redirect_stderr(err):
+      rc = main(list(argv))
+    err.seek(0)
+    return subprocess.CompletedProcess(argv, rc, "", err.read())
+
+
+def replay(source, can_spec: str, *extra: str) -> subprocess.CompletedProcess:
+  return dualpilot_here("can-replay", str(source), "--can", can_spec, *extra)
 
 
 def sources(tmp_path):
@@ -196,14 +201,13 @@ def test_the_whole_stack_in_lockstep_on_vcan0_processes_every_frame_and_sends_th
   drive, models = stack_inputs
   out = tmp_path / "run"
   dump = Candump("vcan0", "vcan1")
-  r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--drive", str(drive), "--out", str(out), "--quiet",
-                      "--lockstep", "--seconds", "2", "--can", "socketcan:vcan0", "--car", "TOYOTA_RAV4", "--engage",
-                      "--slow", SLOW,
-                      "--supercombo", str(models["supercombo"]), "--deepdive", str(models["deepdive"])],
-                     cwd=REPO, capture_output=True, text=True, timeout=900)
+  # the report's figures without its plots: matplotlib alone takes ~25 s to import under emulation
+  r = dualpilot_here("run", "--drive", str(drive), "--out", str(out), "--quiet", "--lockstep", "--seconds", "2",
+                     "--can", "socketcan:vcan0", "--car", "TOYOTA_RAV4", "--engage", "--slow", SLOW, "--no-report",
+                     "--supercombo", str(models["supercombo"]), "--deepdive", str(models["deepdive"]))
   on_bus = dump.frames()
-  assert r.returncode == 0 and (out / "report.json").exists(), (r.returncode, r.stderr[-3000:])
-  report = json.loads((out / "report.json").read_text())
+  assert r.returncode == 0, (r.returncode, r.stderr[-3000:])
+  report = analyse(out)
   times = Segment(drive).frame_times
   frames = int((times < times[0] + 2 - 1e-3).sum())  # the drive's first 2 s, as camerad counts them
   assert report["frames"] == frames and report["merge"]["count"] == frames, report["merge"]

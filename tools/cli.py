@@ -43,13 +43,8 @@ def main(argv: list[str] | None = None) -> int:
   if (msg := unsupported_python()) is not None:
     print(msg, file=sys.stderr)
     return 1
-  parser = argparse.ArgumentParser(prog="dualpilot", description=__doc__)
-  sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-  for name, (module, help_text) in COMMANDS.items():
-    p = sub.add_parser(name, help=help_text, description=help_text)
-    p.set_defaults(_module=module)
-    importlib.import_module(module).add_arguments(p)
-  args = parser.parse_args(argv)
+  argv = sys.argv[1:] if argv is None else argv
+  args = parser(argv[0] if argv else None).parse_args(argv)
   try:
     return int(importlib.import_module(args._module).run(args) or 0)
   except KeyboardInterrupt:
@@ -65,6 +60,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.command}: unexpected {type(e).__name__}: {what} (run again with {DEBUG_ENV}=1 for the traceback, "
           f"and please report it)", file=sys.stderr)
     return 70  # sysexits' EX_SOFTWARE
+
+
+def parser(command: str | None) -> argparse.ArgumentParser:
+  """Every command with its help line; only the given one's module is imported for its options.
+  Importing them all would cost each call about a second (onnx, torch's config, the simulator)."""
+  top = argparse.ArgumentParser(prog="dualpilot", description=__doc__)
+  sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+  for name, (module, help_text) in COMMANDS.items():
+    p = sub.add_parser(name, help=help_text, description=help_text)
+    p.set_defaults(_module=module)
+    if name == command:
+      importlib.import_module(module).add_arguments(p)
+  return top
 
 
 def user_errors() -> tuple[type[Exception], ...]:
