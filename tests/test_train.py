@@ -65,6 +65,8 @@ def test_a_hundred_steps_bring_the_validation_error_well_below_the_untrained_net
   assert r["history"][-1]["loss"] < r["history"][0]["loss"]
   assert set(last["imitation"]) == {"0-10", "10-20", "20-30", "30-50", "50+"}  # the paper's ranges, from tools/lib/metrics
   assert (trained / "train.png").stat().st_size > 0
+  # drawn at most every 30 s, and again after the last epoch: never older than the last train.json
+  assert (trained / "train.png").stat().st_mtime_ns >= (trained / "train.json").stat().st_mtime_ns
   assert (trained / f"epoch_{r['epochs_done'] - 1}.pth").exists()
 
 

@@ -16,6 +16,8 @@ from tools.train.data import load_drives
 from tools.train.loop import RESUME_FILE, Trainer, write_json
 from tools.train.plot import plot_history
 
+PLOT_EVERY_S = 30.0  # train.png is drawn again at most this often, and after the last epoch: a drawing costs ~0.4 s
+
 
 def free_port() -> int:
   with socket.socket() as s:
@@ -46,10 +48,16 @@ def train(rank: int, job: dict) -> None:
   if job["resume"]:
     trainer.restore(out / RESUME_FILE)
   t0 = time.monotonic()
+  plotted = {"epoch": None, "at": -PLOT_EVERY_S}
+
+  def plot(t: Trainer) -> None:
+    plot_history(t.history, out / "train.png")
+    plotted.update(epoch=t.history[-1]["epoch"], at=time.monotonic())
 
   def after_epoch(t: Trainer) -> None:
     write_json(out / "train.json", summary(job, t))
-    plot_history(t.history, out / "train.png")
+    if time.monotonic() - plotted["at"] >= PLOT_EVERY_S:
+      plot(t)
     r = t.history[-1]
     checkpoint = out / f"epoch_{r['epoch'] - 1}.pth"
     if not job["quiet"]:
@@ -59,6 +67,8 @@ def train(rank: int, job: dict) -> None:
             f"(straight ahead {val.get('straight_de_mean', float('nan')):.2f} m); {checkpoint}",
             file=sys.stderr)
   trainer.fit(after_epoch if rank == 0 else None)
+  if rank == 0 and trainer.history and plotted["epoch"] != trainer.history[-1]["epoch"]:
+    plot(trainer)  # the last epoch's curve, whenever the one before was drawn
   if world > 1:
     dist.barrier()
     dist.destroy_process_group()
