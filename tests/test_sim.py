@@ -204,6 +204,7 @@ def test_an_over_limit_command_is_refused_and_the_car_steers_only_with_what_the_
   blocked = [e.pandaStates[0].safetyTxBlocked for e in read_log(run, services={"pandaStates"})]
   assert blocked[-1] == len(refused)
   torque = [e.simState.steerTorque for e in read_log(run, services={"simState"})]
+  assert len(torque) == 700  # every step's state logged, the first too: the indices below are steps
   # simState k shows the command acted on in step k - 1: step 499's, the last allowed, held for 500..509
   assert torque[500] > 0.1 and all(t == torque[500] for t in torque[501:511]) and torque[511] == 0.0, \
       (torque[495:515], refused, m["commands_missing"])  # a CI run once failed here: the evidence

@@ -192,6 +192,9 @@ class Simulator:
   def start(self) -> int:
     """Every reader connected, the manager's start: the monotonic ns the drive starts at."""
     readers = [(self.pm, "roadCameraBuffer", self.args.subscribers)]
+    # loggerd too, on each of the others: a subscription made late loses the first messages, and
+    # the log is to hold every step's simState (the bridge runs only under the manager, with loggerd)
+    readers += [(self.pm, service, 1) for service in ("roadCameraState", "cameraReplayState", "simState")]
     if self.can_pm is not None:  # lockstep loses no CAN either (realtime: pandad publishes the bus's)
       readers.append((self.can_pm, "can", self.args.can_subscribers))
     for pm, service, n in readers:
