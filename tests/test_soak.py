@@ -80,16 +80,16 @@ def test_laps_play_the_drive_again_with_frame_ids_and_times_going_on(tmp_path, s
 
 @pytest.mark.process
 def test_a_short_soak_finds_the_leak_it_is_shown_and_no_other(tmp_path, synth_drive_10s, tiny_models):
-  """75 s of the realtime dual stack on a 10 s drive looping, in 7.5 s windows. Beside it, this
-  test leaks a shared-memory segment every 2 s (as a frame ring never unlinked would): the soak
-  must find that figure rising and nothing of the stack's. loggerd starts a segment each window,
-  so each window holds one seal. The first 30 s are its warm-up: loggerd's memory steps up once,
-  when it seals its first segment. Six windows are fitted."""
+  """Two minutes of the realtime dual stack on a 10 s drive looping, in 15 s windows. Beside it,
+  this test leaks a shared-memory segment every 4 s (as a frame ring never unlinked would):
+  the soak must find that figure rising and nothing of the stack's. loggerd starts a segment
+  each window, so each window holds one seal. The first minute is its warm-up: loggerd's memory
+  steps up once, when it seals its first segment."""
   leaked: list[Path] = []
   stop = threading.Event()
 
   def leak() -> None:
-    while not stop.wait(2.0):
+    while not stop.wait(4.0):
       path = SHM_DIR / f"dualpilot-soaktest{os.getpid()}-{len(leaked)}"
       path.write_bytes(bytes(4096))
       leaked.append(path)
@@ -97,7 +97,7 @@ def test_a_short_soak_finds_the_leak_it_is_shown_and_no_other(tmp_path, synth_dr
   thread = threading.Thread(target=leak, daemon=True)
   thread.start()
   try:
-    result = soak(1.25, 7.5, 30.0, tmp_path, drive=synth_drive_10s, quiet=True,
+    result = soak(2.0, 15.0, 60.0, tmp_path, drive=synth_drive_10s, quiet=True,
                   run_args=("--supercombo", str(tiny_models["supercombo"]), "--deepdive", str(tiny_models["deepdive"])))
   finally:
     stop.set()
@@ -105,10 +105,10 @@ def test_a_short_soak_finds_the_leak_it_is_shown_and_no_other(tmp_path, synth_dr
     for path in leaked:
       path.unlink(missing_ok=True)
   assert result["run_rc"] == 0
-  assert len(route_segments(tmp_path / "run")) >= 10  # a segment per window, and the last part one
+  assert len(route_segments(tmp_path / "run")) >= 8  # a segment per window, and the last part one
   windows = result["windows"]
-  # 7.5 s of 20 Hz frames each, laps and all (the drive's frame times jitter by a millisecond)
-  assert len(windows) == 10 and all(abs(w["frames"] - 150) <= 1 for w in windows), [w["frames"] for w in windows]
+  # 15 s of 20 Hz frames each, laps and all (the drive's frame times jitter by a millisecond)
+  assert len(windows) == 8 and all(abs(w["frames"] - 300) <= 1 for w in windows), [w["frames"] for w in windows]
   can = [w["can_frames"] for w in windows]
   assert min(can) > 0.95 * max(can)  # the CAN replay keeps to the laps too
   fitted = result["trends"]

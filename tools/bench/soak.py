@@ -33,7 +33,7 @@ from tools.bench.repeat import cpu_times, cpu_use
 from tools.lib.argtypes import non_negative_float, positive_float
 from tools.lib.trend import judge
 
-SAMPLE_S = 5.0  # at most; three samples a window at least, each window a whole number of periods
+SAMPLE_S = 5.0
 # how much growth over the fitted windows matters, per kind of figure (in its unit)
 TOLERANCE = {"dropped_pct": 1.0, "overhead_p50_ms": 1.0, "overhead_p99_ms": 2.0, "rss_mb": 2.0, "open_files": 0.5,
              "shm_segments": 0.5, "cpu_pct": 2.0, "steal_pct": 1.0}
@@ -41,12 +41,12 @@ LOG_TOLERANCE = 0.1  # the log written per window: a tenth of its median
 
 
 class Sampler:
-  """What the log cannot hold, sampled every `period` s on the run's (monotonic) clock: the frame
+  """What the log cannot hold, sampled every SAMPLE_S on the run's (monotonic) clock: the frame
   ring's segments in shared memory, the log's bytes on disk, and this process's own memory and
   files (it runs the manager)."""
 
-  def __init__(self, out: Path, period: float = SAMPLE_S):
-    self.out, self.period, self.samples = out, period, []
+  def __init__(self, out: Path):
+    self.out, self.samples = out, []
     self.stop = threading.Event()
     self.thread = threading.Thread(target=self.loop, daemon=True)
 
@@ -60,7 +60,7 @@ class Sampler:
             "manager_rss_mb": memory / 2**20, "manager_open_files": files, "cpu": cpu_times()}
 
   def loop(self) -> None:
-    while not self.stop.wait(self.period):
+    while not self.stop.wait(SAMPLE_S):
       self.samples.append(self.take())
 
   def __enter__(self) -> Sampler:
@@ -129,7 +129,7 @@ def soak(minutes: float, window_s: float, warmup_s: float, out: Path, mode: str 
   p = argparse.ArgumentParser()
   add_arguments(p)
   run_dir = out / "run"
-  with Sampler(run_dir, min(SAMPLE_S, window_s / 3)) as sampler:
+  with Sampler(run_dir) as sampler:
     rc = run(p.parse_args(["--drive", str(drive), "--out", str(run_dir), "--mode", mode, "--laps", str(laps),
                            "--segment-seconds", str(window_s), "--no-report", *(["--quiet"] if quiet else []), *run_args]))
   found = list(windows(run_dir, window_s))
