@@ -10,6 +10,7 @@ one frame holding one serialized Event. Endpoints:
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import stat
 import struct
@@ -140,8 +141,8 @@ def decode_event(dat: bytes, service: str | None = None) -> Any:
   try:
     with log.Event.from_bytes(dat, traversal_limit_in_words=traversal_limit(len(dat))) as msg:
       pass
-    which = msg.which()
-    touch_pointers(msg)
+    which = msg._which_str()
+    touch_pointers(msg, _event_walk(), which)
   except (capnp.KjException, ValueError, AttributeError, TypeError) as e:
     raise MalformedMessage(str(e).splitlines()[0][:200] if str(e) else type(e).__name__) from None
   if service is not None and which != service:
@@ -153,28 +154,41 @@ _POINTER_KINDS = frozenset({"text", "data", "list", "struct", "anyPointer"})
 
 
 class _Walk:
-  """How to read every pointer of one struct type: per pointer field (name, is a union member,
-  kind, the walk of what it points to), kind being "leaf" (text, data, a list of values), "struct"
-  or "structs". The walk of a field's struct type is learnt from the first one read, so a
-  message's walk asks capnp for no schema after its first time."""
-  __slots__ = ("fields", "union", "leaf_names")
+  """How to read every pointer of one struct type: per field (the schema's field, kind, whether
+  it is a pointer of its own, the walk of what it points to), kind being "leaf" (text, data, a
+  list of values), "struct" or "structs"; a group is a "struct" that is no pointer. The fields
+  outside the struct's union are in `fields`; the union's are in `members`, by name, as only the
+  active one is read (an Event holds one of some 150). The walk of a field's struct type is
+  learnt from the first one read, so a message's walk asks capnp for no schema after its first
+  time.
+
+  Fields are read with pycapnp's `_has_by_field`, `_get_by_field` and `_which_str`: the same C++
+  reads as hasattr-like checks, getattr and which(), without the lookup by name, 3 to 6 times
+  faster (pycapnp is pinned)."""
+  __slots__ = ("fields", "members", "leaves")
 
   def __init__(self, schema: Any):
     self.fields: list[list] = []
+    self.members: dict[str, list] = {}
+    by_name = schema.fields
     for f in schema.node.struct.fields:
-      member = f.discriminantValue != 0xFFFF
       if f.which() == "group":
-        self.fields.append([f.name, member, "struct", None])
-      elif (kind := f.slot.type.which()) in _POINTER_KINDS:
-        element = f.slot.type.list.elementType.which() if kind == "list" else ""
+        kind, pointer = "struct", False
+      elif (slot := f.slot.type.which()) in _POINTER_KINDS:
+        element = f.slot.type.list.elementType.which() if slot == "list" else ""
         if element == "list":
           raise NotImplementedError(f"{schema.node.displayName}.{f.name}: lists of lists are not validated")
-        self.fields.append([f.name, member, "struct" if kind == "struct" else "structs" if element == "struct" else "leaf",
-                            None])
-    self.union = any(member for _, member, _, _ in self.fields)
-    # a struct of blobs and value lists only (e.g. CanData): a list of them is read blob by blob
-    self.leaf_names = [name for name, member, kind, _ in self.fields] \
-        if all(kind == "leaf" and not member for _, member, kind, _ in self.fields) else None
+        kind, pointer = "struct" if slot == "struct" else "structs" if element == "struct" else "leaf", True
+      else:
+        continue
+      entry = [by_name[f.name], kind, pointer, None]
+      if f.discriminantValue != 0xFFFF:
+        self.members[f.name] = entry
+      else:
+        self.fields.append(entry)
+    # a struct of blobs and value lists only (e.g. CanData, XYZTData): its fields are read in a row
+    self.leaves = [field for field, _, _, _ in self.fields] \
+        if not self.members and all(kind == "leaf" for _, kind, _, _ in self.fields) else None
 
 
 _walks: dict[int, _Walk] = {}  # per struct schema's node id: the top-level types (Event) only
@@ -188,17 +202,37 @@ def _walk_of(schema: Any) -> _Walk:
   return walk
 
 
-def touch_pointers(reader: Any, walk: _Walk | None = None) -> None:
+@functools.cache
+def _event_walk() -> _Walk:
+  return _Walk(log.Event.schema)
+
+
+def _touch_leaves(reader: Any, leaves: list) -> None:
+  for field in leaves:
+    if reader._has_by_field(field):
+      reader._get_by_field(field)
+
+
+def touch_pointers(reader: Any, walk: _Walk | None = None, active: str | None = None) -> None:
   """Read every pointer of a message once: capnp checks each one's bounds, and charges each list
-  against the traversal limit, when it is read; afterwards no field read can raise. (pycapnp's
-  total_size and as_builder walk in C++ but abort the process on a bad pointer.)"""
+  against the traversal limit, when it is read; afterwards no field read can raise. Each pointer
+  is first asked whether it is set, and a null one is not read. That check also refuses a
+  pointer of no known kind in an AnyPointer field (cereal's deprecated ones): the getter takes
+  it as opaque, but capnp's printer fails on it. (pycapnp's total_size and
+  as_builder walk in C++ but abort the process on a bad pointer.) `active`: the union member the
+  caller already knows is set."""
   walk = walk or _walk_of(reader.schema)
-  active = reader.which() if walk.union else None
-  for entry in walk.fields:
-    name, member, kind, inner = entry
-    if member and name != active:
-      continue
-    value = getattr(reader, name)
+  if walk.leaves is not None:
+    _touch_leaves(reader, walk.leaves)
+    return
+  entries = walk.fields
+  if walk.members and (member := walk.members.get(active or reader._which_str())) is not None:
+    entries = [*entries, member]
+  for entry in entries:
+    field, kind, pointer, inner = entry
+    if pointer and not reader._has_by_field(field):
+      continue  # null: the default, nothing to read
+    value = reader._get_by_field(field)
     if kind == "struct":
       if inner is None:
         inner = entry[3] = _Walk(value.schema)
@@ -206,11 +240,10 @@ def touch_pointers(reader: Any, walk: _Walk | None = None) -> None:
     elif kind == "structs" and len(value):
       if inner is None:
         inner = entry[3] = _Walk(value[0].schema)
-      if inner.leaf_names is not None:
-        names = inner.leaf_names
+      if inner.leaves is not None:
+        leaves = inner.leaves
         for element in value:
-          for n in names:
-            getattr(element, n)
+          _touch_leaves(element, leaves)
       else:
         for element in value:
           touch_pointers(element, inner)

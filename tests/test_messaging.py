@@ -1,10 +1,23 @@
 """The bus: real ZeroMQ sockets between real processes, real Cap'n Proto messages."""
+import struct
 import time
 from typing import Any
 
 import capnp
+import pytest
 
-from msgs.messaging import LIST_SERVICES, PubMaster, SubMaster, decode_event, endpoint, fnv1a64, new_message, sub_sock, tcp_port
+from msgs.messaging import (
+  LIST_SERVICES,
+  MalformedMessage,
+  PubMaster,
+  SubMaster,
+  decode_event,
+  endpoint,
+  fnv1a64,
+  new_message,
+  sub_sock,
+  tcp_port,
+)
 from msgs.services import SERVICES
 from tests.schema_fill import fill
 
@@ -190,6 +203,22 @@ time.sleep(1)
   assert sm.seen[s] and sm[s].vEgo == 7.0
   assert sm.malformed[s] == 5
   assert sm.received[s] == 1
+
+
+def test_a_pointer_of_no_known_kind_is_refused():
+  """cereal's deprecated AnyPointer fields are read as opaque: capnp's getter takes any pointer
+  there, but its printer (and `has`) fail on one of no known kind. The validator asks `has` of
+  every pointer, so such a message is refused instead of reaching a reader that prints it."""
+  m = new_message("carState")
+  m.carState.eventsDEPRECATED.set_as_text("abcdefg")  # 8 bytes with the NUL
+  good = m.to_bytes()
+  str(decode_event(good, "carState"))
+  text = [i for i in range(8, len(good), 8) if struct.unpack_from("<Q", good, i)[0] & 0xFFFFFFFF_00000003 == 0x42_00000001]
+  assert len(text) == 1  # the one list pointer of 8 bytes: the text
+  bad = bytearray(good)
+  struct.pack_into("<Q", bad, text[0], 0x7)  # kind 3 with an offset: no pointer kind capnp knows
+  with pytest.raises(MalformedMessage):
+    decode_event(bytes(bad), "carState")
 
 
 def test_conflate_keeps_only_the_newest(spawn):

@@ -34,6 +34,7 @@ def main() -> None:
   from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
   from runtime.lib.merge import plan_from_points
   from runtime.lib.parse_supercombo import fill_plan
+  from runtime.manager import proc_usage
 
   seg, car = Segment(args.segment), CarInterface("TOYOTA_RAV4")
   can = seg.raw_can()
@@ -67,10 +68,15 @@ def main() -> None:
   feeder.start()
   msgs, states = [], []
   t_end = time.monotonic() + args.seconds
+  cpu_from: tuple[float, float] | None = None  # (monotonic s, controlsd's CPU s) once past start-up
   while time.monotonic() < t_end:  # drain as we go: a SUB queue holds 1000 messages
     time.sleep(0.5)
     msgs += drain_sock(controls, "controlsTrace")[0]
     states += drain_sock(selfdrive, "selfdriveState")[0]
+    if cpu_from is None and len(msgs) > 200 and (usage := proc_usage(proc.pid)) is not None:
+      cpu_from = (time.monotonic(), usage[0])
+  usage = proc_usage(proc.pid)
+  cpu_pct = 100 * (usage[0] - cpu_from[1]) / (time.monotonic() - cpu_from[0]) if cpu_from and usage else float("nan")
   stop.set()
   feeder.join()
   msgs = msgs[200:]  # past start-up
@@ -83,6 +89,7 @@ def main() -> None:
   print(f"controlsd loop time: {fmt(percentiles(loop))}")
   print(f"controlsd period (target 10 ms): {fmt(percentiles(period))}; jitter |period - 10 ms|: "
         f"{fmt(percentiles(np.abs(period - 10.0)))}")
+  print(f"controlsd CPU, past start-up: {cpu_pct:.1f}% of a core")
   print(f"engaged in {np.mean([m.selfdriveState.enabled for m in states]) * 100:.1f}% of steps")
 
 

@@ -3,7 +3,7 @@ mutated inputs, and a target fails when anything but its one-line error escapes.
 
   python -m tools.bench.fuzz [--examples 2000] [--seed 0] [--targets bus_message,log_segment,...]
 
-Targets: `bus_message` (decode_event, with and without the expected service), `log_segment` (the
+Targets: `bus_message` (decode_event, with and without the expected service, then capnp's walk of every field), `log_segment` (the
 log reader on a real segment cut, bit-flipped and spliced), `can_logs` (candump, .asc, .blf and
 rlog files of random content), `hevc_headers` (the slice-header reader on random and damaged
 access units of a real video), `route` (an openpilot route segment with a random rlog). Prints
@@ -55,6 +55,14 @@ def sample_events() -> tuple[bytes, ...]:
   m = new_message("can", 3)
   for k, c in enumerate(m.can):
     c.address, c.dat, c.src = 0x200 + k, bytes(range(8)), 0
+  out.append(m.to_bytes())
+  m = new_message("modelV2")  # nested structs, lists of structs and lists of values
+  for name in ("position", "velocity"):
+    xyz = getattr(m.modelV2, name)
+    xyz.x, xyz.y, xyz.t = [1.0] * 4, [2.0] * 4, [0.5] * 4
+  m.modelV2.init("laneLines", 2)[1].y = [3.0] * 4
+  m.modelV2.init("leadsV3", 1)[0].prob = 0.5
+  m.modelV2.meta.desireState = [0.1] * 8
   out.append(m.to_bytes())
   return tuple(out)
 
@@ -127,10 +135,11 @@ def check_bus_message(case: tuple[bytes, str | None]) -> None:
   except MalformedMessage:
     return
   ev.which()
+  str(ev)  # capnp's own walk of every field: none may raise once the validator took the message
 
 
 BUS = st.tuples(st.one_of(st.binary(max_size=512), st.builds(mutate, st.sampled_from(sample_events()), OPS)),
-                st.sampled_from([None, "carState", "can"]))
+                st.sampled_from([None, "carState", "can", "modelV2"]))
 
 
 def check_log_segment(ops: list[tuple[int, int, int]]) -> None:
