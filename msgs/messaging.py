@@ -278,7 +278,7 @@ def pub_sock(service: str) -> zmq.Socket:
   return sock
 
 
-def sub_sock(service: str, conflate: bool = False, timeout_ms: int | None = None) -> zmq.Socket:
+def _sub(conflate: bool = False, timeout_ms: int | None = None) -> zmq.Socket:
   if not use_tcp():
     runtime_dir()  # never connect into a folder another user planted
   sock = context().socket(zmq.SUB)
@@ -286,12 +286,27 @@ def sub_sock(service: str, conflate: bool = False, timeout_ms: int | None = None
   if conflate:
     sock.setsockopt(zmq.CONFLATE, 1)  # keep only the newest message
   else:
-    sock.setsockopt(zmq.RCVHWM, 1000)
+    sock.setsockopt(zmq.RCVHWM, 1000)  # per publisher: each connection has its own queue
   sock.setsockopt(zmq.SUBSCRIBE, b"")
   sock.setsockopt(zmq.RECONNECT_IVL, 10)  # ms: a subscriber started before its publisher joins quickly
   if timeout_ms is not None:
     sock.setsockopt(zmq.RCVTIMEO, timeout_ms)
+  return sock
+
+
+def sub_sock(service: str, conflate: bool = False, timeout_ms: int | None = None) -> zmq.Socket:
+  sock = _sub(conflate, timeout_ms)
   sock.connect(endpoint(service))
+  return sock
+
+
+def sub_sock_of(services: Iterable[str]) -> zmq.Socket:
+  """One SUB socket connected to several services' publishers: a reader of many services (loggerd)
+  polls and drains one socket instead of one per service. Each message still names its service
+  (the Event's union), and each publisher's messages keep their order."""
+  sock = _sub()
+  for service in services:
+    sock.connect(endpoint(service))
   return sock
 
 

@@ -21,12 +21,11 @@ import sys
 import time
 from pathlib import Path
 
-import zmq
 import zstandard as zstd
 
 from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, SEGMENT_SECONDS, route_name, route_segment_name, route_segments
 from common.zstd_frames import stream_frames
-from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, poller, sub_sock
+from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, sub_sock_of
 from msgs.services import SERVICES
 from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready, signals_held
 
@@ -205,21 +204,21 @@ def main(argv: list[str] | None = None) -> int:
   if args.route is not None and not ROUTE_NAME.fullmatch(args.route):
     p.error(f"--route {args.route!r}: not a route name (16 hex digits, '|', then YYYY-MM-DD--HH-MM-SS)")
 
-  logged = [s for s, svc in SERVICES.items() if svc.logged]
-  socks = {sub_sock(s): s for s in logged}
-  inputs = poller(socks)
+  logged = frozenset(s for s, svc in SERVICES.items() if svc.logged)
+  inputs = sub_sock_of(sorted(logged))  # one socket for all: one poll and one drain a wake-up
   logger = Logger(args.out, args.segment_seconds, route=args.route, video=args.video)
   # ready now: a subscription completes when its publisher binds, and the publishers that must not
   # lose a message (camerad's frames; controlsd and planmerger in lockstep) wait for it themselves
   mark_ready(DAEMON)
 
-  def record(sock: zmq.Socket) -> None:
-    service = socks[sock]
-    for dat in drain_sock_raw(sock):
+  def record() -> None:
+    for dat in drain_sock_raw(inputs):
       try:
-        decode_event(dat, service)
+        service = decode_event(dat).which()
       except MalformedMessage:
-        logger.malformed += 1  # never logged: one bad frame would desync the whole segment
+        service = None
+      if service not in logged:  # never logged: one bad frame would desync the whole segment
+        logger.malformed += 1
         continue
       logger.write(service, dat)  # the bytes as received
 
@@ -228,19 +227,18 @@ def main(argv: list[str] | None = None) -> int:
     while True:
       ready = inputs.poll(100)
       woke = time.monotonic()
-      for sock, _ in ready:
-        record(sock)
+      if ready:
+        record()
       logger.tick()
-      if ready:  # one wake-up per batch, not per message: the sockets queue what comes meanwhile
+      if ready:  # one wake-up per batch, not per message: the socket queues what comes meanwhile
         time.sleep(max(0.0, woke + BATCH_S - time.monotonic()))
       if (now := time.monotonic()) - beat >= BEAT_S:
         heartbeat(DAEMON)
         beat = now
   finally:  # stopped (last, after the others): keep what reached us and what is still on its way
     deadline = time.monotonic() + FINAL_DRAIN_S
-    while time.monotonic() < deadline and (ready := inputs.poll(QUIET_MS)):
-      for sock, _ in ready:
-        record(sock)
+    while time.monotonic() < deadline and inputs.poll(QUIET_MS):
+      record()
     logger.close()
 
 
