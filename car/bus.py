@@ -7,10 +7,11 @@ import socket
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
-from car.bus_sockets import RawFrame, SocketReader, socket_reader
+from car.bus_sockets import UDP_PORT, DatagramSender, RawFrame, SocketReader, socket_reader
 
 DEFAULT_CAN = "socketcan:vcan0"
 VCAN_HOWTO = "modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0"
@@ -41,6 +42,9 @@ def _iface_exists(name: str) -> bool:
 
 
 Received = tuple[int, bytes, int, int]  # address, data, panda bus, arrival (time.monotonic_ns)
+# a frame made ready for the wire: (address, data, panda bus) and what is sent (a python-can
+# Message, or on udp_multicast the datagram packed from it)
+Encoded = tuple[tuple[int, bytes, int], Any]
 
 
 def _wall_to_mono_ns() -> int:
@@ -64,6 +68,7 @@ class CanBus:
   sends: int = 0
   reads: bool = True  # False: a sender that never reads (the CAN replay) expects no echoes
   readers: list[SocketReader | None] = field(init=False)  # bulk reads of each bus's socket
+  datagrams: DatagramSender | None = None  # udp_multicast: sends records packed ahead
 
   def __post_init__(self) -> None:
     self.readers = [socket_reader(b) if self.reads else None for b in self.buses]
@@ -73,22 +78,34 @@ class CanBus:
     """How many panda buses it carries: one per socketcan channel; None on a shared bus (any)."""
     return None if self.shared else len(self.buses)
 
-  def send(self, address: int, dat: bytes, bus: int) -> None:
+  def encode(self, address: int, dat: bytes, bus: int) -> Encoded:
+    """The frame as it goes onto the wire. A sender that knows its frames ahead (the CAN replay)
+    encodes them before the drive; `send` encodes as it sends."""
+    if not self.shared and bus >= len(self.buses):
+      raise BusError(f"{self.spec}: no channel for bus {bus} (it has {len(self.buses)}); name one per bus, "
+                     f"e.g. socketcan:vcan0,vcan1,vcan2")
     msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
+    return (address, bytes(dat), bus), (self.datagrams.pack(msg) if self.datagrams is not None else msg)
+
+  def send_encoded(self, frame: Encoded) -> None:
+    key, wire = frame
     if self.shared and self.reads:  # the echo to expect (every reader sends and receives in one thread)
       now = time.monotonic()
-      times = self.own.setdefault((address, bytes(dat), bus), deque())
+      times = self.own.setdefault(key, deque())
       while times and now - times[0] > OWN_ECHO_S:  # a bus that seldom reads keeps none for long
         times.popleft()
       times.append(now)
       self.sends += 1
       if self.sends % 1000 == 0:  # forget echoes that never came
-        for key in [k for k, times in self.own.items() if not times or now - times[-1] > OWN_ECHO_S]:
-          del self.own[key]
-    if not self.shared and bus >= len(self.buses):
-      raise BusError(f"{self.spec}: no channel for bus {bus} (it has {len(self.buses)}); name one per bus, "
-                     f"e.g. socketcan:vcan0,vcan1,vcan2")
-    (self.buses[0] if self.shared else self.buses[bus]).send(msg)
+        for k in [k for k, times in self.own.items() if not times or now - times[-1] > OWN_ECHO_S]:
+          del self.own[k]
+    if self.datagrams is not None:
+      self.datagrams.send(wire)
+    else:
+      (self.buses[0] if self.shared else self.buses[key[2]]).send(wire)
+
+  def send(self, address: int, dat: bytes, bus: int) -> None:
+    self.send_encoded(self.encode(address, dat, bus))
 
   def _is_own(self, key: tuple[int, bytes, int], now: float) -> bool:
     times = self.own.get(key)
@@ -136,6 +153,8 @@ class CanBus:
     for reader in self.readers:
       if reader is not None:
         reader.close()
+    if self.datagrams is not None:
+      self.datagrams.close()
     for b in self.buses:
       b.shutdown()
 
@@ -173,12 +192,13 @@ def open_bus(spec: str, receive_own_messages: bool = False, reads: bool = True) 
     return CanBus(spec, [can.Bus(interface="socketcan", channel=c, receive_own_messages=receive_own_messages)
                          for c in channels], shared=False, reads=reads)
   if kind == "udp_multicast":
+    group = channel or "239.74.163.2"
     try:
-      bus = can.Bus(interface="udp_multicast", channel=channel or "239.74.163.2", receive_own_messages=receive_own_messages)
+      bus = can.Bus(interface="udp_multicast", channel=group, port=UDP_PORT, receive_own_messages=receive_own_messages)
     except (OSError, can.CanError) as e:
       raise BusError(f"{spec}: cannot join the multicast group ({e}); inside a network namespace add "
                      f"`ip route add 224.0.0.0/4 dev lo`") from None
-    return CanBus(spec, [bus], shared=True, reads=reads)
+    return CanBus(spec, [bus], shared=True, reads=reads, datagrams=DatagramSender(bus, group))
   if kind == "virtual":
     return CanBus(spec, [can.Bus(interface="virtual", channel=channel or "dualpilot",
                                  receive_own_messages=receive_own_messages)], shared=True, reads=reads)

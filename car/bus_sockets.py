@@ -1,9 +1,15 @@
-"""Reading python-can's own sockets in bulk. pandad drains whatever the bus holds every 10 ms.
-Through `recv(0)` each frame costs python-can a select, a recvmsg and a `can.Message`: about
-9 us a frame here, half of it the select and the Message. This reads the same socket with
-MSG_DONTWAIT until it is empty. Each frame is parsed by python-can's own code for its wire format:
-`dissect_can_frame` for SocketCAN's struct, its msgpack record for udp_multicast. The kernel's
-receive time comes from the SO_TIMESTAMPNS stamp that python-can turns on for both."""
+"""Reading python-can's own sockets in bulk, and writing udp_multicast records made ahead.
+
+pandad drains whatever the bus holds every 10 ms. Through `recv(0)` each frame costs python-can a
+select, a recvmsg and a `can.Message`: about 9 us a frame here, half of it the select and the
+Message. This reads the same socket with MSG_DONTWAIT until it is empty. Each frame is parsed by
+python-can's own code for its wire format: `dissect_can_frame` for SocketCAN's struct, its
+msgpack record for udp_multicast. The kernel's receive time comes from the SO_TIMESTAMPNS stamp
+that python-can turns on for both.
+
+On udp_multicast a frame is one datagram holding python-can's msgpack record (`pack_message`). A
+sender that knows its frames ahead (the CAN replay) packs each one once, before the drive, and
+sends the datagram with one sendto on python-can's socket."""
 from __future__ import annotations
 
 import os
@@ -17,6 +23,7 @@ from can.interfaces.socketcan import SocketcanBus
 from can.interfaces.socketcan import constants as socketcan
 from can.interfaces.socketcan.socketcan import dissect_can_frame
 from can.interfaces.udp_multicast import UdpMulticastBus
+from can.interfaces.udp_multicast.utils import pack_message
 
 # address, data, the channel field (udp_multicast carries the panda bus there; None on SocketCAN),
 # the kernel's receive time on the wall clock in ns (0: not stamped)
@@ -25,6 +32,7 @@ RawFrame = tuple[int, bytes, int | None, int]
 TIMESPEC = struct.Struct("@ll")
 ANCILLARY = socket.CMSG_SPACE(TIMESPEC.size)
 UDP_DATAGRAM = 4096  # python-can's udp_multicast receive size (max_buffer)
+UDP_PORT = 43113  # python-can's udp_multicast port (its default), given explicitly so that a sender knows it
 EFF_MASK, SFF_MASK = 0x1FFFFFFF, 0x7FF
 
 
@@ -83,3 +91,23 @@ def socket_reader(bus: can.BusABC) -> SocketReader | None:
     # a second descriptor of python-can's socket: MSG_DONTWAIT leaves its blocking mode alone
     return SocketReader(socket.socket(fileno=os.dup(bus.fileno())), UDP_DATAGRAM, _udp_multicast_frame, owned=True)
   return None
+
+
+class DatagramSender:
+  """Sends udp_multicast records packed ahead, on a second descriptor of python-can's socket: the
+  same socket options (TTL, loopback) and the same destination as python-can's own send."""
+
+  def __init__(self, bus: UdpMulticastBus, group: str, port: int = UDP_PORT):
+    self.sock = socket.socket(fileno=os.dup(bus.fileno()))
+    self.destination = (group, port)
+
+  @staticmethod
+  def pack(msg: can.Message) -> bytes:
+    return pack_message(msg)
+
+  def send(self, datagram: bytes) -> None:
+    if self.sock.sendto(datagram, self.destination) < len(datagram):
+      raise can.CanOperationError(f"udp_multicast: sent part of a {len(datagram)}-byte frame")
+
+  def close(self) -> None:
+    self.sock.close()

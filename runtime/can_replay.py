@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from car.bus import DEFAULT_CAN, BusError, open_bus
+from car.bus import DEFAULT_CAN, BusError, CanBus, Encoded, open_bus
 from common.can import ECHO_BUS, REJECTED_BUS, is_echo
 from common.comma2k19 import DriveError
 from msgs.can_logs import read_can_log
@@ -87,7 +87,16 @@ def fit_channels(frames: list[tuple[float, int, bytes, int]], channels: int | No
   return kept
 
 
-def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progress: bool,
+Timed = tuple[float, Encoded]  # a frame's log time (s) and the frame made ready for the wire
+
+
+def encode(bus: CanBus, frames: list[tuple[float, int, bytes, int]]) -> list[Timed]:
+  """Every frame made ready for the wire before the drive (on udp_multicast, python-can's record
+  packed once), so that during it a frame costs one send."""
+  return [(t, bus.encode(address, data, b)) for t, address, data, b in frames]
+
+
+def replay(bus: CanBus, frames: list[Timed], speed: float, progress: bool,
            t_log0: float | None = None, sync_start_ns: int = 0, skip_late: bool = False) -> int:
   """Send every frame at its logged time / speed, against absolute deadlines (no drift);
   returns how many were sent."""
@@ -95,13 +104,13 @@ def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progr
   t_wall0 = sync_start_ns / 1e9 if sync_start_ns else time.monotonic()  # monotonic_ns()/1e9 == monotonic()
   last_report = t_wall0
   sent = 0
-  for i, (t, address, data, b) in enumerate(frames):
+  for i, (t, frame) in enumerate(frames):
     delay = t_wall0 + (t - t_log0) / speed - time.monotonic()
     if skip_late and delay < -LATE_S:
       continue
     if delay > 0.0005:
       time.sleep(delay)
-    bus.send(address, data, b)
+    bus.send_encoded(frame)
     sent += 1
     if progress and time.monotonic() - last_report > 5.0:
       last_report = time.monotonic()
@@ -109,7 +118,7 @@ def replay(bus, frames: list[tuple[float, int, bytes, int]], speed: float, progr
   return sent
 
 
-def replay_laps(bus, frames: list[tuple[float, int, bytes, int]], args: argparse.Namespace) -> int:
+def replay_laps(bus: CanBus, frames: list[Timed], args: argparse.Namespace) -> int:
   """--laps of the first --lap-seconds of the log, each lap a lap later on one schedule: the CAN
   of a looping drive stays where camerad's frames are, lap after lap."""
   t_log0 = frames[0][0] if args.t0 is None else args.t0
@@ -134,13 +143,13 @@ def run(args: argparse.Namespace) -> int:
   except BusError as e:
     print(f"can-replay: {e}", file=sys.stderr)
     return 1
-  frames = fit_channels(frames, bus.channels, args)
   try:
+    timed = encode(bus, fit_channels(frames, bus.channels, args))
     if args.lap_seconds:
-      return replay_laps(bus, frames, args)
+      return replay_laps(bus, timed, args)
     while True:
       start = wait_for_start(args.sync_file, "can_replay")
-      n = replay(bus, frames, args.speed, not args.quiet, args.t0, start, args.skip_late)
+      n = replay(bus, timed, args.speed, not args.quiet, args.t0, start, args.skip_late)
       args.sync_file = None  # a --loop starts again from now
       if not args.quiet:
         print(f"can-replay: sent {n} frames ({frames[-1][0] - frames[0][0]:.1f} s of log) on {args.can}", file=sys.stderr)

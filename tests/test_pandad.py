@@ -456,6 +456,36 @@ a.close(); b.close()
   assert r.stdout.strip() == repr([(0x412, b"\x01" * 8, 0)])  # b's frame, not a's own two
 
 
+def test_a_frame_encoded_ahead_reaches_python_can_as_its_own_send(netns):
+  """The CAN replay encodes its frames before the drive: on udp_multicast, python-can's record
+  packed once. A python-can listener must receive that datagram as it receives python-can's own
+  send of the same frame."""
+  code = """
+import time, can
+from car.bus import open_bus
+listener = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+ours = open_bus("udp_multicast:239.74.163.2", reads=False)
+plain = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+time.sleep(0.2)
+ours.send_encoded(ours.encode(0x2E4, bytes(range(8)), 1))
+plain.send(can.Message(arbitration_id=0x2E4, data=bytes(range(8)), is_extended_id=False, channel=1))
+got = []
+t_end = time.monotonic() + 2.0
+while len(got) < 2 and time.monotonic() < t_end:
+  m = listener.recv(0.1)
+  if m is not None:
+    got.append((m.arbitration_id, bytes(m.data), m.channel, m.is_extended_id, m.dlc))
+print(got)
+for b in (listener, plain):
+  b.shutdown()
+ours.close()
+"""
+  r = subprocess.run(in_netns(netns, sys.executable, "-c", code), cwd=REPO, capture_output=True, text=True, timeout=60)
+  assert r.returncode == 0, r.stderr
+  frame = (0x2E4, bytes(range(8)), 1, False, 8)
+  assert r.stdout.strip() == repr([frame, frame])
+
+
 def test_a_drained_frame_keeps_the_time_it_arrived(netns):
   """pandad reads the bus every 10 ms, as boardd: each frame must still carry its own arrival (the
   kernel's receive time), not the time of the read that took it, or canRecvTimes would put every
