@@ -36,6 +36,22 @@ bool dp_rx(uint32_t addr, uint8_t bus, const uint8_t *dat, uint8_t len) {
   return dp_packet(&pkt, addr, bus, dat, len) && safety_rx_hook(&pkt);
 }
 
+// frames read off the bus, in arrival order, each at its own time (`t_us`, the timer's value):
+// the RX hook of each, as dp_set_timer then dp_rx would call it; their data are `dat` in a row,
+// `len[i]` bytes each. Returns how many the hook judged invalid (a length or bus no CAN frame
+// has is invalid).
+int dp_rx_batch(int n, const uint32_t *addr, const uint32_t *bus, const uint8_t *dat, const uint32_t *len,
+                const uint32_t *t_us) {
+  int invalid = 0;
+  for (int i = 0; i < n; i++) {
+    dp_timer_us = t_us[i];
+    bool valid = (len[i] <= 64U) && (bus[i] <= 7U) && dp_rx(addr[i], (uint8_t)bus[i], dat, (uint8_t)len[i]);
+    invalid += valid ? 0 : 1;
+    dat += len[i];
+  }
+  return invalid;
+}
+
 bool dp_tx(uint32_t addr, uint8_t bus, const uint8_t *dat, uint8_t len) {
   CANPacket_t pkt;
   return dp_packet(&pkt, addr, bus, dat, len) && safety_tx_hook(&pkt);

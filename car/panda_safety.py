@@ -27,6 +27,17 @@ def sendcan_fresh(log_mono_ns: int, now_ns: int) -> bool:
   return now_ns - log_mono_ns <= SENDCAN_MAX_AGE * 1e9
 
 
+def timer_us(now_s: float) -> int:
+  """The panda's 32-bit microsecond timer at `now_s` (it wraps, as the firmware's)."""
+  return int(now_s * 1e6) & 0xFFFFFFFF
+
+
+def _fits(dat: bytes, bus: int) -> bool:
+  """A length and a bus a CAN frame can have: the library takes both as bytes, so a longer frame
+  would reach it cut to its length modulo 256 (a 264-byte frame as an 8-byte one)."""
+  return len(dat) <= 64 and 0 <= bus <= 7
+
+
 def _buf(dat: bytes):
   return (ctypes.c_uint8 * max(len(dat), 1)).from_buffer_copy(dat or b"\0")
 
@@ -53,15 +64,28 @@ class PandaSafety:
       raise ValueError(f"the panda firmware has no safety mode {mode} (param {param})")
 
   def set_timer(self, now_s: float) -> None:
-    self.lib.dp_set_timer(int(now_s * 1e6) & 0xFFFFFFFF)  # the panda's 32-bit microsecond timer wraps too
+    self.lib.dp_set_timer(timer_us(now_s))
 
   def rx(self, address: int, dat: bytes, bus: int) -> bool:
-    valid = bool(self.lib.dp_rx(address, bus, _buf(dat), len(dat)))
+    valid = _fits(dat, bus) and bool(self.lib.dp_rx(address, bus, _buf(dat), len(dat)))
     self.rx_invalid += not valid
     return valid
 
+  def rx_batch(self, frames: list[tuple[int, bytes, int, float]]) -> int:
+    """`rx` of each (address, dat, bus, time in s) in order, each after `set_timer` of its time,
+    in one call into the library; how many were invalid."""
+    n = len(frames)
+    if n == 0:
+      return 0
+    addresses, dats, buses, times = zip(*frames, strict=True)
+    u32 = ctypes.c_uint32 * n
+    invalid = self.lib.dp_rx_batch(n, u32(*addresses), u32(*buses), _buf(b"".join(dats)), u32(*map(len, dats)),
+                                   u32(*map(timer_us, times)))
+    self.rx_invalid += invalid
+    return invalid
+
   def tx(self, address: int, dat: bytes, bus: int) -> bool:
-    allowed = bool(self.lib.dp_tx(address, bus, _buf(dat), len(dat)))
+    allowed = _fits(dat, bus) and bool(self.lib.dp_tx(address, bus, _buf(dat), len(dat)))
     if not allowed:
       self.blocked[address] += 1
     return allowed

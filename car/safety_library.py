@@ -54,12 +54,13 @@ def build() -> Path:
 
 def load(path: Path | None = None) -> ctypes.CDLL:
   lib = ctypes.CDLL(str(path or build()))
-  u8p = ctypes.POINTER(ctypes.c_uint8)
+  u8p, u32p = ctypes.POINTER(ctypes.c_uint8), ctypes.POINTER(ctypes.c_uint32)
   for name, args, res in (
     ("dp_set_timer", [ctypes.c_uint32], None),
     ("dp_set_safety_hooks", [ctypes.c_uint16, ctypes.c_uint16], ctypes.c_int),
     ("dp_rx", [ctypes.c_uint32, ctypes.c_uint8, u8p, ctypes.c_uint8], ctypes.c_bool),
     ("dp_tx", [ctypes.c_uint32, ctypes.c_uint8, u8p, ctypes.c_uint8], ctypes.c_bool),
+    ("dp_rx_batch", [ctypes.c_int, u32p, u32p, u8p, u32p, u32p], ctypes.c_int),
     ("dp_fwd", [ctypes.c_int, ctypes.c_int], ctypes.c_int),
     ("dp_tick", [], None),
     ("dp_controls_allowed", [], ctypes.c_bool),

@@ -257,3 +257,40 @@ def test_without_a_c_compiler_the_build_fails_in_one_line(tmp_path, monkeypatch)
   monkeypatch.setenv("CC", "no-such-cc")
   with pytest.raises(SafetyBuildError, match=r"no C compiler \(cc\).*apt-get install gcc"):
     build()
+
+
+def test_a_batch_of_frames_gets_the_verdicts_and_state_of_one_frame_at_a_time(tmp_path):
+  """pandad hands the RX hook a tick's frames in one call (`rx_batch`). Two pandas in one process,
+  each with its own copy of the library: the real drive's CAN with the cruise switched on, plus
+  frames no bus carries (a 264-byte frame, a 9-byte one, bus 9), in 10 ms batches, must leave
+  both with the same invalid count and the same firmware state at every batch."""
+  from car.safety_library import private_copy
+  cfg = RAV4.CP.safetyConfigs[0]
+  one = PandaSafety(cfg.safetyModel.raw, cfg.safetyParam, lib=private_copy(tmp_path))
+  (tmp_path / "b").mkdir()
+  batched = PandaSafety(cfg.safetyModel.raw, cfg.safetyParam, lib=private_copy(tmp_path / "b"))
+  frames = real_can(13.0)
+  odd = [(0x2E4, bytes(264), 0), (0x2E4, bytes(9), 0), (0x1D2, bytes(8), 9)]
+  frames[500:500] = [(frames[500][0], a, d, b) for a, d, b in odd]
+  states = []
+  for start in np.arange(0.0, 11.0, 0.01):
+    batch = [(a, d, b, t) for t, a, d, b in frames if start <= t < start + 0.01]
+    for a, d, b, t in batch:
+      one.set_timer(t)
+      one.rx(a, d, b)
+    batched.rx_batch(batch)
+    states.append([(p.rx_invalid, p.controls_allowed, p.rx_checks_invalid, p.relay_malfunction) for p in (one, batched)])
+  assert all(a == b for a, b in states)
+  assert states[-1][0][0] == 3  # the three odd frames, and nothing of the real drive
+  assert states[-1][0][1]  # the driver's cruise went on at 9.02 s: controls allowed
+  # each frame at its own time: two seconds in one batch, then the 1 Hz check of what lags
+  batch = [(a, d, b, t) for t, a, d, b in frames if t >= 11.0]
+  for a, d, b, t in batch:
+    one.set_timer(t)
+    one.rx(a, d, b)
+  batched.rx_batch(batch)
+  for p in (one, batched):
+    p.set_timer(13.0)
+    p.heartbeat(True)
+    p.tick_1hz()
+  assert not one.rx_checks_invalid and not batched.rx_checks_invalid

@@ -23,11 +23,9 @@ class Panda:
   def receive(self, frames: list[tuple[int, bytes, int, int]]) -> None:
     """Frames read off the bus, (address, dat, bus, when): the safety's RX hook, as the panda, on
     each frame's arrival; the panda's own echoes (bus 128 + n) are not the car's."""
-    for address, dat, bus, t_ns in frames:
-      if not is_echo(bus):
-        self.safety.set_timer(t_ns / 1e9)
-        self.safety.rx(address, dat, bus)
-        self.rx_count += 1
+    car = [(address, dat, bus, t_ns / 1e9) for address, dat, bus, t_ns in frames if not is_echo(bus)]
+    self.safety.rx_batch(car)
+    self.rx_count += len(car)
 
   def heartbeat(self, enabled: bool, now_ns: int) -> None:
     self.safety.set_timer(now_ns / 1e9)
