@@ -11,6 +11,7 @@ Pandad.run_lockstep.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections import deque
@@ -139,7 +140,8 @@ class Pandad:
     next_tick = time.monotonic() + interval
     try:
       while True:
-        if self.poller.poll(max(0, int((next_tick - time.monotonic()) * 1000))):
+        # whole ms, rounded up: rounded down, the last millisecond before each tick spun in poll(0)
+        if self.poller.poll(max(0, math.ceil((next_tick - time.monotonic()) * 1000))):
           self.handle_commands(*self.drain_commands(), time.monotonic_ns())
         if time.monotonic() >= next_tick:
           self.read_bus()
