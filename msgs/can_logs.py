@@ -22,6 +22,7 @@ import numpy as np
 
 from common.comma2k19 import DriveError, Segment
 from common.paths import log_segment_index, run_of_segment
+from msgs.cereal_can import can_frames
 from msgs.logreader import read_log, read_segment, route_log, segments
 
 
@@ -76,8 +77,8 @@ def read_can_log(path: str | Path, pad=None) -> Iterator[CanRecord]:
     for ev in events:
       if ev.which() != "can":
         continue
-      for f in ev.can:
-        yield CanRecord(ev.logMonoTime / 1e9, f.address, bytes(f.dat), f.src)
+      for address, dat, bus in can_frames(ev.can):
+        yield CanRecord(ev.logMonoTime / 1e9, address, dat, bus)
   else:
     yield from _python_can(path)
 

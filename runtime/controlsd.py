@@ -25,6 +25,7 @@ from car.faults import SteerFault, SteerInjector
 from car.interface import DEFAULT_CAR, CanFrame, CarControl, CarError, CarInterface, fill_car_state
 from common.can import is_echo
 from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
+from msgs.cereal_can import can_frames
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller, sub_sock
 from runtime.lib.controls import (
   ALERTS,
@@ -127,13 +128,8 @@ class LockstepFeed:
 
 
 def car_frames(can) -> list[CanFrame]:
-  """The car's own frames of a `can` event, the panda's echoes left out (one pass: each field of
-  a capnp frame is read once)."""
-  frames = []
-  for f in can:
-    if not is_echo(src := f.src):
-      frames.append((f.address, bytes(f.dat), src))
-  return frames
+  """The car's own frames of a `can` event, the panda's echoes left out."""
+  return [f for f in can_frames(can) if not is_echo(f[2])]
 
 
 @dataclass

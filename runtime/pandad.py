@@ -23,6 +23,7 @@ from car.interface import DEFAULT_CAR, CarError, CarInterface
 from car.panda_safety import PandaSafety, SafetyBuildError
 from common.can import ECHO_BUS, REJECTED_BUS, Frame
 from common.constants import LOCKSTEP_TIMEOUT
+from msgs.cereal_can import can_frames
 from msgs.messaging import PubMaster, drain_sock, new_message, poller, sub_sock
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.frame_out import can_event
@@ -196,7 +197,7 @@ class Pandad:
           progressed = True
           ev = cans.popleft()
           step_ns, waiting_since = ev.logMonoTime, time.monotonic()
-          self.panda.receive([(f.address, bytes(f.dat), f.src, step_ns) for f in ev.can])
+          self.panda.receive([(*f, step_ns) for f in can_frames(ev.can)])
           self.panda.tick(step_ns)
           if step_ns >= next_state_ns:
             self.publish_state(step_ns)

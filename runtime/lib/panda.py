@@ -7,6 +7,7 @@ from typing import Any
 
 from car.panda_safety import PandaSafety, sendcan_fresh
 from common.can import Frame, is_echo
+from msgs.cereal_can import can_frames
 from msgs.schema import car
 
 SAFETY_MODELS = {v: k for k, v in car.CarParams.SafetyModel.schema.enumerants.items()}  # number -> the schema's name
@@ -40,8 +41,7 @@ class Panda:
       self.stale += 1
       return [], []
     allowed, refused = [], []
-    for f in sendcan.sendcan:
-      frame = (f.address, bytes(f.dat), f.src)
+    for frame in can_frames(sendcan.sendcan):
       (allowed if self.safety.tx(*frame) else refused).append(frame)
     return allowed, refused
 

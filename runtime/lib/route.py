@@ -18,6 +18,7 @@ import numpy as np
 
 from common.comma2k19 import DriveError, RawCan, Segment, VideoFrame
 from common.video import decode_nv12, probe_video
+from msgs.cereal_can import can_frames
 from msgs.logreader import read_log, route_log
 from runtime.lib.camera import FULL_H, FULL_W
 
@@ -57,7 +58,7 @@ def read_route_log(path: Path) -> RouteLog:
     elif which == "roadCameraState":
       out.camera_states.append((ev.roadCameraState.frameId, ev.roadCameraState.timestampSof))
     elif which == "can":
-      out.can += [(ev.logMonoTime / 1e9, c.address, bytes(c.dat), c.src) for c in ev.can]
+      out.can += [(ev.logMonoTime / 1e9, *f) for f in can_frames(ev.can)]
     elif which == "carParams":
       out.fingerprint = ev.carParams.carFingerprint or out.fingerprint
     elif which == "liveCalibration":

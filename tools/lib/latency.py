@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.can import ECHO_BUS, REJECTED_BUS, is_echo
+from msgs.cereal_can import can_frames
 
 HOPS = ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "canBus")
 # where a frame's overhead goes, in order; the four add up to it
@@ -63,11 +64,11 @@ def echoes(events: dict[str, list]) -> tuple[Echoes, Echoes]:
   sent: Echoes = defaultdict(list)
   refused: Echoes = defaultdict(list)
   for e in events["can"]:
-    for f, t in zip(e.can, recv.get(e.logMonoTime, ()), strict=False):
-      if f.src >= REJECTED_BUS:
-        refused[(f.address, bytes(f.dat), f.src - REJECTED_BUS)].append(t)
-      elif is_echo(f.src):
-        sent[(f.address, bytes(f.dat), f.src - ECHO_BUS)].append(t)
+    for (address, dat, bus), t in zip(can_frames(e.can), recv.get(e.logMonoTime, ()), strict=False):
+      if bus >= REJECTED_BUS:
+        refused[(address, dat, bus - REJECTED_BUS)].append(t)
+      elif is_echo(bus):
+        sent[(address, dat, bus - ECHO_BUS)].append(t)
   for times in (*sent.values(), *refused.values()):
     times.sort()
   return sent, refused
@@ -77,8 +78,8 @@ def first_return(sendcan, returns: Echoes) -> int | None:
   """When the first of this sendcan's own frames came back: the first return of the same address,
   payload (its counter and checksum included) and bus at or after it, within the window."""
   first = None
-  for f in sendcan.sendcan:
-    times = returns.get((f.address, bytes(f.dat), f.src), ())
+  for frame in can_frames(sendcan.sendcan):
+    times = returns.get(frame, ())
     i = bisect.bisect_left(times, sendcan.logMonoTime)
     if i < len(times) and times[i] - sendcan.logMonoTime < ECHO_WINDOW_NS:
       first = times[i] if first is None else min(first, times[i])
