@@ -235,11 +235,13 @@ class Controlsd:
       if left < 1e-3:
         time.sleep(left)  # rate keeping: the sub-millisecond rest of the tick (poll waits whole ms)
         break
-      self.live_poller.poll(int(left * 1e3))
-      self.read_can()
-      self.sm.update(0)
-      if self.sm.updated["modelV2"]:
-        return True
+      ready = dict(self.live_poller.poll(int(left * 1e3)))
+      if self.can_sock in ready:
+        self.read_can()
+      if self.sm.sock["modelV2"] in ready:  # a SubMaster update is a poll and a drain: only when one came
+        self.sm.update(0)
+        if self.sm.updated["modelV2"]:
+          return True
     return False
 
   def step(self, rk: Ratekeeper) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import operator
 import sys
 import time
 from collections import deque
@@ -34,6 +35,7 @@ DAEMON = "pandad"
 # RECV_SIZE (16 KiB: 1024 frames of 16 bytes) from the panda at a time: a flood cannot keep the
 # loop from the host's commands
 RX_PER_TICK = 1024
+ARRIVAL = operator.itemgetter(3)  # of a received frame (address, dat, bus, when)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -110,13 +112,15 @@ class Pandad:
   def publish_can(self) -> None:
     # in the order they happened, as the panda's one RX queue: bus frames of the tick and the echoes
     # of what was sent during it
-    frames = sorted((self.rx.popleft() for _ in range(len(self.rx))), key=lambda f: f[3])
+    frames = list(self.rx)
+    self.rx.clear()
+    frames.sort(key=ARRIVAL)
     self.panda.receive(frames)
-    msg = can_event([(address, dat, bus) for address, dat, bus, _ in frames])
+    msg = can_event([f[:3] for f in frames])
     self.pm.send("can", msg)
     times = new_message("canRecvTimes")
     times.logMonoTime = msg.logMonoTime  # names the can event it times
-    times.canRecvTimes.recvMonoTime = [t for *_, t in frames]
+    times.canRecvTimes.recvMonoTime = list(map(ARRIVAL, frames))
     self.pm.send("canRecvTimes", times)
 
   def publish_step(self, step_ns: int, sent: int, refused: int) -> None:
