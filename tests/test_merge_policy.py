@@ -172,3 +172,30 @@ def test_a_few_centimetres_of_wiggle_near_the_car_do_not_turn_it_the_other_way()
   plan = plan_from_points(np.stack([x, y, 0 * x], 1))
   assert plan[0, 11] == 0.0 and plan[0, 4] == 0.0  # along its heading at the car
   assert np.interp(0.3, T_IDXS, plan[:, 11]) > 0 and plan[0, 14] > 0
+
+
+def test_the_near_fit_computed_once_gives_the_fit_to_the_bit():
+  """near_derivatives keeps what depends on the times alone between calls. Its result must be the
+  one of the weighted least squares written out here, to the bit, for the plan's times and for
+  others (the cache is per set of times)."""
+  from runtime.lib.merge import NEAR_FIT_DEGREE, NEAR_FIT_S, NEAR_USE_S, near_derivatives
+
+  def written_out(xyz, t):
+    fit, use = t <= NEAR_FIT_S, t <= NEAR_USE_S
+    weight = np.sqrt(np.gradient(t[fit]))[:, None]
+    vel, acc = np.zeros((int(use.sum()), 3)), np.zeros((int(use.sum()), 3))
+    for axis, powers in ((0, np.arange(NEAR_FIT_DEGREE + 1)), (1, np.arange(2, NEAR_FIT_DEGREE + 1)),
+                         (2, np.arange(NEAR_FIT_DEGREE + 1))):
+      coef, *_ = np.linalg.lstsq(t[fit, None] ** powers * weight, xyz[fit, axis:axis + 1] * weight, rcond=None)
+      tu = t[use, None]
+      d1 = np.where(powers >= 1, powers * tu ** np.maximum(powers - 1, 0), 0.0)
+      d2 = np.where(powers >= 2, powers * (powers - 1) * tu ** np.maximum(powers - 2, 0), 0.0)
+      vel[:, axis], acc[:, axis] = (d1 @ coef)[:, 0], (d2 @ coef)[:, 0]
+    return use, vel, acc
+
+  rng = np.random.default_rng(7)
+  for t in (T_IDXS.astype(np.float64), np.linspace(0.0, 10.0, 21)):  # the callers pass float64 times
+    for _ in range(50):
+      xyz = np.stack([rng.uniform(0, 40) * t, rng.normal(0, 0.05) * t**2, 0 * t], 1) + rng.normal(0, 0.2, (len(t), 3))
+      for got, want in zip(near_derivatives(xyz, t), written_out(xyz, t), strict=True):
+        assert got.tobytes() == want.tobytes()

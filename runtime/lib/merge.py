@@ -6,6 +6,7 @@ the newest OP-Deepdive plan within the maximum age is used; failing that, Superc
 """
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -41,6 +42,33 @@ NEAR_FIT_DEGREE = 3  # ... of this degree, each point weighed by the time it sta
 NEAR_USE_S = 1.2     # ... whose derivatives stand for the points up to here
 
 
+@dataclass(frozen=True)
+class _NearFit:
+  """What near_derivatives computes from the times alone, once per set of times (a plan's times
+  are T_IDXS): the masks, the weights, and per axis its design matrix and the rows that turn the
+  coefficients into velocity and acceleration."""
+  fit: np.ndarray
+  use: np.ndarray
+  weight: np.ndarray
+  axes: tuple[tuple[int, np.ndarray, np.ndarray, np.ndarray], ...]  # (axis, design, d1, d2)
+
+
+@functools.lru_cache(maxsize=8)
+def _near_fit(t_bytes: bytes) -> _NearFit:
+  t = np.frombuffer(t_bytes, np.float64)
+  fit = t <= NEAR_FIT_S
+  use = t <= NEAR_USE_S
+  weight = np.sqrt(np.gradient(t[fit]))[:, None]
+  tu = t[use, None]
+  axes = []
+  for axis, powers in ((0, np.arange(NEAR_FIT_DEGREE + 1)), (1, np.arange(2, NEAR_FIT_DEGREE + 1)),
+                       (2, np.arange(NEAR_FIT_DEGREE + 1))):
+    d1 = np.where(powers >= 1, powers * tu ** np.maximum(powers - 1, 0), 0.0)
+    d2 = np.where(powers >= 2, powers * (powers - 1) * tu ** np.maximum(powers - 2, 0), 0.0)
+    axes.append((axis, t[fit, None] ** powers * weight, d1, d2))
+  return _NearFit(fit, use, weight, tuple(axes))
+
+
 def near_derivatives(xyz: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Velocity and acceleration of the plan's first NEAR_USE_S, from one weighted least-squares
   cubic over its first NEAR_FIT_S: (mask of those points, velocity, acceleration). The first
@@ -50,19 +78,15 @@ def near_derivatives(xyz: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.nda
   the fit to their noise. The lateral cubic starts at the car along its heading (no constant or
   linear term): a path in the car's own frame does, and a learnt plan's few centimetres of wiggle
   in its first half second would otherwise set the heading controlsd steers by. An exact plan
-  keeps its derivatives (tests)."""
-  fit = t <= NEAR_FIT_S
-  use = t <= NEAR_USE_S
-  weight = np.sqrt(np.gradient(t[fit]))[:, None]
-  vel, acc = np.zeros((int(use.sum()), 3)), np.zeros((int(use.sum()), 3))
-  for axis, powers in ((0, np.arange(NEAR_FIT_DEGREE + 1)), (1, np.arange(2, NEAR_FIT_DEGREE + 1)),
-                       (2, np.arange(NEAR_FIT_DEGREE + 1))):
-    coef, *_ = np.linalg.lstsq(t[fit, None] ** powers * weight, xyz[fit, axis:axis + 1] * weight, rcond=None)
-    tu = t[use, None]
-    d1 = np.where(powers >= 1, powers * tu ** np.maximum(powers - 1, 0), 0.0)
-    d2 = np.where(powers >= 2, powers * (powers - 1) * tu ** np.maximum(powers - 2, 0), 0.0)
+  keeps its derivatives (tests). `t` is float64. What depends on the times alone is computed
+  once (_near_fit), with the same expressions, so the result is the same to the bit."""
+  near = _near_fit(np.ascontiguousarray(t, np.float64).tobytes())
+  n = int(near.use.sum())
+  vel, acc = np.zeros((n, 3)), np.zeros((n, 3))
+  for axis, design, d1, d2 in near.axes:
+    coef, *_ = np.linalg.lstsq(design, xyz[near.fit, axis:axis + 1] * near.weight, rcond=None)
     vel[:, axis], acc[:, axis] = (d1 @ coef)[:, 0], (d2 @ coef)[:, 0]
-  return use, vel, acc
+  return near.use, vel, acc
 
 
 def plan_from_points(xyz: np.ndarray, t: np.ndarray = T_IDXS) -> np.ndarray:
