@@ -23,7 +23,7 @@ from typing import Any
 
 from car.faults import SteerFault, SteerInjector
 from car.interface import DEFAULT_CAR, CanFrame, CarControl, CarError, CarInterface, fill_car_state
-from common.can import is_echo
+from common.can import BATCH_S, is_echo
 from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
 from msgs.cereal_can import can_frames
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller, sub_sock
@@ -188,10 +188,18 @@ class Controlsd:
       self.last_can_time, self.last_can_mono = time.monotonic(), ev.logMonoTime
 
   def car_state(self):
-    """The car state for this step: from the CAN since the last step, or, none having come, the
-    parsers shown that time passed."""
+    """The car state for this step: from the CAN since the last step. A step between two of
+    pandad's 10 ms batches (the ticks follow the plans' phase, not the CAN's) keeps the last
+    batch's state, as openpilot's controlsd, which steps on each batch, never sees one without CAN.
+    Once no CAN came for two batches, the parsers are shown that time passed, so that a lost bus
+    times out."""
     self.read_can()
-    cs = self.cs if self.cs is not None else self.car.update(time.monotonic_ns(), [])
+    if self.cs is not None:
+      cs = self.cs
+    elif self.last_can_time and time.monotonic() - self.last_can_time < 2 * BATCH_S:
+      cs = self.car.state
+    else:
+      cs = self.car.update(time.monotonic_ns(), [])
     self.cs = None
     return cs
 
