@@ -29,6 +29,7 @@ from typing import TypeVar
 from common.comma2k19 import DriveError, Segment, VideoFrame
 from common.constants import LOCKSTEP_TIMEOUT, MODEL_FREQ
 from msgs.messaging import PubMaster, new_message
+from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
@@ -69,6 +70,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the subscribers of the frames")
   p.add_argument("--subscribers", type=int, default=1, help="how many subscribers of roadCameraBuffer to wait for")
   p.add_argument("--can-subscribers", type=int, default=1, help="lockstep: how many subscribers of `can` to wait for")
+  p.add_argument("--loggers", type=int, default=0, help="how many loggers (loggerd) to wait for on each logged service "
+                 "it publishes")
   p.add_argument("--sync-file", default=None, help="start handshake with the manager: say ready, then play the first "
                  "frame at the monotonic ns written into this file (shared with the CAN replay)")
   p.add_argument("--can-from-log", metavar="CAR", default=None,
@@ -220,8 +223,10 @@ class Replay:
           file=sys.stderr)
 
   def wait_for_readers(self, can_pm: PubMaster | None) -> None:
-    """Every reader of the frames (and, in lockstep, of the CAN) connected before the first."""
+    """Every reader of the frames (and, in lockstep, of the CAN) connected before the first, and
+    the loggers on each of the other services: a subscription made late loses the first messages."""
     readers = [(self.pm, "roadCameraBuffer", self.args.subscribers)]
+    readers += [(self.pm, s, self.args.loggers) for s in self.pm.sock if s != "roadCameraBuffer" and SERVICES[s].logged]
     if can_pm is not None:  # lockstep loses no CAN either
       readers.append((can_pm, "can", self.args.can_subscribers))
     for pm, service, n in readers:

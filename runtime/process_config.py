@@ -129,6 +129,7 @@ class ProcessConfig:
   reads_frames: bool = False  # subscribes to roadCameraBuffer: camerad waits for it before the first frame
   replays_video: bool = False  # its frames are the drive's video: the route keeps that video
   reads_logged_can: bool = False  # subscribes to the `can` camerad publishes: camerad waits for it too
+  logs: bool = False  # subscribes to every logged service: the drive process waits for it on each of its own
   publishes: str | None = None  # the service whose silence means it hangs
   fed_by: str | None = None     # ... judged only while this service keeps coming
   heartbeat: bool = False  # its loop touches its ready mark (runtime.lib.daemon.heartbeat): stillness means it hangs
@@ -163,6 +164,12 @@ def logged_can_readers(c: RunConfig) -> int:
   return sum(1 for pc in PROCS if pc.reads_logged_can and pc.enabled(c))
 
 
+def loggers(c: RunConfig) -> int:
+  """How many processes log every service (loggerd): a drive process waits for each of them on
+  each service it publishes, as a subscription made late loses the first messages."""
+  return sum(1 for pc in PROCS if pc.logs and pc.enabled(c))
+
+
 def model_outputs(c: RunConfig) -> str:
   """The services that answer a frame, comma-separated: lockstep waits for each of them."""
   return ",".join(pc.publishes for pc in PROCS if pc.reads_frames and pc.publishes and pc.enabled(c))
@@ -170,7 +177,8 @@ def model_outputs(c: RunConfig) -> str:
 
 def _camerad(c: RunConfig) -> list[str]:
   a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file), "--subscribers",
-       str(frame_readers(c)), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c), *_laps(c)]
+       str(frame_readers(c)), "--loggers", str(loggers(c)), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c),
+       *_laps(c)]
   a += ["--schedule", c.schedule, "--model-outputs", model_outputs(c)]
   if c.lockstep:  # frame N+1 goes once every model has answered frame N
     a += ["--lockstep"]
@@ -214,7 +222,7 @@ def _model(name: str) -> Callable[[RunConfig], list[str]]:
 
 PROCS: list[ProcessConfig] = [
   ProcessConfig("loggerd", "runtime.loggerd", _loggerd, nice=5, reads_frames=True,
-                reads_logged_can=True, heartbeat=True, flushes=True),
+                reads_logged_can=True, logs=True, heartbeat=True, flushes=True),
   ProcessConfig("pandad", "runtime.pandad", _pandad, enabled=lambda c: c.can_mode in ("bus", "log_tx"), netns=True,
                 nice=-10, reads_logged_can=True, publishes="pandaStates", fed_by="sendcan"),
   ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, realtime=53, reads_logged_can=True,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zmq
 
-from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, sub_sock
+from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, sub_sock, sub_sock_of
 from msgs.visionipc import VisionIpcClient
 from tests.conftest import REPO, wait_for_frame
 
@@ -57,6 +57,28 @@ def test_lockstep_delivers_every_frame(synth_drive_10s):
   assert frames == list(range(201))
   assert intact == 201
   assert state.done and state.framesSent == 201 and state.lockstepTimeouts == 0
+
+
+def test_a_logger_that_subscribes_late_still_gets_the_first_frame(synth_drive_10s):
+  """With --loggers 1, camerad waits for one subscriber on each logged service it publishes, not
+  only for the frames' readers: a logger whose roadCameraState subscription lands a second after
+  the frames' reader (loggerd's one socket connects to each service on its own) still logs the
+  first frame. Without the wait it would miss the first second's frames."""
+  p = _camerad(synth_drive_10s, "--loggers", "1", "--seconds", "2")
+  frames = sub_sock("roadCameraBuffer")
+  time.sleep(1.0)
+  logger = sub_sock_of(["roadCameraState", "cameraReplayState", "liveCalibration"])
+  logged, done = [], False
+  deadline = time.monotonic() + 60
+  while not done and time.monotonic() < deadline:
+    logger.poll(100)
+    for ev in drain_sock(logger)[0]:
+      if ev.which() == "roadCameraState":
+        logged.append(ev.roadCameraState.frameId)
+      done = done or (ev.which() == "cameraReplayState" and ev.cameraReplayState.done)
+    drain_sock(frames)
+  assert p.wait(20) == 0
+  assert logged[:3] == [0, 1, 2] and logged == sorted(logged)
 
 
 def test_realtime_paces_at_20hz(synth_drive_10s):

@@ -30,6 +30,7 @@ from car.interface import CarInterface
 from common.comma2k19 import Segment
 from common.constants import LOCKSTEP_TIMEOUT, T_IDXS, X_IDXS
 from msgs.messaging import PubMaster, SubMaster, new_message
+from msgs.services import SERVICES
 from msgs.visionipc import VisionIpcServer
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
@@ -54,6 +55,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--sync-file", default=None)
   p.add_argument("--subscribers", type=int, default=1)
   p.add_argument("--can-subscribers", type=int, default=1)
+  p.add_argument("--loggers", type=int, default=0, help="loggers (loggerd) to wait for on each logged service")
   p.add_argument("--model-outputs", default="modelV2Supercombo")
   p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT)
   p.add_argument("--wait-subscriber", type=float, default=30.0)
@@ -192,9 +194,9 @@ class Simulator:
   def start(self) -> int:
     """Every reader connected, the manager's start: the monotonic ns the drive starts at."""
     readers = [(self.pm, "roadCameraBuffer", self.args.subscribers)]
-    # loggerd too, on each of the others: a subscription made late loses the first messages, and
-    # the log is to hold every step's simState (the bridge runs only under the manager, with loggerd)
-    readers += [(self.pm, service, 1) for service in ("roadCameraState", "cameraReplayState", "simState")]
+    # the loggers too, on each of the others: a subscription made late loses the first messages,
+    # and the log is to hold every step's simState
+    readers += [(self.pm, s, self.args.loggers) for s in self.pm.sock if s != "roadCameraBuffer" and SERVICES[s].logged]
     if self.can_pm is not None:  # lockstep loses no CAN either (realtime: pandad publishes the bus's)
       readers.append((self.can_pm, "can", self.args.can_subscribers))
     for pm, service, n in readers:

@@ -18,7 +18,7 @@ import numpy as np
 
 from runtime.lib.frame_schedule import SCHEDULES
 from runtime.lib.merge import MODES
-from runtime.process_config import PROCS, ProcessConfig, RunConfig, frame_readers, logged_can_readers, model_outputs
+from runtime.process_config import PROCS, ProcessConfig, RunConfig, frame_readers, logged_can_readers, loggers, model_outputs
 from tools.lib.argtypes import non_negative_float, positive_float
 from tools.sim.road import Road, curvy, from_file, from_points, straight
 
@@ -83,7 +83,7 @@ def simulator(config: Path, realtime: bool) -> ProcessConfig:
   """The bridge as the run's drive process, in camerad's place."""
   def args(c: RunConfig) -> list[str]:
     return ["--config", str(config), "--can", c.can, "--sync-file", str(c.sync_file), "--subscribers", str(frame_readers(c)),
-            "--can-subscribers", str(logged_can_readers(c)), "--model-outputs", model_outputs(c),
+            "--loggers", str(loggers(c)), "--can-subscribers", str(logged_can_readers(c)), "--model-outputs", model_outputs(c),
             "--lockstep-timeout", repr(c.lockstep_timeout),
             "--schedule", c.schedule]
   module = "tools.sim.realtime" if realtime else "tools.sim.bridge"
