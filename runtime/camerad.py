@@ -29,10 +29,11 @@ from typing import TypeVar
 from common.comma2k19 import DriveError, Segment, VideoFrame
 from common.constants import LOCKSTEP_TIMEOUT, MODEL_FREQ
 from msgs.messaging import PubMaster, new_message
-from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR, VisionIpcServer
+from runtime import graph
+from runtime.graph import readers_arg
 from runtime.lib.camera import FULL_H, FULL_W
-from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
+from runtime.lib.daemon import daemon_setup, fatal, wait_for_readers, wait_for_start
 from runtime.lib.drive_laps import lap_seconds, span
 from runtime.lib.frame_out import ModelAnswers, can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES, PairedOffer
@@ -67,11 +68,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--decode-ahead-mb", type=float, default=None,
                  help="realtime: decode the drive before it starts when its frames take at most this many MB "
                  "(default: a quarter of the memory available; 0: never, decode as it plays)")
-  p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the subscribers of the frames")
-  p.add_argument("--subscribers", type=int, default=1, help="how many subscribers of roadCameraBuffer to wait for")
-  p.add_argument("--can-subscribers", type=int, default=1, help="lockstep: how many subscribers of `can` to wait for")
-  p.add_argument("--loggers", type=int, default=0, help="how many loggers (loggerd) to wait for on each logged service "
-                 "it publishes")
+  p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the readers of its outputs")
+  p.add_argument("--readers", type=readers_arg, default="roadCameraBuffer=1,can=1", metavar="SERVICE=N,...",
+                 help="how many readers of each output to wait for before the first frame (the process table's)")
   p.add_argument("--sync-file", default=None, help="start handshake with the manager: say ready, then play the first "
                  "frame at the monotonic ns written into this file (shared with the CAN replay)")
   p.add_argument("--can-from-log", metavar="CAR", default=None,
@@ -136,11 +135,13 @@ class Replay:
     self.late = 0  # realtime frames a restart made too late to show
     self.truncated = False  # the video has frames beyond the drive's frame times: the replay stopped there
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
-    self.pm = PubMaster(["roadCameraBuffer", "roadCameraState", "cameraReplayState", "liveCalibration"])
+    answered = args.lockstep or args.schedule == "paired"  # it waits for the models' answers
+    self.ports = graph.camerad(args.lockstep, args.can_from_log is not None,
+                               tuple(args.model_outputs.split(",")) if answered else ())
+    self.pm = PubMaster([s for s in self.ports.outputs if s != "can"])  # the CAN has a socket of its own
     self.calibrations = list(seg.calibrations)
-    self.awaited = args.model_outputs.split(",")
-    self.paired = PairedOffer(self.awaited) if args.schedule == "paired" and not args.lockstep else None
-    self.answers = ModelAnswers(self.awaited) if args.lockstep or self.paired else None
+    self.paired = PairedOffer(list(self.ports.inputs)) if args.schedule == "paired" and not args.lockstep else None
+    self.answers = ModelAnswers(list(self.ports.inputs)) if self.ports.inputs else None
     self.sent = self.skipped = self.timeouts = 0
     self.errors: list[str] = []
     self.last_frame_id, self.last_time = 0, 0.0
@@ -222,22 +223,10 @@ class Replay:
     print(f"camerad: lockstep: no {', '.join(late)} for frame {frame_id} within {self.args.lockstep_timeout} s",
           file=sys.stderr)
 
-  def wait_for_readers(self, can_pm: PubMaster | None) -> None:
-    """Every reader of the frames (and, in lockstep, of the CAN) connected before the first, and
-    the loggers on each of the other services: a subscription made late loses the first messages."""
-    readers = [(self.pm, "roadCameraBuffer", self.args.subscribers)]
-    readers += [(self.pm, s, self.args.loggers) for s in self.pm.sock if s != "roadCameraBuffer" and SERVICES[s].logged]
-    if can_pm is not None:  # lockstep loses no CAN either
-      readers.append((can_pm, "can", self.args.can_subscribers))
-    for pm, service, n in readers:
-      if not pm.wait_for_subscriber(service, self.args.wait_subscriber, n):
-        print(f"camerad: fewer than {n} subscribers of {service} after {self.args.wait_subscriber} s; starting anyway",
-              file=sys.stderr)
-
   def run(self) -> None:
     times = self.seg.frame_times
     can_pm = PubMaster(["can"]) if self.log_can is not None and self.args.lockstep else None
-    self.wait_for_readers(can_pm)
+    wait_for_readers(DAEMON, [self.pm, *([can_pm] if can_pm else [])], self.args.readers, self.args.wait_subscriber)
     self.t0_drive = float(times[self.origin])
     next_state = time.monotonic() + 1.0
     if self.log_can is not None:

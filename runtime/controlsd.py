@@ -27,6 +27,7 @@ from common.can import BATCH_S, is_echo
 from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
 from msgs.cereal_can import can_frames
 from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller, sub_sock
+from runtime import graph
 from runtime.lib.controls import (
   ALERTS,
   ENABLED,
@@ -77,7 +78,7 @@ class LockstepFeed:
 
   def __init__(self, latency_s: float, timeout_s: float):
     self.latency_ns, self.timeout_s = int(round(latency_s * 1e9)), timeout_s
-    self.socks = {s: sub_sock(s) for s in ("can", "modelV2", "roadCameraState")}
+    self.socks = {s: sub_sock(s) for s in graph.controlsd(lockstep=True).inputs}
     self.poller = poller(self.socks.values())
     self.can: deque = deque()
     self.due: dict[int, int] = {}   # frameId -> when its plan is due (ns), until it arrives
@@ -167,7 +168,7 @@ class Controlsd:
     self.sm = SubMaster(["modelV2"], conflate=True) if not args.lockstep else None
     self.live_poller = poller([self.can_sock, self.sm.sock["modelV2"]]) if not args.lockstep else None
     self.cs = None  # live: the car state of the CAN parsed since the last step
-    self.pm = PubMaster(["carState", "carControl", "controlsState", "selfdriveState", "controlsTrace", "sendcan"])
+    self.pm = PubMaster(graph.controlsd(args.lockstep).outputs)
     self.curvature = 0.0
     self.malformed = 0
     self.last_can_time = 0.0

@@ -27,6 +27,7 @@ from common.paths import ROUTE_CAMERA, ROUTE_LOG, ROUTE_NAME, ROUTE_SEGMENT, SEG
 from common.zstd_frames import stream_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, sub_sock_of
 from msgs.services import SERVICES
+from runtime import graph
 from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready, signals_held
 
 DAEMON = "loggerd"
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
   if args.route is not None and not ROUTE_NAME.fullmatch(args.route):
     p.error(f"--route {args.route!r}: not a route name (16 hex digits, '|', then YYYY-MM-DD--HH-MM-SS)")
 
-  logged = frozenset(s for s, svc in SERVICES.items() if svc.logged)
+  logged = frozenset(graph.loggerd().inputs)
   inputs = sub_sock_of(sorted(logged))  # one socket for all: one poll and one drain a wake-up
   logger = Logger(args.out, args.segment_seconds, route=args.route, video=args.video)
   # ready now: a subscription completes when its publisher binds, and the publishers that must not

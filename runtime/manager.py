@@ -39,6 +39,7 @@ from msgs.messaging import (
 )
 from msgs.services import SERVICES
 from msgs.visionipc import SHM_DIR, remove_namespace
+from runtime import graph
 from runtime.lib.cpu_budget import remove_stale
 from runtime.lib.daemon import EXIT_CONFIG, die_with_parent, ready_path
 from runtime.lib.route import full_camera_video
@@ -426,7 +427,7 @@ class Manager:
     self.on_ready = on_ready
     rc = 0
     try:
-      self.pm = PubMaster(["managerState", "processStats"])
+      self.pm = PubMaster(graph.manager().outputs)
       rc = self.play()
     except RunFailed as e:
       self.failure = str(e)  # the caller says it, in one line

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 
 from msgs.messaging import PubMaster, new_message
+from runtime import graph
 from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.model_contract import DEEPDIVE
 from runtime.lib.modeld_loop import add_model_arguments, finite_or_zeros, frame_loop, load_model
@@ -28,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
 
   model = load_model(DAEMON, args.model, DEEPDIVE, args.threads, args.oracle)
   loop = frame_loop(DAEMON, model, args)
-  pm = PubMaster(["deepdivePlan"])
+  pm = PubMaster(graph.modeld_deepdive(args.oracle).outputs)
   inputs = DeepdiveInput()
   hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
   mark_ready(DAEMON, pm, args.lockstep_latency is not None)  # lockstep: every output has a reader first

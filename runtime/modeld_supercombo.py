@@ -10,6 +10,7 @@ import sys
 import numpy as np
 
 from msgs.messaging import PubMaster, SubMaster, new_message
+from runtime import graph
 from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.model_contract import SUPERCOMBO
 from runtime.lib.modeld_loop import add_model_arguments, finite_or_zeros, frame_loop, load_model
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
   model = load_model(DAEMON, args.model, SUPERCOMBO, args.threads, args.oracle)
   loop = frame_loop(DAEMON, model, args)
   controls = SubMaster(["controlsTrace"], conflate=True)
-  pm = PubMaster(["modelV2Supercombo", "supercomboRun", "cameraOdometry"])
+  pm = PubMaster(graph.modeld_supercombo(args.oracle).outputs)
   inputs = SupercomboInput()
   desire = DesireInput()
   state = np.zeros((1, 512), np.float32)

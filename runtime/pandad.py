@@ -26,6 +26,7 @@ from common.can import ECHO_BUS, REJECTED_BUS, Frame
 from common.constants import LOCKSTEP_TIMEOUT
 from msgs.cereal_can import can_frames
 from msgs.messaging import PubMaster, drain_sock, new_message, poller, sub_sock
+from runtime import graph
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.frame_out import can_event
 from runtime.lib.panda import STATES_NS, Panda
@@ -65,7 +66,7 @@ class Pandad:
     self.rx: deque = deque()
     self.sendcan = sub_sock("sendcan")
     self.heartbeat = sub_sock("carControl")
-    self.pm = PubMaster(["pandaStates", "pandaDebug", *(["pandaStep"] if args.lockstep else ["can", "canRecvTimes"])])
+    self.pm = PubMaster(graph.pandad(args.lockstep).outputs)
     self.poller = poller([self.sendcan, self.heartbeat])
 
   def read_bus(self) -> None:

@@ -11,6 +11,7 @@ import time
 from collections import deque
 
 from msgs.messaging import PubMaster, drain_sock, new_message, poller, sub_sock
+from runtime import graph
 from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.merge import MODES, MergePolicy, build_merged
 
@@ -34,7 +35,7 @@ class PlanMerger:
     self.wait_ns = int(wait_budget_s * 1e9)
     self.sc_sock = sub_sock("modelV2Supercombo")
     self.dd_sock = sub_sock("deepdivePlan")
-    self.pm = PubMaster(["modelV2", "planProvenance"])
+    self.pm = PubMaster(graph.planmerger().outputs)
     self.pending: deque = deque()  # (supercombo event, arrival ns)
     self.malformed = 0
     self.poller = poller([self.sc_sock, self.dd_sock])

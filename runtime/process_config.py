@@ -22,6 +22,8 @@ from pathlib import Path
 
 from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
 from common.paths import SEGMENT_SECONDS
+from runtime import graph
+from runtime.graph import FRAMES, Ports
 
 MODELS = ("supercombo", "deepdive")  # the model daemons, by their RunConfig field
 
@@ -126,11 +128,10 @@ class ProcessConfig:
   netns: bool = False
   nice: int = 0  # the latency-critical light daemons preempt the two CPU-bound models (negative needs root)
   realtime: int = 0  # SCHED_FIFO priority, openpilot's for the daemon (root; 0: none; the models choose their own)
-  reads_frames: bool = False  # subscribes to roadCameraBuffer: camerad waits for it before the first frame
+  ports: Callable[[RunConfig], Ports] = lambda c: Ports()  # what it reads and publishes in this run (runtime/graph.py)
+  outside: str = ""  # what it reads or writes other than services (the architecture doc says it)
   replays_video: bool = False  # its frames are the drive's video: the route keeps that video
-  reads_logged_can: bool = False  # subscribes to the `can` camerad publishes: camerad waits for it too
-  logs: bool = False  # subscribes to every logged service: the drive process waits for it on each of its own
-  publishes: str | None = None  # the service whose silence means it hangs
+  publishes: str | None = None  # the one of its outputs whose silence means it hangs
   fed_by: str | None = None     # ... judged only while this service keeps coming
   heartbeat: bool = False  # its loop touches its ready mark (runtime.lib.daemon.heartbeat): stillness means it hangs
   flushes: bool = False  # holds what it received until a flush: when hung it gets SIGTERM first, so it writes that
@@ -154,36 +155,42 @@ def _loggerd(c: RunConfig) -> list[str]:
           *(["--video", str(c.video)] if c.video else [])]
 
 
-def frame_readers(c: RunConfig) -> int:
-  """How many processes read the frames: every one must be connected before the first frame."""
-  return sum(1 for pc in PROCS if pc.reads_frames and pc.enabled(c))
+def stack_ports(c: RunConfig) -> dict[str, Ports]:
+  """What each enabled process other than the drive processes reads and publishes in this run,
+  the manager's liveness watch included: the readers a drive process waits for."""
+  out = {pc.name: pc.ports(c) for pc in PROCS if pc.enabled(c) and not pc.drive}
+  watched = tuple(dict.fromkeys(s for pc in PROCS if pc.enabled(c) for s in (pc.publishes, pc.fed_by) if s))
+  manager = graph.manager()
+  out["manager"] = Ports(watched, manager.outputs)
+  return out
 
 
-def logged_can_readers(c: RunConfig) -> int:
-  """How many processes read the logged `can` that the drive process publishes."""
-  return sum(1 for pc in PROCS if pc.reads_logged_can and pc.enabled(c))
+def drive_readers(c: RunConfig, outputs: tuple[str, ...]) -> str:
+  """A drive process's `--readers`: how many processes read each of its outputs. Each must be
+  connected before the drive starts, as a subscription made late loses the first messages."""
+  return graph.format_readers(graph.readers(stack_ports(c)), outputs)
 
 
-def loggers(c: RunConfig) -> int:
-  """How many processes log every service (loggerd): a drive process waits for each of them on
-  each service it publishes, as a subscription made late loses the first messages."""
-  return sum(1 for pc in PROCS if pc.logs and pc.enabled(c))
+def model_outputs(c: RunConfig) -> tuple[str, ...]:
+  """The services that answer a frame, one per model: lockstep waits for each of them."""
+  return tuple(pc.publishes for pc in PROCS if pc.enabled(c) and not pc.drive and pc.publishes
+               and FRAMES in pc.ports(c).inputs)
 
 
-def model_outputs(c: RunConfig) -> str:
-  """The services that answer a frame, comma-separated: lockstep waits for each of them."""
-  return ",".join(pc.publishes for pc in PROCS if pc.reads_frames and pc.publishes and pc.enabled(c))
+def _camerad_ports(c: RunConfig) -> Ports:
+  return graph.camerad(c.lockstep, c.can_mode in ("log", "log_tx"),
+                       model_outputs(c) if c.lockstep or c.schedule == "paired" else ())
 
 
 def _camerad(c: RunConfig) -> list[str]:
-  a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file), "--subscribers",
-       str(frame_readers(c)), "--loggers", str(loggers(c)), "--lockstep-timeout", str(c.lockstep_timeout), *_seconds(c),
-       *_laps(c)]
-  a += ["--schedule", c.schedule, "--model-outputs", model_outputs(c)]
+  a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file),
+       "--readers", drive_readers(c, _camerad_ports(c).outputs), "--lockstep-timeout", str(c.lockstep_timeout),
+       *_seconds(c), *_laps(c)]
+  a += ["--schedule", c.schedule, "--model-outputs", ",".join(model_outputs(c))]
   if c.lockstep:  # frame N+1 goes once every model has answered frame N
     a += ["--lockstep"]
   if c.can_mode in ("log", "log_tx"):
-    a += ["--can-from-log", c.car, "--can-subscribers", str(logged_can_readers(c))]
+    a += ["--can-from-log", c.car]
   return a
 
 
@@ -221,25 +228,65 @@ def _model(name: str) -> Callable[[RunConfig], list[str]]:
 
 
 PROCS: list[ProcessConfig] = [
-  ProcessConfig("loggerd", "runtime.loggerd", _loggerd, nice=5, reads_frames=True,
-                reads_logged_can=True, logs=True, heartbeat=True, flushes=True),
+  ProcessConfig("loggerd", "runtime.loggerd", _loggerd, nice=5, ports=lambda c: graph.loggerd(), heartbeat=True,
+                flushes=True, outside="writes `<route>--<n>/rlog.zst` (and `fcamera.hevc` in segment 0)"),
   ProcessConfig("pandad", "runtime.pandad", _pandad, enabled=lambda c: c.can_mode in ("bus", "log_tx"), netns=True,
-                nice=-10, reads_logged_can=True, publishes="pandaStates", fed_by="sendcan"),
-  ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, realtime=53, reads_logged_can=True,
-                publishes="carState"),
-  ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10, realtime=51, publishes="modelV2",
-                fed_by="modelV2Supercombo",
-                may_wait=lambda c: c.wait_budget or 0.0),
-  ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo", _model("supercombo"), reads_frames=True,
+                nice=-10, ports=lambda c: graph.pandad(c.lockstep), publishes="pandaStates", fed_by="sendcan",
+                outside="the CAN bus, both ways (lockstep: writes only)"),
+  ProcessConfig("controlsd", "runtime.controlsd", _controlsd, nice=-10, realtime=53,
+                ports=lambda c: graph.controlsd(c.lockstep), publishes="carState"),
+  ProcessConfig("planmerger", "runtime.planmerger", _merger, nice=-10, realtime=51, ports=lambda c: graph.planmerger(),
+                publishes="modelV2", fed_by="modelV2Supercombo", may_wait=lambda c: c.wait_budget or 0.0),
+  ProcessConfig("modeld_supercombo", "runtime.modeld_supercombo", _model("supercombo"),
+                ports=lambda c: graph.modeld_supercombo("supercombo" in c.oracle),
                 publishes="modelV2Supercombo", fed_by="roadCameraState"),
   ProcessConfig("modeld_deepdive", "runtime.modeld_deepdive", _model("deepdive"),
-                enabled=lambda c: c.mode != "supercombo", reads_frames=True, publishes="deepdivePlan",
-                fed_by="roadCameraState"),
-  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, replays_video=True, nice=-10, realtime=53, publishes="roadCameraState",
+                enabled=lambda c: c.mode != "supercombo", ports=lambda c: graph.modeld_deepdive("deepdive" in c.oracle),
+                publishes="deepdivePlan", fed_by="roadCameraState"),
+  ProcessConfig("camerad", "runtime.camerad", _camerad, drive=True, replays_video=True, nice=-10, realtime=53,
+                ports=_camerad_ports, publishes="roadCameraState", outside="reads the drive (video, poses, CAN)",
                 may_wait=lambda c: c.lockstep_timeout if c.lockstep else 0.0, ends_drive=True,
                 resume=lambda last_frame: ["--first-frame", str(last_frame + 1)]),
   ProcessConfig("can_replay", "runtime.can_replay", _can_replay, enabled=lambda c: c.can_mode == "bus", drive=True, netns=True,
-                nice=-10, resume=lambda last_frame: ["--skip-late"]),
+                nice=-10, ports=lambda c: graph.can_replay(), outside="the drive's logged CAN onto the bus",
+                resume=lambda last_frame: ["--skip-late"]),
 ]
 # the model daemons: they read the frames and answer them; the stack is every other process
-MODEL_PROCS = frozenset(pc.name for pc in PROCS if pc.reads_frames and pc.publishes)
+MODEL_PROCS = frozenset(pc.name for pc in PROCS if pc.publishes and FRAMES in pc.ports(RunConfig(Path(), Path())).inputs)
+
+
+# the settings that change a process's ports, against a realtime dual run with a CAN bus
+GRAPH_VARIANTS = {"lockstep": {"lockstep": True}, "--can log": {"can_mode": "log"}, "paired": {"schedule": "paired"},
+                  "oracle": {"oracle": list(MODELS)}}
+
+
+def _annotated(base: tuple[str, ...] | None, variants: dict[str, tuple[str, ...]]) -> str:
+  """Services in every setting as they are; the others with the settings that add or drop them."""
+  order = list(dict.fromkeys([*(base or ()), *(s for v in variants.values() for s in v)]))
+  out = []
+  for s in order:
+    if base is not None and s in base:
+      dropped = [k for k, v in variants.items() if s not in v]
+      out.append(f"{s} (not {', '.join(dropped)})" if dropped else s)
+    else:
+      out.append(f"{s} ({', '.join(k for k, v in variants.items() if s in v)})")
+  return ", ".join(out) or "—"
+
+
+def graph_table() -> str:
+  """The processes' table in docs/architecture.md, from each one's ports (`python -m runtime.process_config`)."""
+  base = RunConfig(Path(), Path(), can_mode="bus", schedule="paper")
+  configs = {k: dataclasses.replace(base, **kw) for k, kw in GRAPH_VARIANTS.items()}
+  rows = ["| process | reads | publishes | outside the bus |", "|---|---|---|---|"]
+  for pc in PROCS:
+    ports = {k: pc.ports(c) for k, c in configs.items() if pc.enabled(c)}
+    b = pc.ports(base) if pc.enabled(base) else None
+    reads = "every logged service" if b is not None and b.inputs == graph.LOGGED else _annotated(
+      b and b.inputs, {k: p.inputs for k, p in ports.items()})
+    rows.append(f"| {pc.name} | {reads} | {_annotated(b and b.outputs, {k: p.outputs for k, p in ports.items()})} "
+                f"| {pc.outside or '—'} |")
+  return "\n".join(rows)
+
+
+if __name__ == "__main__":
+  print(graph_table())

@@ -60,11 +60,12 @@ def test_lockstep_delivers_every_frame(synth_drive_10s):
 
 
 def test_a_logger_that_subscribes_late_still_gets_the_first_frame(synth_drive_10s):
-  """With --loggers 1, camerad waits for one subscriber on each logged service it publishes, not
-  only for the frames' readers: a logger whose roadCameraState subscription lands a second after
-  the frames' reader (loggerd's one socket connects to each service on its own) still logs the
-  first frame. Without the wait it would miss the first second's frames."""
-  p = _camerad(synth_drive_10s, "--loggers", "1", "--seconds", "2")
+  """camerad waits for the readers the process table gives each output (--readers), not only for
+  the frames' readers: a logger whose roadCameraState subscription lands a second after the
+  frames' reader (loggerd's one socket connects to each service on its own) still logs the first
+  frame. Without the wait it would miss the first second's frames."""
+  readers = "roadCameraBuffer=1,roadCameraState=1,cameraReplayState=1,liveCalibration=1"
+  p = _camerad(synth_drive_10s, "--readers", readers, "--seconds", "2")
   frames = sub_sock("roadCameraBuffer")
   time.sleep(1.0)
   logger = sub_sock_of(["roadCameraState", "cameraReplayState", "liveCalibration"])
@@ -79,6 +80,12 @@ def test_a_logger_that_subscribes_late_still_gets_the_first_frame(synth_drive_10
     drain_sock(frames)
   assert p.wait(20) == 0
   assert logged[:3] == [0, 1, 2] and logged == sorted(logged)
+
+
+def test_readers_that_are_not_service_counts_are_one_line(synth_drive_10s):
+  p = _camerad(synth_drive_10s, "--readers", "roadCamera=1")
+  _, err = p.communicate(timeout=30)
+  assert p.returncode == 2 and "'roadCamera=1' is not SERVICE=COUNT" in err and "Traceback" not in err
 
 
 def test_realtime_paces_at_20hz(synth_drive_10s):

@@ -13,6 +13,7 @@ import time
 from common.comma2k19 import Segment
 from msgs.logreader import read_log
 from runtime.manager import Manager
+from tests.test_graph import NO_CALIBRATION, assert_the_log_holds_the_graph
 from tests.test_run import make_config
 from tools.eval import evaluate
 from tools.lib.logdiff import diff_logs
@@ -52,6 +53,7 @@ def test_two_lockstep_runs_give_the_same_log_however_slow_a_model(tmp_path, synt
   ea, eb = (evaluate(run.out, synth_drive_10s) | {"run": None} for run in (a, b))  # what eval --json prints
   assert json.dumps(ea) == json.dumps(eb)
   events = list(read_log(a.out))
+  assert_the_log_holds_the_graph(a, events, quiet=NO_CALIBRATION)
   steps = sum(1 for e in events if e.which() == "carState")
   times = Segment(synth_drive_10s).frame_times
   assert steps == sum(1 for e in events if e.which() == "can")  # one step per 10 ms of CAN
@@ -132,6 +134,7 @@ def test_lockstep_with_a_bus_puts_the_firmwares_verdicts_on_it_the_same_every_ti
       listener.wait(10)
     assert runs[-1].can_mode == "log_tx"
     events = list(read_log(runs[-1].out))
+    assert_the_log_holds_the_graph(runs[-1], events, quiet=NO_CALIBRATION)
     on_bus = [(a, bytes.fromhex(d), int(ch)) for a, d, ch, _ in map(json.loads, seen.read_text().splitlines())]
     expected = commands_on_the_bus(events)
     assert on_bus == expected

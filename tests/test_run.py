@@ -20,6 +20,7 @@ from runtime.manager import Manager
 from runtime.process_config import RunConfig
 from tests.conftest import REPO, wait_for_frame
 from tests.test_cereal_wire import cereal, cereal_name
+from tests.test_graph import NO_CALIBRATION, assert_the_log_holds_the_graph
 from tools.report import analyse, write_report
 from tools.run import choose_can
 from tools.synth_drive import DEFAULT_DRIVE
@@ -124,6 +125,7 @@ def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, 
   from tools.lib import netns
   with netns.private(bool(ns_wanted)) as ns:
     assert Manager(cfg, netns=ns, quiet=True).run() == 0
+  assert_the_log_holds_the_graph(cfg, list(read_log(cfg.out)), quiet=NO_CALIBRATION)
   r = analyse(cfg.out)
   checked = []
   for name, s in r["services"].items():

@@ -5,6 +5,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,9 +19,12 @@ from msgs.logreader import read_log
 from runtime.lib.oracle import encode_deepdive, encode_supercombo
 from runtime.lib.parse_deepdive import parse as parse_deepdive
 from runtime.lib.parse_supercombo import parse as parse_supercombo
+from runtime.process_config import RunConfig
 from tests.conftest import REPO
+from tests.test_graph import assert_the_log_holds_the_graph
 from tools.lib.shipped import MODEL_CARD, SHIPPED_DEEPDIVE, WEIGHTS_TEXT
 from tools.sim.car_can import CarCan
+from tools.sim.cli import sim_table
 from tools.sim.road import curvy, from_file, straight
 from tools.sim.vehicle import Vehicle
 from tools.synth_drive import DEFAULT_DRIVE
@@ -106,6 +110,11 @@ def sim(out, *args):
   return json.loads(p.stdout)
 
 
+def assert_the_sim_log_holds_the_graph(run, realtime: bool) -> None:
+  cfg = RunConfig.from_dict(json.loads((run / "run.json").read_text()))
+  assert_the_log_holds_the_graph(cfg, list(read_log(run)), sim_table(Path(), realtime))  # its ports, not its arguments
+
+
 def path(run):
   return [(s.t, s.x, s.y, s.yaw) for s in (e.simState for e in read_log(run, services={"simState"}))]
 
@@ -115,6 +124,7 @@ def test_the_oracle_loop_holds_a_straight_lane_the_same_way_twice(tmp_path):
   for m in runs:
     assert m["lane_center_deviation_max_m"] < 0.1 and m["lane_departures"] == 0 and m["disengagements"] == 0
     assert m["engaged_fraction"] > 0.95 and m["commands_missing"] == 0
+  assert_the_sim_log_holds_the_graph(tmp_path / "run0", realtime=False)
   states = [e.pandaStates[0] for e in read_log(tmp_path / "run0", services={"pandaStates"})]
   assert states[-1].controlsAllowed and states[-1].safetyTxBlocked == 0  # a sane controller: nothing refused
   first, second = path(tmp_path / "run0"), path(tmp_path / "run1")
@@ -219,6 +229,7 @@ def test_the_oracle_loop_in_realtime_keeps_its_lane_and_reports_frame_loss_and_l
   frames are drawn while the car drives on. Tolerances a loaded 2-core machine meets."""
   run = tmp_path / "run"
   m = sim(run, "--realtime", "--seconds", "8")
+  assert_the_sim_log_holds_the_graph(run, realtime=True)
   frames = [e.roadCameraState.frameId for e in read_log(run, services={"roadCameraState"})]
   state = [e.cameraReplayState for e in read_log(run, services={"cameraReplayState"})][-1]
   assert state.done and not state.lockstep and len(frames) == state.framesSent >= 100  # of 160 (20 Hz)

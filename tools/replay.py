@@ -28,6 +28,8 @@ from common.waiting import wait_until
 from msgs.logreader import log_files, read_log
 from msgs.messaging import NAMESPACE_ENV, drain_sock, poller, sub_sock
 from msgs.visionipc import remove_namespace
+from runtime import graph
+from runtime.graph import Ports
 from runtime.lib.daemon import ready_path
 from runtime.process_config import PROCS, RunConfig
 from tools.lib.argtypes import run_folder
@@ -41,28 +43,30 @@ MODEL_TOL = 1e-4  # onnxruntime's kernels round differently on other CPUs (vecto
 
 @dataclass(frozen=True)
 class Replayed:
-  inputs: tuple[str, ...]
-  outputs: tuple[str, ...]
+  ports: Ports  # the process's own, in lockstep (runtime/graph.py)
   answered_by: str  # the output each `step` input is answered with (its last), when the process has taken it
   step: str
   model: str | None = None  # a model daemon: its RunConfig model field; it reads the drive's frames
   tol: float = 0.0  # floats this close are equal
 
+  @property
+  def inputs(self) -> tuple[str, ...]:
+    return self.ports.inputs
+
+  @property
+  def outputs(self) -> tuple[str, ...]:
+    return self.ports.outputs
+
 
 PROCESSES = {
-  "controlsd": Replayed(("roadCameraState", "modelV2", "can"),
-                        ("carState", "carControl", "controlsState", "selfdriveState", "controlsTrace", "sendcan"),
-                        answered_by="sendcan", step="can"),
-  "planmerger": Replayed(("deepdivePlan", "modelV2Supercombo"), ("modelV2", "planProvenance"),
-                         answered_by="planProvenance", step="modelV2Supercombo"),
+  "controlsd": Replayed(graph.controlsd(lockstep=True), answered_by="sendcan", step="can"),
+  "planmerger": Replayed(graph.planmerger(), answered_by="planProvenance", step="modelV2Supercombo"),
   # the frames themselves are not in a log: the replay decodes the drive's video into the frame
   # ring as camerad did, frame by frame before each announcement
-  "modeld_supercombo": Replayed(("liveCalibration", "controlsTrace", "roadCameraBuffer"),
-                                ("modelV2Supercombo", "supercomboRun", "cameraOdometry"),
-                                answered_by="cameraOdometry", step="roadCameraBuffer", model="supercombo",
-                                tol=MODEL_TOL),
-  "modeld_deepdive": Replayed(("liveCalibration", "roadCameraBuffer"), ("deepdivePlan",),
-                              answered_by="deepdivePlan", step="roadCameraBuffer", model="deepdive", tol=MODEL_TOL),
+  "modeld_supercombo": Replayed(graph.modeld_supercombo(), answered_by="cameraOdometry", step="roadCameraBuffer",
+                                model="supercombo", tol=MODEL_TOL),
+  "modeld_deepdive": Replayed(graph.modeld_deepdive(), answered_by="deepdivePlan", step="roadCameraBuffer",
+                              model="deepdive", tol=MODEL_TOL),
 }
 
 

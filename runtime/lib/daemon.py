@@ -106,6 +106,19 @@ def mark_ready(daemon: str, pm: Any = None, lockstep: bool = False) -> None:
   create_private_file(path)
 
 
+def wait_for_readers(daemon: str, pms: list[Any], readers: dict[str, int], timeout_s: float) -> None:
+  """Before a drive starts: each output of these PubMasters waits for as many readers as `readers`
+  gives it, as a subscription made late loses the first messages. After timeout_s in all it says
+  which fell short and goes on."""
+  deadline = time.monotonic() + timeout_s
+  for pm in pms:
+    for service in pm.sock:
+      n = readers.get(service, 0)
+      if n and not pm.wait_for_subscriber(service, max(0.0, deadline - time.monotonic()), n):
+        print(f"{daemon}: fewer than {n} readers of {service} after {timeout_s:.0f} s; starting anyway",
+              file=sys.stderr, flush=True)
+
+
 def wait_for_start(sync_file: str | None, daemon: str, timeout: float = 120.0) -> int:
   """The drive processes' start handshake: say ready, then wait for the manager to write the
   monotonic ns at which the drive starts into `sync_file` (once every drive process is ready).

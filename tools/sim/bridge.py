@@ -30,10 +30,11 @@ from car.interface import CarInterface
 from common.comma2k19 import Segment
 from common.constants import LOCKSTEP_TIMEOUT, T_IDXS, X_IDXS
 from msgs.messaging import PubMaster, SubMaster, new_message
-from msgs.services import SERVICES
 from msgs.visionipc import VisionIpcServer
+from runtime import graph
+from runtime.graph import readers_arg
 from runtime.lib.camera import FULL_H, FULL_W
-from runtime.lib.daemon import daemon_setup, fatal, wait_for_start
+from runtime.lib.daemon import daemon_setup, fatal, wait_for_readers, wait_for_start
 from runtime.lib.frame_out import ModelAnswers, can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES
 from tools.sim.car_can import CarCan
@@ -53,9 +54,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--config", type=Path, required=True, help="sim.json written by `dualpilot sim`")
   p.add_argument("--can", required=True, help="the bus pandad puts the commands on")
   p.add_argument("--sync-file", default=None)
-  p.add_argument("--subscribers", type=int, default=1)
-  p.add_argument("--can-subscribers", type=int, default=1)
-  p.add_argument("--loggers", type=int, default=0, help="loggers (loggerd) to wait for on each logged service")
+  p.add_argument("--readers", type=readers_arg, default="roadCameraBuffer=1,can=1", metavar="SERVICE=N,...",
+                 help="how many readers of each output to wait for before the first step (the process table's)")
   p.add_argument("--model-outputs", default="modelV2Supercombo")
   p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT)
   p.add_argument("--wait-subscriber", type=float, default=30.0)
@@ -80,10 +80,11 @@ class Simulator:
     self.can_out = CarCan(car, Segment(Path(self.cfg["template_drive"])), self.cfg.get("engaged_at_s", 12.0))
     self.renderer = renderer_for(self.road) if not realtime else None  # realtime: the camera process has its own
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
-    self.pm = PubMaster(["roadCameraBuffer", "roadCameraState", "cameraReplayState", "simState"])
-    self.can_pm = PubMaster(["can"]) if not realtime else None
-    self.answers = ModelAnswers(args.model_outputs.split(","))
-    self.panda = SubMaster(["pandaStep"])
+    self.ports = graph.simulator(not realtime, tuple(args.model_outputs.split(",")))
+    self.pm = PubMaster([s for s in self.ports.outputs if s != "can"])
+    self.can_pm = PubMaster(["can"]) if "can" in self.ports.outputs else None  # the car's CAN, on its own socket
+    self.answers = ModelAnswers([s for s in self.ports.inputs if s != "pandaStep"])
+    self.panda = SubMaster(["pandaStep"]) if "pandaStep" in self.ports.inputs else None
     try:
       self.bus = open_bus(args.can)
     except BusError as e:
@@ -193,15 +194,8 @@ class Simulator:
 
   def start(self) -> int:
     """Every reader connected, the manager's start: the monotonic ns the drive starts at."""
-    readers = [(self.pm, "roadCameraBuffer", self.args.subscribers)]
-    # the loggers too, on each of the others: a subscription made late loses the first messages,
-    # and the log is to hold every step's simState
-    readers += [(self.pm, s, self.args.loggers) for s in self.pm.sock if s != "roadCameraBuffer" and SERVICES[s].logged]
-    if self.can_pm is not None:  # lockstep loses no CAN either (realtime: pandad publishes the bus's)
-      readers.append((self.can_pm, "can", self.args.can_subscribers))
-    for pm, service, n in readers:
-      if not pm.wait_for_subscriber(service, self.args.wait_subscriber, n):
-        print(f"{DAEMON}: fewer than {n} subscribers of {service}; starting anyway", file=sys.stderr)
+    # the log is to hold every step's simState, and lockstep loses no CAN either
+    wait_for_readers(DAEMON, [self.pm, *([self.can_pm] if self.can_pm else [])], self.args.readers, self.args.wait_subscriber)
     return wait_for_start(self.args.sync_file, DAEMON)
 
   def run_lockstep(self) -> None:

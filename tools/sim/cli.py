@@ -16,9 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime import graph
+from runtime.graph import Ports
 from runtime.lib.frame_schedule import SCHEDULES
 from runtime.lib.merge import MODES
-from runtime.process_config import PROCS, ProcessConfig, RunConfig, frame_readers, logged_can_readers, loggers, model_outputs
+from runtime.process_config import PROCS, ProcessConfig, RunConfig, drive_readers, model_outputs
 from tools.lib.argtypes import non_negative_float, positive_float
 from tools.sim.road import Road, curvy, from_file, from_points, straight
 
@@ -81,14 +83,22 @@ def local_plane(ecef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def simulator(config: Path, realtime: bool) -> ProcessConfig:
   """The bridge as the run's drive process, in camerad's place."""
+  def ports(c: RunConfig) -> Ports:
+    return graph.simulator(not realtime, model_outputs(c))
+
   def args(c: RunConfig) -> list[str]:
-    return ["--config", str(config), "--can", c.can, "--sync-file", str(c.sync_file), "--subscribers", str(frame_readers(c)),
-            "--loggers", str(loggers(c)), "--can-subscribers", str(logged_can_readers(c)), "--model-outputs", model_outputs(c),
-            "--lockstep-timeout", repr(c.lockstep_timeout),
-            "--schedule", c.schedule]
+    return ["--config", str(config), "--can", c.can, "--sync-file", str(c.sync_file),
+            "--readers", drive_readers(c, ports(c).outputs), "--model-outputs", ",".join(model_outputs(c)),
+            "--lockstep-timeout", repr(c.lockstep_timeout), "--schedule", c.schedule]
   module = "tools.sim.realtime" if realtime else "tools.sim.bridge"
-  return ProcessConfig("simulator", module, args, drive=True, netns=True, nice=-10, publishes="roadCameraState",
-                       may_wait=lambda c: 0.0 if realtime else c.lockstep_timeout, ends_drive=True)
+  return ProcessConfig("simulator", module, args, drive=True, netns=True, nice=-10, ports=ports,
+                       publishes="roadCameraState", may_wait=lambda c: 0.0 if realtime else c.lockstep_timeout,
+                       ends_drive=True)
+
+
+def sim_table(config: Path, realtime: bool) -> list[ProcessConfig]:
+  """The run's process table: the simulator in the drive processes' place."""
+  return [pc for pc in PROCS if not pc.drive] + [simulator(config, realtime)]
 
 
 def configure(args: argparse.Namespace, road_file: Path) -> tuple[RunConfig, Path]:
@@ -158,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
   road_file = args.out / "road.json"
   road_file.write_text(road.to_json())
   cfg, config = configure(args, road_file)
-  table = [pc for pc in PROCS if pc.name not in ("camerad", "can_replay")] + [simulator(config, args.realtime)]
+  table = sim_table(config, args.realtime)
   with netns.private() as ns:
     if ns is None:
       print("sim: cannot create a network namespace for the CAN bus (needs root and `ip`)", file=sys.stderr)
