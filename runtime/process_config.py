@@ -206,7 +206,7 @@ def _pandad(c: RunConfig) -> list[str]:
 
 
 def _merger(c: RunConfig) -> list[str]:
-  a = ["--mode", c.mode, *(["--lockstep"] if c.lockstep else [])]
+  a = ["--mode", c.mode, *(["--lockstep", "--lockstep-timeout", repr(c.lockstep_timeout)] if c.lockstep else [])]
   wait = 0.0 if c.schedule == "paper" and not c.lockstep else c.wait_budget  # the paper's: the newest plan, no wait
   if wait is not None:
     a += ["--wait-budget", str(wait)]

@@ -18,9 +18,9 @@ BUDGET = 0.25  # s: generous, so that a loaded machine still tells "in time" fro
 
 @pytest.fixture
 def merger(request):
-  mode = getattr(request, "param", "dual")
+  mode, *extra = getattr(request, "param", "dual").split()
   p = subprocess.Popen([sys.executable, "-m", "runtime.planmerger", "--mode", mode, "--wait-budget", str(BUDGET),
-                        "--max-age", "1.0"], cwd=REPO)
+                        "--max-age", "1.0", *extra], cwd=REPO)
   pm = PubMaster(["modelV2Supercombo", "deepdivePlan"])
   out = sub_sock("modelV2", timeout_ms=100), sub_sock("planProvenance", timeout_ms=100)
   outputs_up = Connected(*out)
@@ -120,6 +120,24 @@ def test_late_plan_uses_newest_then_falls_back(merger):
   pm.send("deepdivePlan", dd_msg(13))
   pm.send("modelV2Supercombo", sc_msg(13))
   assert receive(out, 1)[0].prov.deepdiveFrameId == 13
+
+
+@pytest.mark.parametrize("merger", ["dual --lockstep --lockstep-timeout 0.3"], indirect=True)
+def test_in_lockstep_a_plan_that_never_comes_ends_its_wait_on_the_drives_clock(merger):
+  """The drive's clock moves only with the inputs. Once none came for the lockstep timeout, the
+  plan is not coming: the output goes out as its wait's end, on the drive's clock."""
+  pm, out = merger
+  sc = sc_msg(1)
+  sc.logMonoTime = 5_000_000_000
+  pm.send("modelV2Supercombo", sc)
+  m = receive(out, 1)[0]
+  assert m.ev.logMonoTime == 5_000_000_000 + int(BUDGET * 1e9) and m.prov.source == "supercomboFallback"
+  dd, sc = dd_msg(2), sc_msg(2)
+  dd.logMonoTime = sc.logMonoTime = 5_050_000_000
+  pm.send("deepdivePlan", dd)
+  pm.send("modelV2Supercombo", sc)
+  m = receive(out, 1)[0]
+  assert m.ev.logMonoTime == 5_050_000_000 and m.prov.source == "deepdiveSameFrame"
 
 
 @pytest.mark.parametrize("merger", ["supercombo"], indirect=True)

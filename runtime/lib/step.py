@@ -1,0 +1,106 @@
+"""One step, two drivers (DESIGN.md). A daemon's logic is a step: its ports (runtime/graph.py),
+its state, and `step(events, now_ns)`, which returns the messages to publish, each stamped with
+`now_ns`. A step owns no socket, reads no clock and never asks whether it runs live or in
+lockstep. The drivers feed it:
+
+- live: whatever came, at the monotonic clock's now; between inputs it is woken at its own
+  deadline (a wait it started, a tick);
+- lockstep: each input at its drive time, its logMonoTime. Two publishers' messages may arrive in
+  either order, so a step can be given an earlier time than the last: its outputs must depend on
+  what it was given, not on when.
+
+A step's deadline passes only in a step given no input. Live, the driver gives one as soon as the
+deadline is past. In lockstep, only once the deadline has stood for the lockstep timeout on the
+wall clock: the input it waits for is not coming (its process died), so the drive goes on
+without it, at the deadline's drive time. So a later input that came first never ends a wait.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from itertools import groupby
+from typing import Any, Protocol
+
+from msgs.messaging import MalformedMessage, PubMaster, decode_event, drain_sock_raw, sub_sock_of
+from runtime.graph import Ports
+
+Message = tuple[str, Any]  # (service, the message builder)
+IDLE_MS = 100  # the longest a driver waits without looking at its step's deadline
+
+
+class Step(Protocol):
+  ports: Ports
+
+  def step(self, events: list[Any], now_ns: int) -> list[Message]: ...
+
+  def deadline_ns(self) -> int | None:
+    """When, on the step's clock, it must step again though nothing came (None: only on input).
+    The drivers then give it no events: only such a step ends a wait."""
+    ...
+
+
+class Inputs:
+  """A step's inputs on one SUB socket: one poll and one drain a wake-up, the order of arrival
+  kept across services. A malformed message, or one of a service not declared, is counted and
+  dropped."""
+
+  def __init__(self, ports: Ports):
+    self.services = frozenset(ports.inputs)
+    self.sock = sub_sock_of(ports.inputs)
+    self.malformed = 0
+
+  def receive(self, timeout_ms: int) -> list[Any]:
+    if not self.sock.poll(timeout_ms):
+      return []
+    events = []
+    for dat in drain_sock_raw(self.sock):
+      try:
+        ev = decode_event(dat)
+      except MalformedMessage:
+        self.malformed += 1
+        continue
+      if ev.which() in self.services:
+        events.append(ev)
+      else:
+        self.malformed += 1
+    return events
+
+
+def publish(pm: PubMaster, messages: list[Message]) -> None:
+  for service, msg in messages:
+    pm.send(service, msg)
+
+
+def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns) -> None:
+  while True:
+    deadline = step.deadline_ns()
+    timeout_ms = IDLE_MS if deadline is None else min(IDLE_MS, max(0, math.ceil((deadline - clock()) / 1e6)))
+    if events := inputs.receive(timeout_ms):
+      publish(pm, step.step(events, clock()))
+    if (deadline := step.deadline_ns()) is not None and deadline <= (now := clock()):
+      publish(pm, step.step([], now))
+
+
+def run_lockstep(step: Step, inputs: Inputs, pm: PubMaster, timeout_s: float) -> None:
+  waiting: tuple[int | None, float] = (None, 0.0)  # the step's deadline, and since when (wall clock) it stands
+  while True:
+    if events := inputs.receive(IDLE_MS):
+      # each input at its own drive time, even when another publisher's later one came first
+      for stamp, same_time in groupby(sorted(events, key=lambda e: e.logMonoTime), key=lambda e: e.logMonoTime):
+        publish(pm, step.step(list(same_time), stamp))
+    deadline = step.deadline_ns()
+    if deadline != waiting[0]:
+      waiting = (deadline, time.monotonic())
+    elif deadline is not None and time.monotonic() - waiting[1] > timeout_s:
+      publish(pm, step.step([], deadline))
+      waiting = (None, 0.0)
+
+
+def drive(step: Step, inputs: Inputs, pm: PubMaster, lockstep: bool, timeout_s: float) -> None:
+  """Feed the step its inputs, live or in lockstep, and publish what it answers. The inputs are
+  subscribed before the daemon says it is ready, so that nothing sent after is lost."""
+  if lockstep:
+    run_lockstep(step, inputs, pm, timeout_s)
+  else:
+    run_live(step, inputs, pm)

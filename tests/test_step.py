@@ -1,0 +1,59 @@
+"""One step, two drivers (runtime/lib/step.py): a daemon's step run in this process, with no
+socket and no clock, gives what the real process gave; the lockstep driver gives each input at its
+own drive time, in whatever order two publishers' messages arrive."""
+from __future__ import annotations
+
+from itertools import groupby
+from pathlib import Path
+
+from msgs.logreader import read_log
+from msgs.messaging import decode_event
+from runtime.planmerger import PlanMerger
+from tests.test_planmerger import dd_msg, sc_msg
+from tools.lib.logdiff import diff_events
+
+REFS = Path(__file__).resolve().parent / "data" / "replay"
+
+
+def as_read(messages):
+  """What a subscriber reads of the step's messages."""
+  return [decode_event(msg.to_bytes()) for _, msg in messages]
+
+
+def step_through(step, events):
+  """The lockstep driver's order without its sockets: each time's inputs together, at that time."""
+  out = []
+  for stamp, same in groupby(events, key=lambda e: e.logMonoTime):
+    out += as_read(step.step(list(same), stamp))
+  return out
+
+
+def test_the_merger_step_in_this_process_gives_the_reference_outputs():
+  events = list(read_log(REFS / "planmerger"))
+  merger = PlanMerger("dual", 0.030, 0.2)  # the default wait: in lockstep every plan comes, late or not
+  inputs = [e for e in events if e.which() in merger.ports.inputs]
+  expected = [e for e in events if e.which() in merger.ports.outputs]
+  assert len(expected) > 20
+  assert diff_events(expected, step_through(merger, inputs)) == []
+
+
+def plan(service: str, frame_id: int, stamp: int):
+  msg = (sc_msg if service == "modelV2Supercombo" else dd_msg)(frame_id)
+  msg.logMonoTime = stamp
+  return decode_event(msg.to_bytes())
+
+
+def test_a_frames_output_that_comes_after_the_next_frames_is_merged_at_its_own_time():
+  """Supercombo's output of frame 2 before OP-Deepdive's plan of frame 1 (two publishers: either
+  order can arrive) gives the merged outputs, stamps and all, that the frames' order gives."""
+  t = [1_000_000_000 + 50_000_000 * k for k in range(3)]
+  in_order = [plan("modelV2Supercombo", 1, t[1]), plan("deepdivePlan", 1, t[1]),
+              plan("modelV2Supercombo", 2, t[2]), plan("deepdivePlan", 2, t[2])]
+  crossed = [in_order[0], in_order[2], in_order[1], in_order[3]]
+  outs = []
+  for events in (in_order, crossed):
+    merger = PlanMerger("dual", 0.030, 0.2)
+    outs.append([(e.which(), e.logMonoTime, getattr(e, e.which()).frameId if e.which() == "modelV2" else None)
+                 for e in as_read([m for ev in events for m in merger.step([ev], ev.logMonoTime)])])
+  assert outs[0] == outs[1]
+  assert outs[0][::2] == [("modelV2", t[1], 1), ("modelV2", t[2], 2)]
