@@ -21,7 +21,7 @@ from tools.run import choose_can
 
 
 def lockstep_run(drive, out, models, slow: str | None = None, can: str = "auto", netns: str | None = None, **kw):
-  cfg = make_config(drive, out, models, lockstep=True, wait_budget=10.0, **kw)
+  cfg = make_config(drive, out, models, lockstep=True, **kw)
   choose_can(cfg, can, True)
   manager = Manager(cfg, netns=netns, quiet=True)
   stop = threading.Event()

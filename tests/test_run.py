@@ -36,8 +36,7 @@ def make_config(drive, out, models, **kw):
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory, synth_drive_10s, tiny_models) -> RunConfig:
   """A 10 s lockstep run of the whole stack, shared by the tests that read it."""
-  cfg = make_config(synth_drive_10s, tmp_path_factory.mktemp("lockstep") / "run", tiny_models, lockstep=True,
-                    wait_budget=10.0)
+  cfg = make_config(synth_drive_10s, tmp_path_factory.mktemp("lockstep") / "run", tiny_models, lockstep=True)
   choose_can(cfg, "auto", True)
   assert cfg.can_mode == "log"
   assert Manager(cfg, quiet=True).run() == 0

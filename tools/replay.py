@@ -92,7 +92,7 @@ def settings(log: Path) -> dict[str, Any]:
 def process_args(process: str, settings: dict[str, Any]) -> list[str]:
   """The arguments the run gave the process (the process table's), in lockstep."""
   cfg = RunConfig.from_dict(settings)
-  cfg.lockstep, cfg.wait_budget = True, cfg.wait_budget or 10.0
+  cfg.lockstep = True
   return next(p for p in PROCS if p.name == process).args(cfg)
 
 

@@ -87,7 +87,7 @@ def resolve(args: argparse.Namespace) -> RunConfig:
     # that cost nearly nothing here, their device time waited out
     models = stand_in_models("tiny" if cfg.device and cfg.budget_by == "wait" else "full")
   cfg.supercombo, cfg.deepdive = args.supercombo or models["supercombo"], args.deepdive or models["deepdive"]
-  cfg.wait_budget = args.wait_budget if args.wait_budget is not None else (10.0 if args.lockstep else None)
+  cfg.wait_budget = args.wait_budget
   times = seg.frame_times
   cfg.drive_seconds = float(times[-1] - times[0]) if args.seconds is None else min(args.seconds, float(times[-1] - times[0]))
   if args.laps > 1:

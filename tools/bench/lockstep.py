@@ -30,7 +30,7 @@ def one_run(out: Path, seconds: float, size: str) -> dict[str, float]:
   from common.comma2k19 import Segment
   seg = Segment(drive)
   cfg = RunConfig(drive=drive, out=out, supercombo=models["supercombo"], deepdive=models["deepdive"], lockstep=True,
-                  seconds=seconds, drive_t0=float(seg.frame_times[0]), wait_budget=10.0)
+                  seconds=seconds, drive_t0=float(seg.frame_times[0]))
   cfg.drive_seconds = seconds
   choose_can(cfg, "log", seg.has_can())
   manager = Manager(cfg, quiet=True)

@@ -123,8 +123,6 @@ def configure(args: argparse.Namespace, road_file: Path) -> tuple[RunConfig, Pat
                   supercombo=models["supercombo"] or Path("oracle"), deepdive=models["deepdive"] or Path("oracle"),
                   seconds=args.seconds, oracle=oracle, drive_seconds=args.seconds, deadline=args.deadline,
                   inject_steer=args.inject_steer, schedule=args.schedule)
-  if not args.realtime:
-    cfg.wait_budget = 10.0  # lockstep: the merger waits for the pair whatever the machine's speed
   if args.slow != 1.0:
     cfg.slowed(args.slow)
   return cfg, config
