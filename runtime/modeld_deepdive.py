@@ -7,18 +7,49 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 import numpy as np
 
-from msgs.messaging import PubMaster, new_message
 from runtime import graph
-from runtime.lib.daemon import daemon_setup, mark_ready
+from runtime.lib.daemon import daemon_setup
 from runtime.lib.model_contract import DEEPDIVE
-from runtime.lib.modeld_loop import add_model_arguments, finite_or_zeros, frame_loop, load_model
+from runtime.lib.modeld_loop import Frame, FrameStep, add_model_arguments, apply_budget, finite_or_zeros, load_model, run_model_daemon
 from runtime.lib.parse_deepdive import fill_plan, parse
 from runtime.lib.preprocess import DeepdiveInput
+from runtime.lib.step import Message
 
 DAEMON = "modeld_deepdive"
+
+
+class Deepdive(FrameStep):
+  def __init__(self, args: argparse.Namespace):
+    model = load_model(DAEMON, args.model, DEEPDIVE, args.threads, args.oracle)
+    super().__init__(DAEMON, graph.modeld_deepdive(args.oracle), model, args.lockstep_latency or 0.0,
+                     apply_budget(DAEMON, model, args), args.model_ms / 1e3 if args.lockstep_latency is None else 0.0)
+    self.inputs = DeepdiveInput()
+    self.hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
+
+  def prepare(self, frame: Frame, y: np.ndarray, uv: np.ndarray, cam_from_model: np.ndarray) -> Any:
+    return self.inputs.update(frame.frame_id, y, uv, cam_from_model)
+
+  def answer(self, frame: Frame, prepared: Any, preprocess_s: float) -> list[Message]:
+    imgs, new_sequence = prepared
+    if new_sequence:
+      self.hidden = np.zeros((2, 1, 512), np.float32)  # as the repo starts every sequence
+    out, t_exec = self.execute({"input_imgs": imgs, "hidden_state": self.hidden}, frame, preprocess_s)
+    self.hidden, hidden_ok = finite_or_zeros(out["hidden_state_out"].astype(np.float32))  # zeros: a fresh GRU state
+    raw, raw_ok = finite_or_zeros(out["plan"])
+    parsed = parse(raw)
+
+    msg = self.message("deepdivePlan", valid=self.valid(frame) and hidden_ok and raw_ok and parsed.finite())
+    dp = msg.deepdivePlan
+    self.fill_header(dp, frame, t_exec)
+    dp.preprocessTime, dp.standIn, dp.executionBudget = preprocess_s, self.model.stand_in, self.budget_s
+    if self.model.weights:  # stand-ins say so in standIn alone
+      dp.weights = self.model.weights
+    fill_plan(dp, parsed)
+    return [("deepdivePlan", msg)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -26,33 +57,7 @@ def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   add_model_arguments(p, "deepdive")
   args = p.parse_args(argv)
-
-  model = load_model(DAEMON, args.model, DEEPDIVE, args.threads, args.oracle)
-  loop = frame_loop(DAEMON, model, args)
-  pm = PubMaster(graph.modeld_deepdive(args.oracle).outputs)
-  inputs = DeepdiveInput()
-  hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
-  mark_ready(DAEMON, pm, args.lockstep_latency is not None)  # lockstep: every output has a reader first
-
-  for frame, (imgs, new_sequence), t_pre in loop.inputs(lambda f, y, uv, m: inputs.update(f.frame_id, y, uv, m)):
-    if new_sequence:
-      hidden = np.zeros((2, 1, 512), np.float32)  # as the repo starts every sequence
-    feed = {"input_imgs": imgs, "hidden_state": hidden}
-    out, t_exec = loop.execute(model, feed, frame, t_pre)
-    hidden, hidden_ok = finite_or_zeros(out["hidden_state_out"].astype(np.float32))  # zeros: a fresh GRU state
-    raw, raw_ok = finite_or_zeros(out["plan"])
-    parsed = parse(raw)
-
-    msg = new_message("deepdivePlan", valid=loop.valid(frame) and hidden_ok and raw_ok and parsed.finite())
-    loop.stamp(msg, frame)
-    dp = msg.deepdivePlan
-    loop.fill_header(dp, frame, t_exec)
-    dp.preprocessTime, dp.standIn, dp.executionBudget = t_pre, model.stand_in, loop.budget_s
-    if model.weights:  # stand-ins say so in standIn alone
-      dp.weights = model.weights
-    fill_plan(dp, parsed)
-    pm.send("deepdivePlan", msg)
-  return 0
+  return run_model_daemon(Deepdive(args), args)
 
 
 if __name__ == "__main__":

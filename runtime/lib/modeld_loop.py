@@ -1,4 +1,4 @@
-"""The frame loop both model daemons share: take the newest announced frame, count the ones
+"""The frame step both model daemons share: take the newest announced frame, count the ones
 skipped, check the buffer survived preprocessing, time everything (as openpilot's modeld)."""
 from __future__ import annotations
 
@@ -6,21 +6,23 @@ import argparse
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from common.constants import LOCKSTEP_TIMEOUT
 from common.paths import stand_in_model_path
-from msgs.messaging import SubMaster
+from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import VisionBuf, VisionIpcClient
+from runtime.graph import Ports
 from runtime.lib.camera import camera_frame_from_model_frame
 from runtime.lib.cpu_budget import BudgetError, limit_cpu
-from runtime.lib.daemon import fatal
+from runtime.lib.daemon import fatal, mark_ready
 from runtime.lib.frame_drops import FrameDrops
 from runtime.lib.model_contract import Contract, ContractError
 from runtime.lib.model_runner import ModelRunner
+from runtime.lib.step import Inputs, Message, drive
 
 
 def warp_rpy(rpy: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -119,38 +121,65 @@ class Frame:
   camera_valid: bool
 
 
-def frame_loop(daemon: str, model: ModelRunner, args: argparse.Namespace) -> FrameLoop:
-  """The daemon's frame loop, with its device budget applied."""
-  pad_s = apply_budget(daemon, model, args)
-  return FrameLoop(daemon, args.lockstep_latency, pad_s, args.model_ms / 1e3 if args.lockstep_latency is None else 0.0)
+class FrameStep:
+  """A model daemon's step (runtime/lib/step.py): on the frames announced, the newest is read out
+  of the ring, prepared, run and answered, as openpilot's modeld. Skipped frames are counted.
+  A daemon says how a frame becomes its model's feed (`prepare`, `run`) and takes its other
+  inputs (`take`). Its outputs are left unstamped: the driver stamps them as they go out live, and
+  at the frame's time plus `latency_ns`, the declared model latency, in lockstep."""
 
-
-class FrameLoop:
-  def __init__(self, daemon: str, lockstep_latency: float | None = None, pad_s: float = 0.0, budget_s: float = 0.0):
-    self.daemon = daemon
-    self.lockstep_latency_ns = None if lockstep_latency is None else int(round(lockstep_latency * 1e9))
+  def __init__(self, daemon: str, ports: Ports, model: ModelRunner, latency_s: float = 0.0, pad_s: float = 0.0,
+               budget_s: float = 0.0):
+    self.daemon, self.ports, self.model = daemon, ports, model
+    self.latency_ns = int(round(latency_s * 1e9))
     self.pad_s = pad_s        # each run takes at least this (a budget by wait)
     self.budget_s = budget_s  # the device budget, however it is applied (reported)
-    self.sm = SubMaster(["roadCameraBuffer", "liveCalibration"], conflate=True)
     self.vipc = VisionIpcClient("road")
     self.drops = FrameDrops()
     self.overwritten = 0
+    self.newest = -1  # the newest frame announced
     self._calib: tuple[float, ...] | None = None
     self.cam_from_model = camera_frame_from_model_frame()
 
-  def _update_calibration(self) -> None:
-    if self.sm.updated["liveCalibration"]:
-      rpy = tuple(self.sm["liveCalibration"].rpyCalib)
-      if len(rpy) == 3 and rpy != self._calib:
-        self._calib = rpy
-        self.cam_from_model = camera_frame_from_model_frame(warp_rpy(rpy))
+  def deadline_ns(self) -> int | None:
+    return None
 
-  def next_frame(self, timeout_ms: int = 100) -> Frame | None:
-    self.sm.update(timeout_ms)
-    self._update_calibration()
-    if not self.sm.updated["roadCameraBuffer"]:
-      return None
-    f = self.sm["roadCameraBuffer"]
+  def take(self, ev: Any) -> None:
+    """An input other than the frames and the calibration."""
+
+  def prepare(self, frame: Frame, y: np.ndarray, uv: np.ndarray, cam_from_model: np.ndarray) -> Any:
+    raise NotImplementedError
+
+  def answer(self, frame: Frame, imgs: Any, preprocess_s: float) -> list[Message]:
+    raise NotImplementedError
+
+  def step(self, events: list[Any], now_ns: int) -> list[Message]:
+    announced = None
+    for ev in events:
+      which = ev.which()
+      if which == "roadCameraBuffer":
+        announced = ev
+      elif which == "liveCalibration":
+        self._calibrate(tuple(ev.liveCalibration.rpyCalib))
+      else:
+        self.take(ev)
+    if announced is None or (frame := self.read(announced)) is None:
+      return []
+    t0 = time.perf_counter()
+    imgs = self.prepare(frame, frame.buf.y, frame.buf.uv, self.cam_from_model)
+    if self.lost_while_reading(frame):
+      return []
+    return self.answer(frame, imgs, time.perf_counter() - t0)
+
+  def _calibrate(self, rpy: tuple[float, ...]) -> None:
+    if len(rpy) == 3 and rpy != self._calib:
+      self._calib = rpy
+      self.cam_from_model = camera_frame_from_model_frame(warp_rpy(rpy))
+
+  def read(self, ev: Any) -> Frame | None:
+    """The announced frame out of the ring, or None when camerad already overwrote it."""
+    f = ev.roadCameraBuffer
+    self.newest = max(self.newest, f.frameId)
     buf = self.vipc.get(f.bufferIndex, f.frameId, f.bufferSequence)
     dropped = self.drops.skipped(f.frameId)
     if buf is None:  # overwritten before we could look: this frame is lost too
@@ -158,41 +187,28 @@ class FrameLoop:
       self.drops.count(dropped + 1)
       return None
     self.drops.count(dropped)
-    return Frame(buf, f.frameId, f.timestampEof, dropped, self.sm.valid["roadCameraBuffer"])
+    return Frame(buf, f.frameId, f.timestampEof, dropped, ev.valid)
 
-  def inputs(self, build: Callable[[Frame, np.ndarray, np.ndarray, np.ndarray], Any]) -> Iterator[tuple[Frame, Any, float]]:
-    """Forever: each new frame with its model input, built by `build(frame, y, uv, cam_from_model)`,
-    and the preprocessing time. A frame overwritten while it was read is skipped (and counted)."""
-    while True:
-      frame = self.next_frame()
-      if frame is None:
-        continue
-      t0 = time.perf_counter()
-      imgs = build(frame, frame.buf.y, frame.buf.uv, self.cam_from_model)
-      if not self.lost_while_reading(frame):
-        yield frame, imgs, time.perf_counter() - t0
-
-  def execute(self, model: ModelRunner, feed: dict[str, np.ndarray], frame: Frame,
-              preprocess_s: float) -> tuple[dict[str, np.ndarray], float]:
+  def execute(self, feed: dict[str, np.ndarray], frame: Frame, preprocess_s: float) -> tuple[dict[str, np.ndarray], float]:
     """The model's outputs on `feed` (of `frame`) and its execution time as openpilot's modeld
     measures it, around model_eval_frame: the frame's preparation (`preprocess_s`, done before)
     and the run; at least the budget (the rest waited out, as the device's accelerator would)."""
     t0 = time.perf_counter() - preprocess_s
-    out = model.run(feed, frame.frame_id)
+    out = self.model.run(feed, frame.frame_id)
     if (left := t0 + self.pad_s - time.perf_counter()) > 0:
       time.sleep(left)  # the device's model time, not a synchronisation
     return out, time.perf_counter() - t0
 
+  def message(self, service: str, valid: bool) -> Any:
+    """An output, unstamped: the driver stamps it."""
+    msg = new_message(service, valid=valid)
+    msg.logMonoTime = 0
+    return msg
+
   def fill_header(self, out, frame: Frame, execution_s: float) -> None:
     """The header fields modelV2 and deepdivePlan share, filled as openpilot's modeld does."""
-    out.frameId, out.frameAge, out.frameDropPerc = frame.frame_id, self.frame_age(frame), self.drops.percent
+    out.frameId, out.frameAge, out.frameDropPerc = frame.frame_id, max(0, self.newest - frame.frame_id), self.drops.percent
     out.timestampEof, out.modelExecutionTime = frame.timestamp_eof, execution_s
-
-  def stamp(self, msg: Any, frame: Frame) -> None:
-    """In lockstep an output is published at its frame's EOF + the declared latency, on the
-    drive's clock: the same on any machine."""
-    if self.lockstep_latency_ns is not None:
-      msg.logMonoTime = frame.timestamp_eof + self.lockstep_latency_ns
 
   def lost_while_reading(self, frame: Frame) -> bool:
     """True when camerad overwrote the buffer while we preprocessed it: the input is garbage."""
@@ -204,14 +220,19 @@ class FrameLoop:
           file=sys.stderr)
     return True
 
-  def frame_age(self, frame: Frame) -> int:
-    """How many newer frames camerad announced while this one was processed."""
-    newest = self.sm["roadCameraBuffer"].frameId
-    return max(0, newest - frame.frame_id)
-
   def valid(self, frame: Frame) -> bool:
     """As openpilot 0.8.10's modeld: frame drops do not invalidate the outputs (frameDropPerc
     reports them and controlsd raises modeldLagging); only the camera's own validity does. (0.8.10
     also waits for a liveCalibration; dualpilot runs no calibrationd, so the default calibration
     counts as seen.)"""
     return frame.camera_valid
+
+
+def run_model_daemon(step: FrameStep, args: argparse.Namespace) -> int:
+  """Subscribe, say ready (in lockstep once each output has a reader), then drive the step."""
+  inputs = Inputs(Ports(tuple(s for s in step.ports.inputs if s != "simState"), step.ports.outputs))  # the oracle reads its own
+  pm = PubMaster(step.ports.outputs)
+  lockstep = args.lockstep_latency is not None
+  mark_ready(step.daemon, pm, lockstep)
+  drive(step, inputs, pm, lockstep, LOCKSTEP_TIMEOUT)
+  return 0

@@ -1,13 +1,15 @@
 """One step, two drivers (DESIGN.md). A daemon's logic is a step: its ports (runtime/graph.py),
-its state, and `step(events, now_ns)`, which returns the messages to publish, each stamped with
-`now_ns`. A step owns no socket, reads no clock and never asks whether it runs live or in
-lockstep. The drivers feed it:
+its state, and `step(events, now_ns)`, which returns the messages to publish. A step owns no
+socket, reads no clock and never asks whether it runs live or in lockstep. The drivers feed it:
 
 - live: whatever came, at the monotonic clock's now; between inputs it is woken at its own
   deadline (a wait it started, a tick);
 - lockstep: each input at its drive time, its logMonoTime. Two publishers' messages may arrive in
   either order, so a step can be given an earlier time than the last: its outputs must depend on
   what it was given, not on when.
+
+A step's messages are stamped by it (logMonoTime), or left at 0 for the driver to stamp: live
+as they go out, in lockstep at the drive time plus the step's declared `latency_ns`.
 
 A step's deadline passes only in a step given no input. Live, the driver gives one as soon as the
 deadline is past. In lockstep, only once the deadline has stood for the lockstep timeout on the
@@ -67,9 +69,19 @@ class Inputs:
     return events
 
 
-def publish(pm: PubMaster, messages: list[Message]) -> None:
+def publish(pm: PubMaster, messages: list[Message], stamp_ns: int) -> None:
+  """Send a step's messages; the ones it left unstamped (logMonoTime 0) get `stamp_ns`, one time
+  for all of them."""
   for service, msg in messages:
+    if msg.logMonoTime == 0:
+      msg.logMonoTime = stamp_ns
     pm.send(service, msg)
+
+
+def latency_ns(step: Step) -> int:
+  """How long after its inputs' drive time a step's unstamped outputs are stamped in lockstep (a
+  model's declared latency; 0 for a step that declares none)."""
+  return getattr(step, "latency_ns", 0)
 
 
 def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns) -> None:
@@ -77,9 +89,11 @@ def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int]
     deadline = step.deadline_ns()
     timeout_ms = IDLE_MS if deadline is None else min(IDLE_MS, max(0, math.ceil((deadline - clock()) / 1e6)))
     if events := inputs.receive(timeout_ms):
-      publish(pm, step.step(events, clock()))
+      out = step.step(events, clock())
+      publish(pm, out, clock())  # as they go out: a model's run is in its outputs' time
     if (deadline := step.deadline_ns()) is not None and deadline <= (now := clock()):
-      publish(pm, step.step([], now))
+      out = step.step([], now)
+      publish(pm, out, clock())
 
 
 def run_lockstep(step: Step, inputs: Inputs, pm: PubMaster, timeout_s: float) -> None:
@@ -88,12 +102,12 @@ def run_lockstep(step: Step, inputs: Inputs, pm: PubMaster, timeout_s: float) ->
     if events := inputs.receive(IDLE_MS):
       # each input at its own drive time, even when another publisher's later one came first
       for stamp, same_time in groupby(sorted(events, key=lambda e: e.logMonoTime), key=lambda e: e.logMonoTime):
-        publish(pm, step.step(list(same_time), stamp))
+        publish(pm, step.step(list(same_time), stamp), stamp + latency_ns(step))
     deadline = step.deadline_ns()
     if deadline != waiting[0]:
       waiting = (deadline, time.monotonic())
     elif deadline is not None and time.monotonic() - waiting[1] > timeout_s:
-      publish(pm, step.step([], deadline))
+      publish(pm, step.step([], deadline), deadline + latency_ns(step))
       waiting = (None, 0.0)
 
 
