@@ -37,6 +37,10 @@ class ModelRunner:
     for _ in range(runs):
       self.run(zeros)
 
+  def ready(self, frame_id: int) -> bool:
+    """Whether it has what it needs to run on this frame: the frame alone (an oracle needs the truth too)."""
+    return True
+
   def run(self, inputs: dict[str, np.ndarray], frame_id: int | None = None) -> dict[str, np.ndarray]:
     """The outputs on `inputs` (`frame_id`, which frame they are of, matters only to an oracle)."""
     outs = self.session.run(self.output_names, inputs)

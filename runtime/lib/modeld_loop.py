@@ -124,9 +124,10 @@ class Frame:
 class FrameStep:
   """A model daemon's step (runtime/lib/step.py): on the frames announced, the newest is read out
   of the ring, prepared, run and answered, as openpilot's modeld. Skipped frames are counted.
-  A daemon says how a frame becomes its model's feed (`prepare`, `run`) and takes its other
-  inputs (`take`). Its outputs are left unstamped: the driver stamps them as they go out live, and
-  at the frame's time plus `latency_ns`, the declared model latency, in lockstep."""
+  A daemon says how a frame becomes its model's feed (`prepare`, `answer`) and takes its other
+  inputs (`take`). With a declared model latency (lockstep runs declare one) the outputs are
+  stamped at the frame's EOF plus it; without, they are left for the driver to stamp as they go
+  out, so that the model's run is in their time."""
 
   def __init__(self, daemon: str, ports: Ports, model: ModelRunner, latency_s: float = 0.0, pad_s: float = 0.0,
                budget_s: float = 0.0):
@@ -138,6 +139,7 @@ class FrameStep:
     self.drops = FrameDrops()
     self.overwritten = 0
     self.newest = -1  # the newest frame announced
+    self.announced: Any = None  # the newest announcement not yet run
     self._calib: tuple[float, ...] | None = None
     self.cam_from_model = camera_frame_from_model_frame()
 
@@ -154,22 +156,30 @@ class FrameStep:
     raise NotImplementedError
 
   def step(self, events: list[Any], now_ns: int) -> list[Message]:
-    announced = None
     for ev in events:
       which = ev.which()
       if which == "roadCameraBuffer":
-        announced = ev
+        self.announced = ev  # the newest: an older one not yet run is skipped
       elif which == "liveCalibration":
         self._calibrate(tuple(ev.liveCalibration.rpyCalib))
+      elif which == "simState":
+        self.model.take_truth(ev.simState)
       else:
         self.take(ev)
-    if announced is None or (frame := self.read(announced)) is None:
+    if self.announced is None or not self.model.ready(self.announced.roadCameraBuffer.frameId):
+      return []  # a frame the oracle has no truth for yet waits for it; a newer frame replaces it
+    announced, self.announced = self.announced, None
+    if (frame := self.read(announced)) is None:
       return []
     t0 = time.perf_counter()
     imgs = self.prepare(frame, frame.buf.y, frame.buf.uv, self.cam_from_model)
     if self.lost_while_reading(frame):
       return []
-    return self.answer(frame, imgs, time.perf_counter() - t0)
+    out = self.answer(frame, imgs, time.perf_counter() - t0)
+    if self.latency_ns:  # a declared latency: at the frame's EOF plus it, the same on any machine
+      for _, msg in out:
+        msg.logMonoTime = frame.timestamp_eof + self.latency_ns
+    return out
 
   def _calibrate(self, rpy: tuple[float, ...]) -> None:
     if len(rpy) == 3 and rpy != self._calib:
@@ -230,7 +240,7 @@ class FrameStep:
 
 def run_model_daemon(step: FrameStep, args: argparse.Namespace) -> int:
   """Subscribe, say ready (in lockstep once each output has a reader), then drive the step."""
-  inputs = Inputs(Ports(tuple(s for s in step.ports.inputs if s != "simState"), step.ports.outputs))  # the oracle reads its own
+  inputs = Inputs(step.ports)
   pm = PubMaster(step.ports.outputs)
   lockstep = args.lockstep_latency is not None
   mark_ready(step.daemon, pm, lockstep)

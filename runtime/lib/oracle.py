@@ -5,12 +5,9 @@ be checked without trained weights. Everything downstream (the parsers, the merg
 runs as with a real model."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from common.constants import TRAJECTORY_SIZE
-from msgs.messaging import drain_sock, sub_sock
 from runtime.lib import supercombo_layout as L
 from runtime.lib.merge import plan_from_points
 from runtime.lib.model_contract import DEEPDIVE, SUPERCOMBO, Contract
@@ -59,13 +56,15 @@ def encode_deepdive(points: np.ndarray) -> np.ndarray:
 
 
 class OracleModel:
-  """Where a ModelRunner would be: `run(feed, frame_id)` answers from that frame's simState."""
+  """Where a ModelRunner would be: `run(feed, frame_id)` answers from that frame's simState, which
+  the daemon's step hands it (`take_truth`) as it comes. A frame waits in the step until its
+  truth came (`ready`): the simulator sends it first, but on another socket."""
   stand_in = False  # its plans are the truth, not untrained weights
   weights = "the simulator's truth (oracle)"
+  KEEP = 100  # frames of truth kept behind the newest asked for
 
-  def __init__(self, contract: Contract, timeout_s: float = 5.0):
-    self.contract, self.timeout_s = contract, timeout_s
-    self.sock = sub_sock("simState", timeout_ms=10)  # every one: the frame's own is the first naming it (realtime: 5 per frame)
+  def __init__(self, contract: Contract):
+    self.contract = contract
     self.truth: dict[int, object] = {}
 
   def warm_up(self) -> None:
@@ -74,16 +73,17 @@ class OracleModel:
   def median_ms(self, feed: dict | None = None, runs: int = 5) -> float:
     return 0.0
 
+  def take_truth(self, st) -> None:
+    """A simState: the first naming a frame is that frame's (realtime sends 5 a frame)."""
+    if st.frameId not in self.truth:
+      self.truth[st.frameId] = st.as_builder()
+
+  def ready(self, frame_id: int) -> bool:
+    return frame_id in self.truth
+
   def state_of(self, frame_id: int):
-    """The simState of the frame: the simulator sends it with the frame, on another socket."""
-    deadline = time.monotonic() + self.timeout_s
-    while frame_id not in self.truth and time.monotonic() < deadline:
-      events, _ = drain_sock(self.sock, "simState", wait_for_one=True)
-      for ev in events:
-        if ev.simState.frameId not in self.truth:
-          self.truth[ev.simState.frameId] = ev.simState.as_builder()
-      for old in [f for f in self.truth if f < frame_id - 100]:
-        del self.truth[old]
+    for old in [f for f in self.truth if f < frame_id - self.KEEP]:
+      del self.truth[old]
     return self.truth.get(frame_id)
 
   def run(self, feed: dict[str, np.ndarray], frame_id: int | None = None) -> dict[str, np.ndarray]:

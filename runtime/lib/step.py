@@ -9,7 +9,7 @@ socket, reads no clock and never asks whether it runs live or in lockstep. The d
   what it was given, not on when.
 
 A step's messages are stamped by it (logMonoTime), or left at 0 for the driver to stamp: live
-as they go out, in lockstep at the drive time plus the step's declared `latency_ns`.
+as they go out, in lockstep at the drive time of the inputs they answer.
 
 A step's deadline passes only in a step given no input. Live, the driver gives one as soon as the
 deadline is past. In lockstep, only once the deadline has stood for the lockstep timeout on the
@@ -78,11 +78,6 @@ def publish(pm: PubMaster, messages: list[Message], stamp_ns: int) -> None:
     pm.send(service, msg)
 
 
-def latency_ns(step: Step) -> int:
-  """How long after its inputs' drive time a step's unstamped outputs are stamped in lockstep (a
-  model's declared latency; 0 for a step that declares none)."""
-  return getattr(step, "latency_ns", 0)
-
 
 def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns) -> None:
   while True:
@@ -102,12 +97,12 @@ def run_lockstep(step: Step, inputs: Inputs, pm: PubMaster, timeout_s: float) ->
     if events := inputs.receive(IDLE_MS):
       # each input at its own drive time, even when another publisher's later one came first
       for stamp, same_time in groupby(sorted(events, key=lambda e: e.logMonoTime), key=lambda e: e.logMonoTime):
-        publish(pm, step.step(list(same_time), stamp), stamp + latency_ns(step))
+        publish(pm, step.step(list(same_time), stamp), stamp)
     deadline = step.deadline_ns()
     if deadline != waiting[0]:
       waiting = (deadline, time.monotonic())
     elif deadline is not None and time.monotonic() - waiting[1] > timeout_s:
-      publish(pm, step.step([], deadline), deadline + latency_ns(step))
+      publish(pm, step.step([], deadline), deadline)
       waiting = (None, 0.0)
 
 
