@@ -14,7 +14,7 @@ import numpy as np
 from runtime import graph
 from runtime.lib.daemon import daemon_setup
 from runtime.lib.model_contract import DEEPDIVE
-from runtime.lib.modeld_loop import Frame, FrameStep, add_model_arguments, apply_budget, finite_or_zeros, load_model, run_model_daemon
+from runtime.lib.modeld_loop import Frame, FrameStep, add_model_arguments, finite_or_zeros, load_model, run_model_daemon
 from runtime.lib.parse_deepdive import fill_plan, parse
 from runtime.lib.preprocess import DeepdiveInput
 from runtime.lib.step import Message
@@ -25,8 +25,7 @@ DAEMON = "modeld_deepdive"
 class Deepdive(FrameStep):
   def __init__(self, args: argparse.Namespace):
     model = load_model(DAEMON, args.model, DEEPDIVE, args.threads, args.oracle)
-    super().__init__(DAEMON, graph.modeld_deepdive(args.oracle), model, args.lockstep_latency or 0.0,
-                     apply_budget(DAEMON, model, args), args.model_ms / 1e3 if args.lockstep_latency is None else 0.0)
+    super().__init__(DAEMON, graph.modeld_deepdive(args.oracle), model, args)
     self.inputs = DeepdiveInput()
     self.hidden = np.zeros((2, 1, 512), np.float32)  # GRU state: zeros at start, carried across frames
 

@@ -13,7 +13,7 @@ import numpy as np
 from runtime import graph
 from runtime.lib.daemon import daemon_setup
 from runtime.lib.model_contract import SUPERCOMBO
-from runtime.lib.modeld_loop import Frame, FrameStep, add_model_arguments, apply_budget, finite_or_zeros, load_model, run_model_daemon
+from runtime.lib.modeld_loop import Frame, FrameStep, add_model_arguments, finite_or_zeros, load_model, run_model_daemon
 from runtime.lib.parse_supercombo import HardBrakePredictor, fill_model, fill_odometry, parse
 from runtime.lib.preprocess import SupercomboInput
 from runtime.lib.step import Message
@@ -44,8 +44,7 @@ def traffic_convention(left_hand: bool) -> np.ndarray:
 class Supercombo(FrameStep):
   def __init__(self, args: argparse.Namespace):
     model = load_model(DAEMON, args.model, SUPERCOMBO, args.threads, args.oracle)
-    super().__init__(DAEMON, graph.modeld_supercombo(args.oracle), model, args.lockstep_latency or 0.0,
-                     apply_budget(DAEMON, model, args), args.model_ms / 1e3 if args.lockstep_latency is None else 0.0)
+    super().__init__(DAEMON, graph.modeld_supercombo(args.oracle), model, args)
     self.inputs = SupercomboInput()
     self.desire = DesireInput()
     self.controls_desire = 0  # the newest controlsTrace's desire

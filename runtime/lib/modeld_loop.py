@@ -129,12 +129,12 @@ class FrameStep:
   stamped at the frame's EOF plus it; without, they are left for the driver to stamp as they go
   out, so that the model's run is in their time."""
 
-  def __init__(self, daemon: str, ports: Ports, model: ModelRunner, latency_s: float = 0.0, pad_s: float = 0.0,
-               budget_s: float = 0.0):
+  def __init__(self, daemon: str, ports: Ports, model: ModelRunner, args: argparse.Namespace):
     self.daemon, self.ports, self.model = daemon, ports, model
-    self.latency_ns = int(round(latency_s * 1e9))
-    self.pad_s = pad_s        # each run takes at least this (a budget by wait)
-    self.budget_s = budget_s  # the device budget, however it is applied (reported)
+    declared = args.lockstep_latency
+    self.latency_ns = None if declared is None else int(round(declared * 1e9))
+    self.pad_s = apply_budget(daemon, model, args)  # each run takes at least this (a budget by wait)
+    self.budget_s = args.model_ms / 1e3 if declared is None else 0.0  # the device budget, however applied (reported)
     self.vipc = VisionIpcClient("road")
     self.drops = FrameDrops()
     self.overwritten = 0
@@ -176,7 +176,7 @@ class FrameStep:
     if self.lost_while_reading(frame):
       return []
     out = self.answer(frame, imgs, time.perf_counter() - t0)
-    if self.latency_ns:  # a declared latency: at the frame's EOF plus it, the same on any machine
+    if self.latency_ns is not None:  # a declared latency: at the frame's EOF plus it, the same on any machine
       for _, msg in out:
         msg.logMonoTime = frame.timestamp_eof + self.latency_ns
     return out
