@@ -65,8 +65,10 @@ def pandad(lockstep: bool = False) -> Ports:
                ("pandaStates", "pandaDebug", *(("pandaStep",) if lockstep else ("can", "canRecvTimes"))))
 
 
-def loggerd() -> Ports:
-  return Ports(LOGGED, ())
+def loggerd(published: tuple[str, ...] = ()) -> Ports:
+  """Every logged service that the run publishes (`published`; none given: every logged one). A
+  subscription to a service nobody publishes costs a failed connect every 10 ms."""
+  return Ports(tuple(s for s in LOGGED if s in published) if published else LOGGED, ())
 
 
 def can_replay() -> Ports:
@@ -91,6 +93,14 @@ def readers(ports: dict[str, Ports]) -> dict[str, int]:
 def format_readers(counts: dict[str, int], outputs: tuple[str, ...]) -> str:
   """A drive process's `--readers`: SERVICE=N for each of its outputs, comma-separated."""
   return ",".join(f"{s}={counts.get(s, 0)}" for s in outputs)
+
+
+def services_arg(text: str) -> tuple[str, ...]:
+  """A comma-separated list of services (an argparse type): an unknown one is refused."""
+  names = tuple(filter(None, text.split(",")))
+  if unknown := [s for s in names if s not in SERVICES]:
+    raise argparse.ArgumentTypeError(f"{', '.join(unknown)}: not in msgs/services.py")
+  return names
 
 
 def readers_arg(text: str) -> dict[str, int]:

@@ -28,6 +28,7 @@ from common.zstd_frames import stream_frames
 from msgs.messaging import MalformedMessage, decode_event, drain_sock_raw, sub_sock_of
 from msgs.services import SERVICES
 from runtime import graph
+from runtime.graph import services_arg
 from runtime.lib.daemon import daemon_setup, heartbeat, mark_ready, signals_held
 
 DAEMON = "loggerd"
@@ -201,11 +202,13 @@ def main(argv: list[str] | None = None) -> int:
                  "with dualpilot's dongle id)")
   p.add_argument("--video", type=Path, default=None, help="the replayed video, kept as the first segment's fcamera.hevc")
   p.add_argument("--segment-seconds", type=float, default=SEGMENT_SECONDS, help="a new segment this often")
+  p.add_argument("--services", type=services_arg, default=(), metavar="SERVICE,...",
+                 help="the logged services the run publishes (the process table's; default: every logged one)")
   args = p.parse_args(argv)
   if args.route is not None and not ROUTE_NAME.fullmatch(args.route):
     p.error(f"--route {args.route!r}: not a route name (16 hex digits, '|', then YYYY-MM-DD--HH-MM-SS)")
 
-  logged = frozenset(graph.loggerd().inputs)
+  logged = frozenset(graph.loggerd(args.services).inputs)
   inputs = sub_sock_of(sorted(logged))  # one socket for all: one poll and one drain a wake-up
   logger = Logger(args.out, args.segment_seconds, route=args.route, video=args.video)
   # ready now: a subscription completes when its publisher binds, and the publishers that must not

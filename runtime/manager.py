@@ -43,7 +43,7 @@ from runtime import graph
 from runtime.lib.cpu_budget import remove_stale
 from runtime.lib.daemon import EXIT_CONFIG, die_with_parent, ready_path
 from runtime.lib.route import full_camera_video
-from runtime.process_config import PROCS, ProcessConfig, RunConfig
+from runtime.process_config import PROCS, ProcessConfig, RunConfig, published
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_RESTARTS = 5
@@ -418,6 +418,7 @@ class Manager:
     cfg.out.mkdir(parents=True, exist_ok=True)
     self.keep_previous_log()
     self.name_route()
+    cfg.published = published(cfg, self.table)
     (cfg.out / "run.json").write_text(cfg.to_json())
     self.stderr_dir.mkdir(exist_ok=True)
     os.environ[NAMESPACE_ENV] = self.namespace

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
 from common.paths import SEGMENT_SECONDS
+from msgs.services import SERVICES
 from runtime import graph
 from runtime.graph import FRAMES, Ports
 
@@ -72,6 +73,7 @@ class RunConfig:
   route: str = ""                     # the log's route name, <dongle>|<time> (common/paths.py); set when the run starts
   video: Path | None = None           # the video camerad replays, kept in the route; None when the frames are rendered
   segment_seconds: float = SEGMENT_SECONDS  # loggerd starts a new segment this often
+  published: list[str] = field(default_factory=list)  # what the run's processes publish; set when it starts
 
   def to_json(self) -> str:
     """The run's configuration as the manager records it in OUT/run.json (what drive, which models)."""
@@ -152,7 +154,15 @@ def _laps(c: RunConfig) -> list[str]:
 
 def _loggerd(c: RunConfig) -> list[str]:
   return ["--out", str(c.out), "--route", c.route, "--segment-seconds", str(c.segment_seconds),
-          *(["--video", str(c.video)] if c.video else [])]
+          *(["--video", str(c.video)] if c.video else []),
+          *(["--services", ",".join(graph.loggerd(tuple(c.published)).inputs)] if c.published else [])]
+
+
+def published(c: RunConfig, table: list[ProcessConfig]) -> list[str]:
+  """Every service the enabled processes of `table` and the manager declare they publish, in the
+  services table's order."""
+  out = {s for pc in table if pc.enabled(c) for s in pc.ports(c).outputs} | set(graph.manager().outputs)
+  return [s for s in SERVICES if s in out]
 
 
 def stack_ports(c: RunConfig) -> dict[str, Ports]:
@@ -228,7 +238,7 @@ def _model(name: str) -> Callable[[RunConfig], list[str]]:
 
 
 PROCS: list[ProcessConfig] = [
-  ProcessConfig("loggerd", "runtime.loggerd", _loggerd, nice=5, ports=lambda c: graph.loggerd(), heartbeat=True,
+  ProcessConfig("loggerd", "runtime.loggerd", _loggerd, nice=5, ports=lambda c: graph.loggerd(tuple(c.published)), heartbeat=True,
                 flushes=True, outside="writes `<route>--<n>/rlog.zst` (and `fcamera.hevc` in segment 0)"),
   ProcessConfig("pandad", "runtime.pandad", _pandad, enabled=lambda c: c.can_mode in ("bus", "log_tx"), netns=True,
                 nice=-10, ports=lambda c: graph.pandad(c.lockstep), publishes="pandaStates", fed_by="sendcan",
@@ -281,7 +291,7 @@ def graph_table() -> str:
   for pc in PROCS:
     ports = {k: pc.ports(c) for k, c in configs.items() if pc.enabled(c)}
     b = pc.ports(base) if pc.enabled(base) else None
-    reads = "every logged service" if b is not None and b.inputs == graph.LOGGED else _annotated(
+    reads = "every logged service the run publishes" if b is not None and b.inputs == graph.LOGGED else _annotated(
       b and b.inputs, {k: p.inputs for k, p in ports.items()})
     rows.append(f"| {pc.name} | {reads} | {_annotated(b and b.outputs, {k: p.outputs for k, p in ports.items()})} "
                 f"| {pc.outside or '—'} |")

@@ -12,7 +12,7 @@ import pytest
 
 from msgs.services import SERVICES
 from runtime import graph
-from runtime.process_config import MODELS, PROCS, ProcessConfig, RunConfig, drive_readers, graph_table, model_outputs
+from runtime.process_config import MODELS, PROCS, ProcessConfig, RunConfig, drive_readers, graph_table, model_outputs, published
 from tools.replay import PROCESSES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,6 +73,16 @@ def test_a_drive_process_waits_for_every_reader_of_each_output_the_manager_inclu
   supercombo = dataclasses.replace(cfg, mode="supercombo")
   assert graph.readers_arg(drive_readers(supercombo, ("roadCameraBuffer",))) == {"roadCameraBuffer": 2}
   assert model_outputs(supercombo) == ("modelV2Supercombo",)
+
+
+def test_loggerd_subscribes_to_what_the_run_publishes_and_nothing_else():
+  """A subscription to a service nobody publishes costs a failed connect every 10 ms."""
+  live = RunConfig(Path(), Path(), can_mode="bus")
+  live.published = published(live, PROCS)
+  reads = next(pc for pc in PROCS if pc.name == "loggerd").ports(live).inputs
+  assert "can" in reads and "managerState" in reads and "pandaStep" not in reads and "simState" not in reads
+  assert set(reads) == set(declared_outputs(live)) & set(graph.LOGGED)
+  assert "--services" in next(pc for pc in PROCS if pc.name == "loggerd").args(live)
 
 
 def test_readers_refuse_what_is_not_a_service_count():
