@@ -1,23 +1,24 @@
 """controlsd: at 100 Hz, car state from `can`, commands from the merged plan, CAN out on `sendcan`.
 
-Live, a new modelV2 is acted on when it comes: that step starts the next 10 ms at once (so steady
-plans pull the 100 Hz ticks into their phase), instead of waiting up to a tick for the clock.
+Its logic is a ticked step (runtime/lib/step.py): it takes its inputs as they come and runs one
+control step per tick. Live, the ticks are 100 Hz on the monotonic clock, and a new modelV2 is
+acted on when it comes: that tick runs at once instead of waiting up to 10 ms for the clock (so
+steady plans pull the ticks into their phase). In lockstep, each `can` is a tick at its drive
+time (camerad sends one every 10 ms of drive time), with the newest modelV2 stamped at or
+before it; a tick first waits for the plan of every frame announced that is due by then (models
+stamp a frame's plan at its EOF + the declared model latency). The same drive gives the same
+steps on any machine.
 
 Engagement follows the car's cruise (PCM) state, or is forced with --engage for replays. A stale
 or invalid plan and invalid CAN disengage at once with an alert; a model dropping more than 20%
 of its frames (openpilot 0.8.10's modeldLagging) soft-disables.
-
---lockstep: no clock of its own. It steps once per `can` (camerad sends one every 10 ms of drive
-time), at that message's time, with the newest modelV2 stamped at or before it (models stamp a
-frame's plan at its EOF + the declared model latency); before a step it waits for the plan of
-every frame announced that is due by then. The same drive gives the same steps on any machine.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 import time
-from collections import deque
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,7 +27,7 @@ from car.interface import DEFAULT_CAR, CanFrame, CarControl, CarError, CarInterf
 from common.can import BATCH_S, is_echo
 from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
 from msgs.cereal_can import can_frames
-from msgs.messaging import PubMaster, SubMaster, drain_sock, new_message, poller, sub_sock
+from msgs.messaging import PubMaster, new_message
 from runtime import graph
 from runtime.lib.controls import (
   ALERTS,
@@ -47,7 +48,7 @@ from runtime.lib.controls import (
 )
 from runtime.lib.controls_msgs import fill_car_control, fill_controls_state, fill_selfdrive_state, fill_sendcan
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
-from runtime.lib.ratekeeper import Ratekeeper
+from runtime.lib.step import Inputs, Message, drive_ticked
 
 DAEMON = "controlsd"
 CAN_TIMEOUT_S = 0.5
@@ -68,64 +69,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--inject-steer", type=SteerFault.parse, default=None, metavar="T:TORQUE[:SECONDS]",
                  help="fault injection (car/faults.py): an over-limit steering command from T s on, for the panda to stop")
   return p.parse_args(argv)
-
-
-class LockstepFeed:
-  """controlsd's inputs in lockstep: every `can` in order, each with the newest modelV2 stamped at
-  or before its time. A plan is due at its frame's EOF + the model latency: before a step, the
-  plans of every announced frame due by then are waited for (the frame announcements come long
-  before: camerad sends the CAN after a frame only once that frame's plan is out)."""
-
-  def __init__(self, latency_s: float, timeout_s: float):
-    self.latency_ns, self.timeout_s = int(round(latency_s * 1e9)), timeout_s
-    self.socks = {s: sub_sock(s) for s in graph.controlsd(lockstep=True).inputs}
-    self.poller = poller(self.socks.values())
-    self.can: deque = deque()
-    self.due: dict[int, int] = {}   # frameId -> when its plan is due (ns), until it arrives
-    self.planned: set[int] = set()  # frameIds whose plan came (maybe before their announcement: two sockets)
-    self.plans: list = []           # modelV2 events not yet superseded, in arrival order
-    self.malformed = 0
-
-  def receive(self, timeout_ms: int) -> None:
-    self.poller.poll(timeout_ms)
-    for service, sock in self.socks.items():
-      events, bad = drain_sock(sock, service)
-      self.malformed += bad
-      for ev in events:
-        if service == "can":
-          self.can.append(ev)
-        elif service == "roadCameraState":
-          if ev.roadCameraState.frameId not in self.planned:
-            self.due[ev.roadCameraState.frameId] = ev.roadCameraState.timestampEof + self.latency_ns
-        else:
-          self.due.pop(ev.modelV2.frameId, None)
-          self.planned.add(ev.modelV2.frameId)
-          self.plans.append(ev)
-    if len(self.planned) > 1000:  # only recent frames can still be announced
-      self.planned = set(sorted(self.planned)[-100:])
-
-  def next(self, timeout_ms: int = 100):
-    """(the next can event, the plan for its step or None), or None when no CAN came."""
-    self.receive(0 if self.can else timeout_ms)
-    if not self.can:
-      return None
-    ev = self.can.popleft()
-    now = ev.logMonoTime
-    deadline = time.monotonic() + self.timeout_s
-    while any(t <= now for t in self.due.values()):
-      if time.monotonic() > deadline:
-        late = sorted(f for f, t in self.due.items() if t <= now)
-        print(f"{DAEMON}: lockstep: no modelV2 for frames {late} within {self.timeout_s} s", file=sys.stderr)
-        for f in late:
-          del self.due[f]
-        break
-      self.receive(10)
-    usable = [p for p in self.plans if p.logMonoTime <= now]
-    if not usable:
-      return ev, None
-    newest = max(usable, key=lambda p: p.logMonoTime)
-    self.plans = [p for p in self.plans if p.logMonoTime >= newest.logMonoTime]
-    return ev, newest
 
 
 def car_frames(can) -> list[CanFrame]:
@@ -163,15 +106,16 @@ class Controlsd:
       self.injector = SteerInjector(self.car, args.inject_steer) if args.inject_steer else None
     except ValueError as e:
       fatal(DAEMON, str(e))
-    # live inputs (in lockstep LockstepFeed has its own)
-    self.can_sock = sub_sock("can") if not args.lockstep else None
-    self.sm = SubMaster(["modelV2"], conflate=True) if not args.lockstep else None
-    self.live_poller = poller([self.can_sock, self.sm.sock["modelV2"]]) if not args.lockstep else None
-    self.cs = None  # live: the car state of the CAN parsed since the last step
-    self.pm = PubMaster(graph.controlsd(args.lockstep).outputs)
+    self.ports = graph.controlsd(args.lockstep)
+    self.plan_latency_ns = int(round(args.model_latency * 1e9))  # a frame's plan is due at its EOF + this
+    self.plan_timeout_ns = int(args.plan_timeout * 1e9)
+    self.plans: list[tuple[Any, int]] = []  # (modelV2 event, when it came), not yet superseded
+    self.due: dict[int, int] = {}    # frameId -> when its plan is due (ns), until it comes
+    self.planned: set[int] = set()   # frameIds whose plan came (maybe before their announcement)
+    self.cs = None  # the car state of the CAN taken since the last tick
     self.curvature = 0.0
-    self.malformed = 0
-    self.last_can_time = 0.0
+    self.malformed = 0  # the inputs' malformed messages (the driver's count)
+    self.last_can_ns = 0  # when the car's CAN last came, on the step's clock
     self.last_can_mono = 0
     self.start: float | None = None  # s, the first step's time
     self.initialized = False  # its inputs have held once (see alerts)
@@ -179,33 +123,62 @@ class Controlsd:
     self.plan_key: tuple[int, int] | None = None  # (logMonoTime, frameId) of the modelV2 `plan` is of
     self.plan: Plan | None = None  # its plan, parsed once: the steps between two plans reuse it
 
-  def read_can(self) -> None:
-    """Parse the car's CAN that came (live, also while waiting for the tick: a plan's step then
-    has none left to parse)."""
-    events, bad = drain_sock(self.can_sock, "can")
-    self.malformed += bad
-    for ev in events:  # every batch, in order: the parsers judge counters and timing per message
-      self.cs = self.car.update(ev.logMonoTime, car_frames(ev.can))
-      self.last_can_time, self.last_can_mono = time.monotonic(), ev.logMonoTime
+  rate_hz = 100.0  # live: the ticks on the monotonic clock
+  tick_on = "can"  # lockstep: each one is a tick at its drive time
+  pulls = frozenset({"modelV2"})  # live: a new plan runs the tick at once
 
-  def car_state(self):
-    """The car state for this step: from the CAN since the last step. A step between two of
-    pandad's 10 ms batches (the ticks follow the plans' phase, not the CAN's) keeps the last
+  def step(self, events: list[Any], now_ns: int) -> list[Message]:
+    """Take the inputs that came: the car's CAN parsed at once (a tick then has none left to
+    parse), the plans kept, the frames' announcements noted as plans due."""
+    for ev in events:  # every batch, in order: the parsers judge counters and timing per message
+      which = ev.which()
+      if which == "can":
+        self.cs = self.car.update(ev.logMonoTime, car_frames(ev.can))
+        self.last_can_ns, self.last_can_mono = now_ns, ev.logMonoTime
+      elif which == "modelV2":
+        self.due.pop(ev.modelV2.frameId, None)
+        self.planned.add(ev.modelV2.frameId)
+        self.plans.append((ev, now_ns))
+      elif which == "roadCameraState" and ev.roadCameraState.frameId not in self.planned:
+        self.due[ev.roadCameraState.frameId] = ev.roadCameraState.timestampEof + self.plan_latency_ns
+    if len(self.planned) > 1000:  # only recent frames can still be announced
+      self.planned = set(sorted(self.planned)[-100:])
+    return []
+
+  def waiting_for(self, t_ns: int) -> list[int]:
+    """The frames announced whose plan is due by t and has not come."""
+    return sorted(f for f, due in self.due.items() if due <= t_ns)
+
+  def give_up(self, t_ns: int) -> None:
+    for f in self.waiting_for(t_ns):
+      del self.due[f]
+
+  def plan_at(self, now_ns: int) -> tuple[Any, int]:
+    """The newest plan stamped at or before now and when it came (None, 0: none yet)."""
+    usable = [pr for pr in self.plans if pr[0].logMonoTime <= now_ns]
+    if not usable:
+      return None, 0
+    newest = max(usable, key=lambda pr: pr[0].logMonoTime)
+    self.plans = [pr for pr in self.plans if pr[0].logMonoTime >= newest[0].logMonoTime]
+    return newest
+
+  def car_state(self, now_ns: int):
+    """The car state for this tick: from the CAN since the last one. A tick between two of
+    pandad's 10 ms batches (live, the ticks follow the plans' phase, not the CAN's) keeps the last
     batch's state, as openpilot's controlsd, which steps on each batch, never sees one without CAN.
     Once no CAN came for two batches, the parsers are shown that time passed, so that a lost bus
     times out."""
-    self.read_can()
     if self.cs is not None:
       cs = self.cs
-    elif self.last_can_time and time.monotonic() - self.last_can_time < 2 * BATCH_S:
+    elif self.last_can_ns and now_ns - self.last_can_ns < 2 * BATCH_S * 1e9:
       cs = self.car.state
     else:
-      cs = self.car.update(time.monotonic_ns(), [])
+      cs = self.car.update(now_ns, [])
     self.cs = None
     return cs
 
   def can_ok(self, cs, now: float) -> bool:
-    return cs.canValid and (self.args.lockstep or now - self.last_can_time < CAN_TIMEOUT_S)
+    return cs.canValid and now - self.last_can_ns / 1e9 < CAN_TIMEOUT_S
 
   def alerts(self, cs, now: float, plan_ok: bool, md_valid: bool, frame_drop: float, fcw: bool) -> list:
     """This step's alerts. Until its inputs first hold (valid CAN and a plan), or INIT_TIMEOUT_S
@@ -213,7 +186,7 @@ class Controlsd:
     up is no fault. (On the device the car's CAN is there when controlsd starts; here it comes
     with the drive, so the time counts from it.)"""
     can_ok = self.can_ok(cs, now)
-    if self.first_can is None and (self.args.lockstep or self.last_can_time > 0):
+    if self.first_can is None and self.last_can_ns > 0:
       self.first_can = now
     timed_out = self.first_can is not None and now - self.first_can > INIT_TIMEOUT_S
     self.initialized = self.initialized or (can_ok and plan_ok) or timed_out
@@ -236,40 +209,16 @@ class Controlsd:
       out.append(ALERTS["fcw"])
     return out
 
-  def wait_for_plan(self, seconds: float) -> bool:
-    """Live: wait up to `seconds` (until the next tick) for a new modelV2; True when one came, and
-    the step runs at once instead of leaving the plan to wait up to 10 ms for the tick."""
-    deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
-      if left < 1e-3:
-        time.sleep(left)  # rate keeping: the sub-millisecond rest of the tick (poll waits whole ms)
-        break
-      ready = dict(self.live_poller.poll(int(left * 1e3)))
-      if self.can_sock in ready:
-        self.read_can()
-      if self.sm.sock["modelV2"] in ready:  # a SubMaster update is a poll and a drain: only when one came
-        self.sm.update(0)
-        if self.sm.updated["modelV2"]:
-          return True
-    return False
-
-  def step(self, rk: Ratekeeper) -> None:
-    """One live step (the 100 Hz tick, or a new plan): the CAN since the last one, the newest plan."""
+  def tick(self, now_ns: int, lag_s: float, stamp: Callable[[], int]) -> Iterator[Message]:
+    """One control step at `now_ns`: the CAN since the last one, the newest plan stamped by then
+    (stale after --plan-timeout). Each message is stamped with `stamp()` as it is made, and goes
+    out before the next is made: sendcan first."""
     t_start = time.perf_counter()
-    cs = self.car_state()
-    md = self.sm["modelV2"] if self.sm.seen["modelV2"] else None
-    fresh = md is not None and time.monotonic() - self.sm.recv_time["modelV2"] < self.args.plan_timeout
-    self.control(cs, md if fresh else None, self.sm.valid["modelV2"], self.sm.logMonoTime["modelV2"], time.monotonic_ns(),
-                 rk.lag * 1e3, t_start)
-
-  def step_lockstep(self, can_event, md_event) -> None:
-    """One step at drive time `can_event.logMonoTime`, with its CAN and the plan due by then."""
-    t_start = time.perf_counter()
-    cs = self.car.update(can_event.logMonoTime, car_frames(can_event.can))
-    self.last_can_mono = can_event.logMonoTime
-    md = md_event.modelV2 if md_event is not None else None
-    self.control(cs, md, md_event is not None and md_event.valid, md_event.logMonoTime if md_event is not None else 0,
-                 can_event.logMonoTime, 0.0, t_start)
+    cs = self.car_state(now_ns)
+    ev, came = self.plan_at(now_ns)
+    fresh = ev is not None and now_ns - came < self.plan_timeout_ns
+    yield from self.control(cs, ev.modelV2 if fresh else None, ev is not None and ev.valid,
+                            ev.logMonoTime if ev is not None else 0, now_ns, lag_s * 1e3, t_start, stamp)
 
   def plan_of(self, md, model_mono: int) -> Plan | None:
     """The plan of modelV2 `md`, parsed when it is new (at 20 Hz), not at every 100 Hz step."""
@@ -278,9 +227,9 @@ class Controlsd:
       self.plan_key, self.plan = key, Plan.from_model(md)
     return self.plan
 
-  def control(self, cs, md, md_valid: bool, model_mono: int, now_ns: int, lag_ms: float, t_start: float) -> None:
-    """The step itself, the same live and in lockstep: car state `cs`, the plan `md` (None: none
-    fresh) at time `now_ns` -> commands, published."""
+  def control(self, cs, md, md_valid: bool, model_mono: int, now_ns: int, lag_ms: float, t_start: float,
+              stamp: Callable[[], int]) -> Iterator[Message]:
+    """The step itself: car state `cs`, the plan `md` (None: none fresh) at time `now_ns` -> commands."""
     now = now_ns / 1e9
     self.start = now if self.start is None else self.start
     plan = self.plan_of(md, model_mono) if md is not None else None
@@ -321,51 +270,42 @@ class Controlsd:
     tr.modelFrameId, tr.modelMonoTime, tr.canMonoTime = md.frameId if md else 0, model_mono, self.last_can_mono
     tr.cumLagMs, tr.desire, tr.laneChangeState = lag_ms, desire, self.lane_change.state
     tr.desiredAccel, tr.forwardCollisionWarning = a.accel, fcw
-    tr.malformedMessages = self.malformed + (self.sm.malformed["modelV2"] if self.sm is not None else 0)
+    tr.malformedMessages = self.malformed
     tr.alerts = [a.name for a in alerts]
-    self.publish(Step(cs, cc, actuators, sends, alerts, state, trace), now_ns if self.args.lockstep else None, t_start)
+    yield from self.messages(Step(cs, cc, actuators, sends, alerts, state, trace), stamp, t_start)
 
-  def publish(self, step: Step, stamp: int | None, t_start: float) -> None:
-    """cereal's carState, carControl, controlsState, selfdriveState and sendcan, and our trace,
-    stamped `stamp` (lockstep: the step's drive time) or as they go out."""
+  def messages(self, step: Step, stamp: Callable[[], int], t_start: float) -> Iterator[Message]:
+    """cereal's carState, carControl, controlsState, selfdriveState and sendcan, and our trace."""
     valid = step.cs.canValid
 
-    def send(service: str, fill, size: int | None = None, valid: bool = True) -> int:
+    def make(service: str, fill, size: int | None = None, valid: bool = True) -> Any:
       msg = new_message(service, size, valid=valid)
-      if stamp is not None:
-        msg.logMonoTime = stamp
+      msg.logMonoTime = stamp()
       fill(getattr(msg, service))
-      self.pm.send(service, msg)
-      return msg.logMonoTime
+      return msg
 
     # the commands first, as openpilot's controlsd: sendcan goes out before the step's logs
-    step.trace.controlsTrace.sendcanMonoTime = send("sendcan", lambda m: fill_sendcan(m, step.sends), len(step.sends),
-                                                    valid=valid)
-    send("carState", lambda m: fill_car_state(m, step.cs), valid=valid)
-    step_mono = send("carControl", lambda m: fill_car_control(m, step.cc, step.actuators), valid=valid)
-    send("controlsState", lambda m: fill_controls_state(m, step.cc))
-    send("selfdriveState", lambda m: fill_selfdrive_state(m, step.state, step.cc, step.alerts))
-    step.trace.logMonoTime = step_mono  # the trace carries the step's carControl time: latency chains join on it
+    sendcan = make("sendcan", lambda m: fill_sendcan(m, step.sends), len(step.sends), valid=valid)
+    step.trace.controlsTrace.sendcanMonoTime = sendcan.logMonoTime
+    yield "sendcan", sendcan
+    yield "carState", make("carState", lambda m: fill_car_state(m, step.cs), valid=valid)
+    control = make("carControl", lambda m: fill_car_control(m, step.cc, step.actuators), valid=valid)
+    yield "carControl", control
+    yield "controlsState", make("controlsState", lambda m: fill_controls_state(m, step.cc))
+    yield "selfdriveState", make("selfdriveState", lambda m: fill_selfdrive_state(m, step.state, step.cc, step.alerts))
+    step.trace.logMonoTime = control.logMonoTime  # the trace carries the step's carControl time: latency chains join on it
     step.trace.controlsTrace.loopTimeMs = (time.perf_counter() - t_start) * 1e3
-    self.pm.send("controlsTrace", step.trace)
+    yield "controlsTrace", step.trace
 
 
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON, realtime=True)
   args = parse_args(argv)
   controls = Controlsd(args)
-  if args.lockstep:
-    feed = LockstepFeed(args.model_latency, args.lockstep_timeout)
-    mark_ready(DAEMON, controls.pm, lockstep=True)
-    while True:
-      if (step := feed.next()) is not None:
-        controls.malformed = feed.malformed
-        controls.step_lockstep(*step)
-  rk = Ratekeeper(100)
-  mark_ready(DAEMON)
-  while True:
-    controls.step(rk)
-    rk.keep_time(controls.wait_for_plan, PLAN_LEAD_S)
+  inputs, pm = Inputs(controls.ports), PubMaster(controls.ports.outputs)
+  mark_ready(DAEMON, pm, args.lockstep)  # lockstep: every output has a reader first
+  drive_ticked(controls, inputs, pm, args.lockstep, args.lockstep_timeout, PLAN_LEAD_S)
+  return 0
 
 
 if __name__ == "__main__":

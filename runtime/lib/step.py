@@ -19,13 +19,16 @@ without it, at the deadline's drive time. So a later input that came first never
 from __future__ import annotations
 
 import math
+import sys
 import time
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterable
 from itertools import groupby
 from typing import Any, Protocol
 
 from msgs.messaging import MalformedMessage, PubMaster, decode_event, drain_sock_raw, sub_sock_of
 from runtime.graph import Ports
+from runtime.lib.ratekeeper import Ratekeeper
 
 Message = tuple[str, Any]  # (service, the message builder)
 IDLE_MS = 100  # the longest a driver waits without looking at its step's deadline
@@ -113,3 +116,91 @@ def drive(step: Step, inputs: Inputs, pm: PubMaster, lockstep: bool, timeout_s: 
     run_lockstep(step, inputs, pm, timeout_s)
   else:
     run_live(step, inputs, pm)
+
+
+class TickedStep(Step, Protocol):
+  """A step that also runs on ticks (controlsd): live `rate_hz` on the monotonic clock, a `pulls`
+  input running the tick at once; in lockstep each `tick_on` input is a tick at its drive time,
+  once nothing it is `waiting_for` is missing. Its inputs are taken by `step` as they come."""
+  rate_hz: float
+  tick_on: str
+  pulls: frozenset[str]
+  malformed: int  # the driver keeps it at its inputs' count
+
+  def tick(self, now_ns: int, lag_s: float, stamp: Callable[[], int]) -> Iterable[Message]: ...
+
+  def waiting_for(self, t_ns: int) -> list[Any]: ...
+
+  def give_up(self, t_ns: int) -> None: ...
+
+
+def send_each(pm: PubMaster, messages: Iterable[Message]) -> None:
+  """Each message as soon as the step made it (the first, the commands, before the rest are made)."""
+  for service, msg in messages:
+    pm.send(service, msg)
+
+
+def run_live_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, lead_s: float) -> None:
+  rk = Ratekeeper(step.rate_hz)
+
+  def take(timeout_ms: int) -> bool:
+    """The inputs that came within timeout_ms; True when one of them pulls the tick."""
+    events = inputs.receive(timeout_ms)
+    if events:
+      step.step(events, time.monotonic_ns())
+    return any(e.which() in step.pulls for e in events)
+
+  def wait(seconds: float) -> bool:
+    """Until the next tick, taking the inputs as they come; True when one pulls the tick."""
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+      if left < 1e-3:
+        time.sleep(left)  # rate keeping: the sub-millisecond rest of the tick (poll waits whole ms)
+        break
+      if take(int(left * 1e3)):
+        return True
+    return False
+
+  while True:
+    take(0)  # what came since the wait ended
+    step.malformed = inputs.malformed
+    send_each(pm, step.tick(time.monotonic_ns(), rk.lag, time.monotonic_ns))
+    rk.keep_time(wait, lead_s)
+
+
+def run_lockstep_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, timeout_s: float, name: str) -> None:
+  ticks: deque = deque()
+
+  def take(timeout_ms: int) -> None:
+    """The inputs that came: each at its drive time, the ticks queued in their order."""
+    events = inputs.receive(timeout_ms)
+    others = sorted((e for e in events if e.which() != step.tick_on), key=lambda e: e.logMonoTime)
+    for stamp, same_time in groupby(others, key=lambda e: e.logMonoTime):
+      step.step(list(same_time), stamp)
+    ticks.extend(e for e in events if e.which() == step.tick_on)
+
+  while True:
+    take(0 if ticks else IDLE_MS)
+    if not ticks:
+      continue
+    ev = ticks.popleft()
+    t = ev.logMonoTime
+    deadline = time.monotonic() + timeout_s
+    while missing := step.waiting_for(t):  # a handshake: what is due by this tick comes first
+      if time.monotonic() > deadline:
+        print(f"{name}: lockstep: {missing} not in for the tick at {t / 1e9:.2f} s within {timeout_s} s",
+              file=sys.stderr, flush=True)
+        step.give_up(t)
+        break
+      take(10)
+    step.step([ev], t)
+    step.malformed = inputs.malformed
+    send_each(pm, step.tick(t, 0.0, lambda stamp=t: stamp))
+
+
+def drive_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, lockstep: bool, timeout_s: float, lead_s: float) -> None:
+  """A ticked step's drivers: live on the rate, lockstep on its tick input."""
+  if lockstep:
+    run_lockstep_ticked(step, inputs, pm, timeout_s, type(step).__name__.lower())
+  else:
+    run_live_ticked(step, inputs, pm, lead_s)
