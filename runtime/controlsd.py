@@ -304,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
   controls = Controlsd(args)
   inputs, pm = Inputs(controls.ports), PubMaster(controls.ports.outputs)
   mark_ready(DAEMON, pm, args.lockstep)  # lockstep: every output has a reader first
-  drive_ticked(controls, inputs, pm, args.lockstep, args.lockstep_timeout, PLAN_LEAD_S)
+  drive_ticked(DAEMON, controls, inputs, pm, args.lockstep, args.lockstep_timeout, PLAN_LEAD_S)
   return 0
 
 

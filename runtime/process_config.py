@@ -170,8 +170,7 @@ def stack_ports(c: RunConfig) -> dict[str, Ports]:
   the manager's liveness watch included: the readers a drive process waits for."""
   out = {pc.name: pc.ports(c) for pc in PROCS if pc.enabled(c) and not pc.drive}
   watched = tuple(dict.fromkeys(s for pc in PROCS if pc.enabled(c) for s in (pc.publishes, pc.fed_by) if s))
-  manager = graph.manager()
-  out["manager"] = Ports(watched, manager.outputs)
+  out["manager"] = Ports(watched, graph.manager().outputs)
   return out
 
 

@@ -72,14 +72,13 @@ class Inputs:
     return events
 
 
-def publish(pm: PubMaster, messages: list[Message], stamp_ns: int) -> None:
-  """Send a step's messages; the ones it left unstamped (logMonoTime 0) get `stamp_ns`, one time
-  for all of them."""
+def publish(pm: PubMaster, messages: Iterable[Message], stamp_ns: int = 0) -> None:
+  """Send a step's messages, each as soon as the step made it (a tick's commands before the rest
+  are made); the ones it left unstamped (logMonoTime 0) get `stamp_ns`, one time for all of them."""
   for service, msg in messages:
     if msg.logMonoTime == 0:
       msg.logMonoTime = stamp_ns
     pm.send(service, msg)
-
 
 
 def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns) -> None:
@@ -134,12 +133,6 @@ class TickedStep(Step, Protocol):
   def give_up(self, t_ns: int) -> None: ...
 
 
-def send_each(pm: PubMaster, messages: Iterable[Message]) -> None:
-  """Each message as soon as the step made it (the first, the commands, before the rest are made)."""
-  for service, msg in messages:
-    pm.send(service, msg)
-
-
 def run_live_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, lead_s: float) -> None:
   rk = Ratekeeper(step.rate_hz)
 
@@ -164,7 +157,7 @@ def run_live_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, lead_s: flo
   while True:
     take(0)  # what came since the wait ended
     step.malformed = inputs.malformed
-    send_each(pm, step.tick(time.monotonic_ns(), rk.lag, time.monotonic_ns))
+    publish(pm, step.tick(time.monotonic_ns(), rk.lag, time.monotonic_ns))
     rk.keep_time(wait, lead_s)
 
 
@@ -195,12 +188,13 @@ def run_lockstep_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, timeout
       take(10)
     step.step([ev], t)
     step.malformed = inputs.malformed
-    send_each(pm, step.tick(t, 0.0, lambda stamp=t: stamp))
+    publish(pm, step.tick(t, 0.0, lambda stamp=t: stamp))
 
 
-def drive_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, lockstep: bool, timeout_s: float, lead_s: float) -> None:
+def drive_ticked(daemon: str, step: TickedStep, inputs: Inputs, pm: PubMaster, lockstep: bool, timeout_s: float,
+                 lead_s: float) -> None:
   """A ticked step's drivers: live on the rate, lockstep on its tick input."""
   if lockstep:
-    run_lockstep_ticked(step, inputs, pm, timeout_s, type(step).__name__.lower())
+    run_lockstep_ticked(step, inputs, pm, timeout_s, daemon)
   else:
     run_live_ticked(step, inputs, pm, lead_s)
