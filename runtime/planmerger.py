@@ -41,6 +41,7 @@ class PlanMerger:
     self.policy = MergePolicy(mode=mode, max_age_ns=int(max_age_s * 1e9))
     self.wait_ns = int(wait_budget_s * 1e9)
     self.pending: deque = deque()  # (supercombo event, when it came)
+    self.malformed = 0  # the inputs' (the driver's count)
 
   def deadline_ns(self) -> int | None:
     return self.pending[0][1] + self.wait_ns if self.pending else None

@@ -137,7 +137,7 @@ class FrameStep:
     self.budget_s = args.model_ms / 1e3 if declared is None else 0.0  # the device budget, however applied (reported)
     self.vipc = VisionIpcClient("road")
     self.drops = FrameDrops()
-    self.overwritten = 0
+    self.overwritten = self.malformed = 0  # malformed: the inputs' (the driver's count)
     self.newest = -1  # the newest frame announced
     self.announced: Any = None  # the newest announcement not yet run
     self._calib: tuple[float, ...] | None = None

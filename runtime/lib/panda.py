@@ -1,6 +1,6 @@
 """The panda's logic without sockets or a clock: what pandad does with each input, given the time
-it happens at (ns on pandad's clock: monotonic live, the drive's in lockstep). pandad's live and
-lockstep shells (runtime/pandad.py) feed it; so can a test, frame by frame."""
+it happens at (ns on pandad's clock: monotonic live, the drive's in lockstep). pandad's step
+(runtime/pandad.py) feeds it; so can a test, frame by frame."""
 from __future__ import annotations
 
 from typing import Any

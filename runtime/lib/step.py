@@ -36,6 +36,7 @@ IDLE_MS = 100  # the longest a driver waits without looking at its step's deadli
 
 class Step(Protocol):
   ports: Ports
+  malformed: int  # its inputs' malformed messages: the driver keeps it at their count
 
   def step(self, events: list[Any], now_ns: int) -> list[Message]: ...
 
@@ -85,7 +86,9 @@ def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int]
   while True:
     deadline = step.deadline_ns()
     timeout_ms = IDLE_MS if deadline is None else min(IDLE_MS, max(0, math.ceil((deadline - clock()) / 1e6)))
-    if events := inputs.receive(timeout_ms):
+    events = inputs.receive(timeout_ms)
+    step.malformed = inputs.malformed
+    if events:
       out = step.step(events, clock())
       publish(pm, out, clock())  # as they go out: a model's run is in its outputs' time
     if (deadline := step.deadline_ns()) is not None and deadline <= (now := clock()):
@@ -96,7 +99,9 @@ def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int]
 def run_lockstep(step: Step, inputs: Inputs, pm: PubMaster, timeout_s: float) -> None:
   waiting: tuple[int | None, float] = (None, 0.0)  # the step's deadline, and since when (wall clock) it stands
   while True:
-    if events := inputs.receive(IDLE_MS):
+    events = inputs.receive(IDLE_MS)
+    step.malformed = inputs.malformed
+    if events:
       # each input at its own drive time, even when another publisher's later one came first
       for stamp, same_time in groupby(sorted(events, key=lambda e: e.logMonoTime), key=lambda e: e.logMonoTime):
         publish(pm, step.step(list(same_time), stamp), stamp)
@@ -124,7 +129,6 @@ class TickedStep(Step, Protocol):
   rate_hz: float
   tick_on: str
   pulls: frozenset[str]
-  malformed: int  # the driver keeps it at its inputs' count
 
   def tick(self, now_ns: int, lag_s: float, stamp: Callable[[], int]) -> Iterable[Message]: ...
 
