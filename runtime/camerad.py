@@ -2,13 +2,13 @@
 
 Frames go into the VisionIPC-like ring (stream "road"); `roadCameraBuffer` tells the models where
 each one is, `roadCameraState` (cereal's FrameData) logs its timing.
-realtime: frames are paced by the drive's own frame times / --speed, whatever the consumers do;
-which of them the models are offered (`roadCameraBuffer`) is the --schedule's (runtime/lib/
-frame_schedule.py): `paired` (both models skip to the same frames) or `paper` (every frame).
-lockstep: frame N+1 is published only once every model has published its output of frame N
-(`--lockstep-wait`; the merger and controlsd go on with frame N meanwhile) (or a
-timeout passed, which is counted); every time camerad publishes is the drive's own (its frame
-times, in ns), so a lockstep run does not depend on how fast the machine is. At the end, `cameraReplayState.done` says so, and camerad
+camerad is a drive's source step (runtime/lib/step.py, CameraStep). Realtime, frames and logged
+CAN are paced by the drive's own times / --speed, whatever the consumers do; which frames the
+models are offered (`roadCameraBuffer`) is the --schedule's (runtime/lib/frame_schedule.py):
+`paired` (both models skip to the same frames) or `paper` (every frame). In lockstep frame N+1
+is published only once every model has published its output of frame N (or a timeout passed,
+which is counted); every time camerad publishes is the drive's own, so a lockstep run does not
+depend on how fast the machine is. At the end, `cameraReplayState.done` says so, and camerad
 exits 0. Undecodable frames are skipped and reported; their frameIds stay unused downstream.
 `--laps N` plays the drive N times over (runtime/lib/drive_laps.py): frame ids and times go on.
 An openpilot route is replayed with the frame times it logged, and its logged liveCalibration
@@ -18,31 +18,34 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import os
 import queue
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from common.comma2k19 import DriveError, Segment, VideoFrame
 from common.constants import LOCKSTEP_TIMEOUT, MODEL_FREQ
 from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime import graph
-from runtime.graph import readers_arg
+from runtime.graph import Ports, readers_arg
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_readers, wait_for_start
 from runtime.lib.drive_laps import lap_seconds, span
-from runtime.lib.frame_out import ModelAnswers, can_event, frame_buffer, frame_state
+from runtime.lib.frame_out import can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES, PairedOffer
 from runtime.lib.log_can import LogCan
 from runtime.lib.route import Route, open_drive
+from runtime.lib.step import DriveClock, Inputs, Message, drive_clock, drive_source
 
 DAEMON = "camerad"
 STREAM = "road"
 DRAIN_TIMEOUT_S = 5.0  # the decoder thread's last frame, when the replay stops early
+STATE_NS = 1_000_000_000  # cameraReplayState at 1 Hz
 AHEAD_SHARE = 0.25  # realtime decodes the drive ahead when its frames take at most this share of the memory available
 
 LapFrame = tuple[int, float, VideoFrame]  # (frame id, drive time, the frame)
@@ -54,9 +57,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--drive", required=True, help="comma2k19-layout segment folder, or an openpilot route's segment folder")
   p.add_argument("--speed", type=float, default=1.0, help="replay speed in realtime mode")
   p.add_argument("--lockstep", action="store_true", help="wait for every model's output of each frame")
-  p.add_argument("--model-outputs", default="modelV2", help="the models' output services (comma-separated; the "
-                 "process table's): lockstep lets frame N+1 go once each has answered frame N; `paired` offers a "
-                 "frame once each has answered the last one offered")
+  p.add_argument("--model-outputs", default="modelV2", help="the models' output services it reads (comma-separated; "
+                 "the process table's; none for the paper schedule in realtime): lockstep lets frame N+1 go once "
+                 "each has answered frame N; `paired` offers a frame once each has answered the last one offered")
   p.add_argument("--schedule", choices=SCHEDULES, default="paper",
                  help="realtime: which frames the models are offered (default: every frame; runs pass theirs)")
   p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="s to wait for them in lockstep")
@@ -66,7 +69,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--first-frame", type=int, default=0, help="resume here (a restart after a crash or hang): frames "
                  "before it were published by the previous camerad; realtime skips what the restart made late")
   p.add_argument("--decode-ahead-mb", type=float, default=None,
-                 help="realtime: decode the drive before it starts when its frames take at most this many MB "
+                 help="decode the drive before it starts when its frames take at most this many MB "
                  "(default: a quarter of the memory available; 0: never, decode as it plays)")
   p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the readers of its outputs")
   p.add_argument("--readers", type=readers_arg, default="roadCameraBuffer=1,can=1", metavar="SERVICE=N,...",
@@ -125,6 +128,8 @@ def memory_available() -> int:
 
 
 class Replay:
+  """The drive's frames to play: the span, its laps, from `first` on (a restart resumes there)."""
+
   def __init__(self, seg: Segment | Route, args: argparse.Namespace):
     self.seg, self.args = seg, args
     times = seg.frame_times
@@ -132,123 +137,10 @@ class Replay:
     self.lap_s = lap_seconds(times, self.origin, self.last)
     self.frames_per_lap = self.last - self.origin
     self.first = max(self.origin, args.first_frame)  # the drive's schedule still starts at `origin`
-    self.late = 0  # realtime frames a restart made too late to show
+    self.t0 = float(times[self.origin])
+    self.due = self.origin + args.laps * self.frames_per_lap - self.first
     self.truncated = False  # the video has frames beyond the drive's frame times: the replay stopped there
-    self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
-    answered = args.lockstep or args.schedule == "paired"  # it waits for the models' answers
-    self.ports = graph.camerad(args.lockstep, args.can_from_log is not None,
-                               tuple(args.model_outputs.split(",")) if answered else ())
-    self.pm = PubMaster([s for s in self.ports.outputs if s != "can"])  # the CAN has a socket of its own
-    self.calibrations = list(seg.calibrations)
-    self.paired = PairedOffer(list(self.ports.inputs)) if args.schedule == "paired" and not args.lockstep else None
-    self.answers = ModelAnswers(list(self.ports.inputs)) if self.ports.inputs else None
-    self.sent = self.skipped = self.timeouts = 0
     self.errors: list[str] = []
-    self.last_frame_id, self.last_time = 0, 0.0
-    self.log_can = None
-    if args.can_from_log and seg.has_can():
-      self.log_can = LogCan(seg, args.can_from_log, float(times[self.origin]), self.lap_s, args.laps)
-    self.can_thread: threading.Thread | None = None
-    self.stop = threading.Event()
-    self.t0_mono, self.t0_drive = 0, 0.0
-
-  def stamp(self, t_drive: float) -> int:
-    """The monotonic ns of drive time t: in lockstep the drive's clock itself; in realtime where
-    the replay's start put it, at its speed."""
-    if self.args.lockstep:
-      return int(round(t_drive * 1e9))
-    return self.t0_mono + int((t_drive - self.t0_drive) / self.args.speed * 1e9)
-
-  def publish_can(self, pm: PubMaster, t_drive: float) -> None:
-    """Logged CAN up to drive time t, stamped on the drive's clock (its parsers judge timing by it),
-    one `can` every 10 ms of drive time (empty when nothing was logged): controlsd's steps in lockstep."""
-    for t_end, frames in self.log_can.batches_until(t_drive):
-      pm.send("can", can_event(frames, self.stamp(t_end)))
-
-  def publish_calibration(self, t_drive: float) -> None:
-    """The route's logged calibration up to drive time t, stamped on the drive's clock."""
-    while self.calibrations and self.calibrations[0].t <= t_drive:
-      c = self.calibrations.pop(0)
-      msg = new_message("liveCalibration")
-      msg.logMonoTime = self.stamp(max(c.t, self.t0_drive))
-      cal = msg.liveCalibration
-      cal.rpyCalib, cal.calStatus = list(c.rpy), "calibrated" if c.calibrated else "uncalibrated"
-      self.pm.send("liveCalibration", msg)
-
-  def can_realtime(self) -> None:
-    pm = PubMaster(["can"])  # its own socket: ZeroMQ sockets stay in one thread
-    while not self.stop.is_set():
-      t_drive = self.t0_drive + (time.monotonic_ns() - self.t0_mono) / 1e9 * self.args.speed
-      self.publish_can(pm, t_drive)
-      time.sleep(0.005)  # pacing: the logged CAN at its drive time, in 10 ms batches
-
-  def publish_state(self, done: bool, mono: int | None = None) -> None:
-    msg = new_message("cameraReplayState")
-    if mono is not None:
-      msg.logMonoTime = mono
-    st = msg.cameraReplayState
-    st.framesSent, st.framesSkipped, st.lockstepTimeouts = self.sent, self.skipped, self.timeouts
-    st.decodeErrors = self.errors[-20:]
-    st.done, st.lastFrameId, st.lockstep, st.speed = done, self.last_frame_id, self.args.lockstep, self.args.speed
-    st.schedule = self.args.schedule
-    self.pm.send("cameraReplayState", msg)
-
-  def announce(self, fid: int, sof: int, drive_time: float, idx: int, seq: int, eof: int) -> None:
-    """A frame captured (roadCameraState), offered to the models now or, paired, once they are free."""
-    buffer = (fid, eof, drive_time, idx, seq)
-    if self.paired is None:
-      self.offer(*buffer)
-    self.pm.send("roadCameraState", frame_state(fid, sof, eof, eof if self.args.lockstep else None))
-    if self.paired is not None and (due := self.paired.captured(fid, buffer, time.monotonic_ns())) is not None:
-      self.offer(*due)
-
-  def offer(self, fid: int, eof: int, drive_time: float, idx: int, seq: int) -> None:
-    """Tell the models where frame `fid` is in the ring (roadCameraBuffer)."""
-    self.pm.send("roadCameraBuffer", frame_buffer(fid, eof, drive_time, idx, seq, eof if self.args.lockstep else None))
-
-  def wait_paired(self, until_ns: int) -> None:
-    """Realtime, paired: until the next frame is due, offer the pending one as soon as every model
-    answered the last (each answer is a model's output, carrying its frameId)."""
-    while (left_ms := (until_ns - time.monotonic_ns()) / 1e6) > 0:
-      if left_ms < 1:
-        time.sleep(left_ms / 1e3)  # pacing: the sub-millisecond rest (poll waits whole ms)
-        break
-      if (due := self.paired.answers(self.answers.update(int(left_ms)), time.monotonic_ns())) is not None:
-        self.offer(*due)
-
-  def wait_for_model(self, frame_id: int) -> None:
-    if not (late := self.answers.wait_for(frame_id, self.args.lockstep_timeout)):
-      return
-    self.timeouts += 1
-    print(f"camerad: lockstep: no {', '.join(late)} for frame {frame_id} within {self.args.lockstep_timeout} s",
-          file=sys.stderr)
-
-  def run(self) -> None:
-    times = self.seg.frame_times
-    can_pm = PubMaster(["can"]) if self.log_can is not None and self.args.lockstep else None
-    wait_for_readers(DAEMON, [self.pm, *([can_pm] if can_pm else [])], self.args.readers, self.args.wait_subscriber)
-    self.t0_drive = float(times[self.origin])
-    next_state = time.monotonic() + 1.0
-    if self.log_can is not None:
-      self.log_can.seek(self.drive_time(self.first))
-    held = self.decode_ahead()
-    frames = self.lap_frames(held) if held is not None else prefetched(self.lap_frames(None))
-    for fid, t_frame, frame in frames:
-      if not self.t0_mono:  # the clock starts once the decoder has produced its first frame (or at the agreed time)
-        self.t0_mono = wait_for_start(self.args.sync_file, "camerad")
-        if self.log_can is not None and not self.args.lockstep:
-          self.can_thread = threading.Thread(target=self.can_realtime, daemon=True)
-          self.can_thread.start()
-      if not self.play(frame, fid, t_frame, can_pm):
-        continue
-      if self.args.lockstep and (fid - self.first) % MODEL_FREQ == MODEL_FREQ - 1:  # 1 Hz of drive time
-        self.publish_state(False, self.stamp(t_frame))
-      elif not self.args.lockstep and time.monotonic() >= next_state:  # 1 Hz, on a fixed schedule
-        self.publish_state(False)
-        next_state += 1.0
-      if self.args.lockstep:
-        self.wait_for_model(fid)
-    self.finish()
 
   def drive_time(self, fid: int) -> float:
     """When frame `fid` plays on the drive's clock: its lap's copy of a frame of the span."""
@@ -268,11 +160,11 @@ class Replay:
       yield frame
 
   def decode_ahead(self) -> list[VideoFrame] | None:
-    """Realtime: the whole span decoded before the drive starts, when it fits in AHEAD_SHARE of the
+    """The whole span decoded before the drive starts, when it fits in AHEAD_SHARE of the
     memory available. The video's decoding stands for the camera's sensor, not the device's CPU:
     done ahead, it no longer competes with the stack, and every lap reuses it. None (decoded as it
-    plays) in lockstep, on a restart, or when it does not fit."""
-    if self.args.lockstep or self.args.first_frame:
+    plays) on a restart, or when it does not fit."""
+    if self.args.first_frame:
       return None
     need = self.frames_per_lap * FULL_W * FULL_H * 3 // 2
     limit = AHEAD_SHARE * memory_available() if self.args.decode_ahead_mb is None else self.args.decode_ahead_mb * 2**20
@@ -300,45 +192,162 @@ class Replay:
       if self.truncated:
         return
 
-  def play(self, frame: VideoFrame, fid: int, t_frame: float, can_pm: PubMaster | None) -> bool:
-    """Frame `fid` at its drive time: paced (realtime) or after its CAN (lockstep), into the ring
-    and announced. False when it was not shown (undecodable, or too late after a restart)."""
+
+class CameraStep:
+  """camerad as a drive's source step: at its clock's now, the logged CAN and the frames due by
+  then go out, each frame into the ring and announced. Its inputs are the models' answers (each
+  names its frame): lockstep waits for them (`waiting_for`), the paired schedule offers by them."""
+
+  def __init__(self, replay: Replay, frames: Iterator[LapFrame], ports: Ports, clock: DriveClock,
+               server: VisionIpcServer, log_can: LogCan | None, args: argparse.Namespace):
+    self.replay, self.frames, self.ports, self.clock, self.server, self.log_can = replay, frames, ports, clock, server, log_can
+    self.args = args
+    self.models = list(ports.inputs)
+    self.answered = dict.fromkeys(self.models, -1)  # the newest frame each model answered
+    self.waived = -1  # the newest frame whose answers were given up on
+    self.paired = PairedOffer(self.models) if args.schedule == "paired" else None
+    self.calibrations = list(replay.seg.calibrations)
+    self.next: LapFrame | None = next(frames, None)
+    self.sent = self.skipped = self.timeouts = self.late = self.malformed = 0
+    self.last_frame_id, self.last_time = 0, 0.0
+    self.next_state_ns: int | None = None
+    self.finished = False
+
+  def end_ns(self) -> int:
+    return self.clock.ns(self.last_time if self.sent else self.replay.drive_time(self.replay.first))
+
+  def deadline_ns(self) -> int | None:
+    if self.finished:
+      return None
+    due = self.clock.ns(self.next[1]) if self.next is not None else self.end_ns()
+    batch = self.log_can.peek() if self.log_can is not None else None
+    return due if batch is None else min(due, self.clock.ns(batch[0]))
+
+  def waiting_for(self) -> list[str]:
+    if not self.sent or self.last_frame_id <= self.waived:
+      return []
+    return [f"{s} for frame {self.last_frame_id}" for s, fid in self.answered.items() if fid < self.last_frame_id]
+
+  def give_up(self) -> None:
+    self.timeouts += 1
+    self.waived = self.last_frame_id
+
+  def step(self, events: list[Any], now_ns: int) -> list[Message]:
+    out: list[Message] = []
+    for ev in events:
+      service = ev.which()
+      fid = getattr(ev, service).frameId
+      self.answered[service] = max(self.answered[service], fid)
+      if self.paired is not None and (due := self.paired.answer(service, fid, now_ns)) is not None:
+        out.append(self.offer(*due))
+    if events:  # its deadlines pass only in a step given no input (runtime/lib/step.py)
+      return out
+    while not self.finished:
+      due = self.clock.ns(self.next[1]) if self.next is not None else self.end_ns()
+      out += self.logged_can(min(now_ns, due))
+      if due > now_ns:
+        break
+      if self.next is None:
+        out += self.finish(now_ns)
+      else:
+        out += self.play(*self.next, now_ns)
+        self.next = next(self.frames, None)
+    return out
+
+  def logged_can(self, until_ns: int) -> list[Message]:
+    """Logged CAN up to `until_ns`, one `can` every 10 ms of drive time (empty when nothing was
+    logged), stamped on the drive's clock: its parsers judge timing by it."""
+    out: list[Message] = []
+    while self.log_can is not None and (batch := self.log_can.peek()) is not None and (t := self.clock.ns(batch[0])) <= until_ns:
+      out.append(("can", can_event(batch[1], t)))
+      self.log_can.pop()
+    return out
+
+  def calibration(self, t_drive: float) -> list[Message]:
+    """The route's logged calibration up to drive time t, stamped on the drive's clock."""
+    out: list[Message] = []
+    while self.calibrations and self.calibrations[0].t <= t_drive:
+      c = self.calibrations.pop(0)
+      msg = new_message("liveCalibration")
+      msg.logMonoTime = self.clock.ns(max(c.t, self.replay.t0))
+      cal = msg.liveCalibration
+      cal.rpyCalib, cal.calStatus = list(c.rpy), "calibrated" if c.calibrated else "uncalibrated"
+      out.append(("liveCalibration", msg))
+    return out
+
+  def play(self, fid: int, t_frame: float, frame: VideoFrame, now_ns: int) -> list[Message]:
+    """Frame `fid`, due by now: into the ring and announced; nothing when it cannot be shown
+    (undecodable, or too late after a restart: the camera did not wait for us)."""
     if frame.y is None:
       self.skipped += 1
-      self.errors.append(frame.error)
-      print(f"camerad: skipping undecodable {frame.error}", file=sys.stderr)
-      return False
-    sof = self.stamp(t_frame)
-    if not self.args.lockstep:
-      delay = (sof - time.monotonic_ns()) / 1e9
-      if self.args.first_frame and delay < -1.0 / MODEL_FREQ:  # resumed: the camera did not wait for us
-        self.late += 1
-        return False
-      if self.paired is not None:
-        self.wait_paired(sof)
-      elif delay > 0:
-        time.sleep(delay)  # pacing: the frame at its drive time
-    elif can_pm is not None:  # lockstep: the CAN logged up to this frame goes first
-      self.publish_can(can_pm, t_frame)
-    self.publish_calibration(t_frame)
-    # lockstep: the frame ends as it starts (a fixed readout would only shift every time alike)
-    eof = sof if self.args.lockstep else None
-    self.announce(fid, sof, t_frame, *self.server.send(frame.y, frame.uv, fid, sof, eof))
+      self.replay.errors.append(frame.error)
+      print(f"{DAEMON}: skipping undecodable {frame.error}", file=sys.stderr)
+      return []
+    sof = self.clock.ns(t_frame)
+    if self.args.first_frame and now_ns - sof > 1e9 / MODEL_FREQ:
+      self.late += 1
+      return []
+    out = self.calibration(t_frame)
+    idx, seq, eof = self.server.send(frame.y, frame.uv, fid, sof, self.clock.readout_ns(sof))
+    buffer = (fid, eof, t_frame, idx, seq)
+    if self.paired is None:
+      out.append(self.offer(*buffer))
+    out.append(("roadCameraState", frame_state(fid, sof, eof, 0)))
+    if self.paired is not None and (due := self.paired.captured(fid, buffer, now_ns)) is not None:
+      out.append(self.offer(*due))
     self.sent += 1
     self.last_frame_id, self.last_time = fid, t_frame
-    return True
+    if self.next_state_ns is None:
+      self.next_state_ns = now_ns + STATE_NS
+    elif now_ns >= self.next_state_ns:  # 1 Hz on the step's clock, on a fixed schedule
+      out.append(self.state(False, 0))
+      self.next_state_ns += STATE_NS
+    return out
 
-  def finish(self) -> None:
-    """What was lost, said once; then the one `done`."""
+  def offer(self, fid: int, eof: int, drive_time: float, idx: int, seq: int) -> Message:
+    """Tell the models where frame `fid` is in the ring (roadCameraBuffer)."""
+    return ("roadCameraBuffer", frame_buffer(fid, eof, drive_time, idx, seq, 0))
+
+  def state(self, done: bool, stamp: int) -> Message:
+    msg = new_message("cameraReplayState")
+    msg.logMonoTime = stamp
+    st = msg.cameraReplayState
+    st.framesSent, st.framesSkipped, st.lockstepTimeouts = self.sent, self.skipped, self.timeouts
+    st.decodeErrors = self.replay.errors[-20:]
+    st.done, st.lastFrameId, st.lockstep, st.speed = done, self.last_frame_id, self.args.lockstep, self.args.speed
+    st.schedule = self.args.schedule
+    return ("cameraReplayState", msg)
+
+  def finish(self, now_ns: int) -> list[Message]:
+    """What was lost, said once; then the one `done`, after everything else."""
+    first = self.replay.first
     if self.late:
-      print(f"{DAEMON}: resumed at frame {self.first}: {self.late} frames were lost while camerad was down", file=sys.stderr)
-    due = self.origin + self.args.laps * self.frames_per_lap - self.first
-    if self.sent + self.late < due:
-      print(f"{DAEMON}: {self.seg.video_path}: replayed {self.sent} of {due} frames "
+      print(f"{DAEMON}: resumed at frame {first}: {self.late} frames were lost while camerad was down", file=sys.stderr)
+    if self.sent + self.late < self.replay.due:
+      print(f"{DAEMON}: {self.replay.seg.video_path}: replayed {self.sent} of {self.replay.due} frames "
             f"({self.skipped} undecodable; the video may be truncated)", file=sys.stderr)
-    self.stop.set()
-    end = self.stamp(self.last_time if self.sent else self.drive_time(self.first))
-    self.publish_state(True, end + 1 if self.args.lockstep else None)  # its readers have been reading all along
+    self.finished = True
+    return [self.state(True, now_ns + 1)]
+
+
+def camerad(seg: Segment | Route, args: argparse.Namespace) -> None:
+  """Set the drive up, wait for its readers and the start, and drive the step to the drive's end."""
+  replay = Replay(seg, args)
+  server = VisionIpcServer(STREAM, FULL_W, FULL_H)
+  ports = graph.camerad(args.can_from_log is not None, tuple(s for s in args.model_outputs.split(",") if s))
+  inputs, pm = Inputs(ports), PubMaster(ports.outputs)
+  log_can = None
+  if args.can_from_log and seg.has_can():
+    log_can = LogCan(seg, args.can_from_log, replay.t0, replay.lap_s, args.laps)
+    log_can.seek(replay.drive_time(replay.first))
+  wait_for_readers(DAEMON, [pm], args.readers, args.wait_subscriber)
+  held = replay.decode_ahead()
+  frames = replay.lap_frames(held) if held is not None else prefetched(replay.lap_frames(None))
+  first = next(frames, None)  # the clock starts once the decoder has produced its first frame
+  start_ns = wait_for_start(args.sync_file, DAEMON)
+  clock = drive_clock(args.lockstep, replay.t0, start_ns, args.speed)
+  step = CameraStep(replay, itertools.chain([first] if first else [], frames), ports, clock, server, log_can, args)
+  drive_source(DAEMON, step, inputs, pm, args.lockstep, args.lockstep_timeout)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -348,15 +357,11 @@ def main(argv: list[str] | None = None) -> int:
     seg = open_drive(args.drive)
     if not seg.has_video():
       raise DriveError(f"{seg.video_path}: missing; render one with `dualpilot synth-drive OUT --from {args.drive}`")
-    replay = Replay(seg, args)
-  except DriveError as e:
+    camerad(seg, args)
+  except DriveError as e:  # the drive, or its video turned out unreadable
     fatal(DAEMON, str(e))
   except OSError as e:  # /dev/shm full or not ours: the frame ring cannot be made
     fatal(DAEMON, f"cannot create the frame ring in {SHM_DIR} ({e.strerror or e}); free space there or set DUALPILOT_SHM_DIR")
-  try:
-    replay.run()
-  except DriveError as e:  # the video turned out unreadable
-    fatal(DAEMON, str(e))
   return 0
 
 

@@ -24,7 +24,7 @@ class Ports:
 LOGGED = tuple(s for s, svc in SERVICES.items() if svc.logged)
 
 
-def camerad(lockstep: bool = False, logged_can: bool = False, answers: tuple[str, ...] = ()) -> Ports:
+def camerad(logged_can: bool = False, answers: tuple[str, ...] = ()) -> Ports:
   """`logged_can`: it also publishes the drive's logged CAN. `answers`: the model outputs it waits
   for (lockstep, or the paired schedule)."""
   return Ports(answers, ("roadCameraBuffer", "roadCameraState", "cameraReplayState", "liveCalibration",

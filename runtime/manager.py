@@ -474,10 +474,7 @@ class Manager:
       self.drive_started = time.monotonic()
     rc = self.drive_loop()
     if rc == 0 and not self.interrupted:  # a drain: the last frame's outputs travel through the stack
-      # lockstep: controlsd steps through the CAN after the last frame (and pandad sends); realtime:
-      # controlsd runs on its own 100 Hz, so the merger's last plan gone quiet is the end
-      service = "carState" if cfg.lockstep else "modelV2"
-      self.heard.wait_quiet(service, QUIET_S * cfg.slow, DRAIN_S * cfg.slow)
+      self.heard.wait_quiet(cfg.drained_by(), QUIET_S * cfg.slow, DRAIN_S * cfg.slow)
     self.publish_state()
     self.stop([m.cfg.name for m in self.procs if m.cfg.name != "loggerd"])
     self.stop(["loggerd"])  # last: it drains what everyone said (runtime/loggerd.py), then flushes

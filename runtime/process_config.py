@@ -109,6 +109,12 @@ class RunConfig:
     if self.deadline is None:
       self.deadline = self.drive_deadline() * factor
 
+  def drained_by(self) -> str:
+    """The service whose silence ends a drive's drain. In lockstep controlsd steps through the CAN
+    after the last frame (and pandad sends); realtime controlsd runs on its own 100 Hz, so the
+    merger's last plan gone quiet is the end."""
+    return "carState" if self.lockstep else "modelV2"
+
   def drive_deadline(self) -> float:
     """How long the drive may take before the run is stopped as stuck: realtime, its length at
     the replay speed with a margin; lockstep, 4 frames a second at least (the real OP-Deepdive
@@ -187,7 +193,7 @@ def model_outputs(c: RunConfig) -> tuple[str, ...]:
 
 
 def _camerad_ports(c: RunConfig) -> Ports:
-  return graph.camerad(c.lockstep, c.can_mode in ("log", "log_tx"),
+  return graph.camerad(c.can_mode in ("log", "log_tx"),
                        model_outputs(c) if c.lockstep or c.schedule == "paired" else ())
 
 
@@ -195,9 +201,10 @@ def _camerad(c: RunConfig) -> list[str]:
   a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file),
        "--readers", drive_readers(c, _camerad_ports(c).outputs), "--lockstep-timeout", str(c.lockstep_timeout),
        *_seconds(c), *_laps(c)]
-  a += ["--schedule", c.schedule, "--model-outputs", ",".join(model_outputs(c))]
-  if c.lockstep:  # frame N+1 goes once every model has answered frame N
-    a += ["--lockstep"]
+  # in lockstep frame N+1 goes once every model has answered frame N: every frame is offered
+  a += ["--schedule", "paper" if c.lockstep else c.schedule, "--model-outputs", ",".join(_camerad_ports(c).inputs)]
+  if c.lockstep:  # nor is the drive decoded ahead: it plays as fast as the models answer
+    a += ["--lockstep", "--decode-ahead-mb", "0"]
   if c.can_mode in ("log", "log_tx"):
     a += ["--can-from-log", c.car]
   return a
@@ -230,7 +237,8 @@ def _controlsd(c: RunConfig) -> list[str]:
 
 def _model(name: str) -> Callable[[RunConfig], list[str]]:
   def args(c: RunConfig) -> list[str]:
-    return ["--model", str(getattr(c, name)), "--threads", str(c.threads), "--model-ms", repr(c.model_ms.get(name, 0.0)),
+    budget = 0.0 if c.lockstep else c.model_ms.get(name, 0.0)  # lockstep stamps by the drive's clock: no device budget
+    return ["--model", str(getattr(c, name)), "--threads", str(c.threads), "--model-ms", repr(budget),
             "--budget-by", c.budget_by,
             *(["--lockstep-latency", repr(c.model_latency)] if c.lockstep else []), *(["--oracle"] if name in c.oracle else [])]
   return args

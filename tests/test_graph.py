@@ -67,7 +67,7 @@ def test_every_service_has_one_publisher_and_each_liveness_service_is_in_the_gra
 
 def test_a_drive_process_waits_for_every_reader_of_each_output_the_manager_included():
   cfg = RunConfig(Path(), Path(), lockstep=True, can_mode="log")
-  counts = graph.readers_arg(drive_readers(cfg, graph.camerad(True, True).outputs))
+  counts = graph.readers_arg(drive_readers(cfg, graph.camerad(True).outputs))
   # the models and loggerd read the frames; controlsd (lockstep), loggerd and the manager the announcements
   assert counts == {"roadCameraBuffer": 3, "roadCameraState": 3, "cameraReplayState": 1, "liveCalibration": 3, "can": 2}
   supercombo = dataclasses.replace(cfg, mode="supercombo")

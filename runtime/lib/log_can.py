@@ -36,16 +36,17 @@ class LogCan:
     for end, batch in batches(self.frames[lo:hi], start=t):
       yield end + offset, batch
 
-  def batches_until(self, t: float) -> Iterator[tuple[float, list[Frame]]]:
-    """(batch end time, frames) of every 10 ms batch that ends by drive time `t`."""
-    while True:
+  def peek(self) -> tuple[float, list[Frame]] | None:
+    """The next 10 ms batch (its end time, its frames), lap after lap; None after the last."""
+    while self._next is None:
+      self._next = next(self._batches, None)
       if self._next is None:
-        self._next = next(self._batches, None)
-        if self._next is None and self._lap + 1 < self.laps:  # the lap is over: the next one
-          self._lap += 1
-          self._batches = self._lap_batches(self.start)
-          continue
-      if self._next is None or self._next[0] > t:
-        return
-      yield self._next
-      self._next = None
+        if self._lap + 1 >= self.laps:
+          return None
+        self._lap += 1  # the lap is over: the next one
+        self._batches = self._lap_batches(self.start)
+    return self._next
+
+  def pop(self) -> None:
+    """Past the batch peek gave."""
+    self._next = None

@@ -66,7 +66,7 @@ def load_model(daemon: str, path: str, contract: Contract, threads: int, oracle:
 def apply_budget(daemon: str, model: ModelRunner, args: argparse.Namespace) -> float:
   """The device budget (--model-ms, realtime): by quota, this process's CPU capped so that the
   model's time here stretches to it; returns the s each run is padded to (by wait), else 0."""
-  if not args.model_ms or args.lockstep_latency is not None:  # lockstep stamps by the drive's clock
+  if not args.model_ms:
     return 0.0
   if args.budget_by == "wait":
     accelerator_priority(daemon, model.median_ms(), args.model_ms)
@@ -134,7 +134,7 @@ class FrameStep:
     declared = args.lockstep_latency
     self.latency_ns = None if declared is None else int(round(declared * 1e9))
     self.pad_s = apply_budget(daemon, model, args)  # each run takes at least this (a budget by wait)
-    self.budget_s = args.model_ms / 1e3 if declared is None else 0.0  # the device budget, however applied (reported)
+    self.budget_s = args.model_ms / 1e3  # the device budget, however applied (reported)
     self.vipc = VisionIpcClient("road")
     self.drops = FrameDrops()
     self.overwritten = self.malformed = 0  # malformed: the inputs' (the driver's count)

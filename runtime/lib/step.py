@@ -15,14 +15,18 @@ A step's deadline passes only in a step given no input. Live, the driver gives o
 deadline is past. In lockstep, only once the deadline has stood for the lockstep timeout on the
 wall clock: the input it waits for is not coming (its process died), so the drive goes on
 without it, at the deadline's drive time. So a later input that came first never ends a wait.
+
+Two kinds of step have drivers of their own: a ticked step (controlsd: live on a rate, in
+lockstep on an input), and a drive's source (camerad: in lockstep its deadlines pass at once, as
+soon as what it sent is answered), which ends when it is finished.
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from itertools import groupby
 from typing import Any, Protocol
 
@@ -82,16 +86,21 @@ def publish(pm: PubMaster, messages: Iterable[Message], stamp_ns: int = 0) -> No
     pm.send(service, msg)
 
 
-def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns) -> None:
-  while True:
+def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns,
+             finished: Callable[[], bool] = lambda: False) -> None:
+  while not finished():
     deadline = step.deadline_ns()
-    timeout_ms = IDLE_MS if deadline is None else min(IDLE_MS, max(0, math.ceil((deadline - clock()) / 1e6)))
-    events = inputs.receive(timeout_ms)
+    timeout_ms = IDLE_MS if deadline is None else min(IDLE_MS, max(0, (deadline - clock()) // 1_000_000))
+    events = inputs.receive(timeout_ms)  # whole ms, rounded down: the rest is slept below
     step.malformed = inputs.malformed
     if events:
       out = step.step(events, clock())
       publish(pm, out, clock())  # as they go out: a model's run is in its outputs' time
-    if (deadline := step.deadline_ns()) is not None and deadline <= (now := clock()):
+    if (deadline := step.deadline_ns()) is None:
+      continue
+    if 0 < (left := deadline - clock()) < 1_000_000:
+      time.sleep(left / 1e9)  # the sub-millisecond rest before the deadline (poll waits whole ms)
+    if deadline <= (now := clock()):
       out = step.step([], now)
       publish(pm, out, clock())
 
@@ -202,3 +211,65 @@ def drive_ticked(daemon: str, step: TickedStep, inputs: Inputs, pm: PubMaster, l
     run_lockstep_ticked(step, inputs, pm, timeout_s, daemon)
   else:
     run_live_ticked(step, inputs, pm, lead_s)
+
+
+class SourceStep(Step, Protocol):
+  """A drive's source (camerad): it steps at its own deadlines (a frame, a batch of logged CAN)
+  until it is `finished`. Live at each deadline on the monotonic clock; in lockstep at each
+  deadline's drive time at once, but only once nothing it is `waiting_for` (the answers to what
+  it sent) is missing, or the wait for them was given up."""
+  finished: bool
+
+  def waiting_for(self) -> list[str]: ...
+
+  def give_up(self) -> None: ...
+
+
+def run_lockstep_source(step: SourceStep, inputs: Inputs, pm: PubMaster, timeout_s: float, name: str) -> None:
+  def take(timeout_ms: int) -> None:
+    events = inputs.receive(timeout_ms)
+    step.malformed = inputs.malformed
+    for stamp, same_time in groupby(sorted(events, key=lambda e: e.logMonoTime), key=lambda e: e.logMonoTime):
+      publish(pm, step.step(list(same_time), stamp), stamp)
+
+  while not step.finished:
+    deadline = time.monotonic() + timeout_s
+    while missing := step.waiting_for():  # a handshake: what it sent is answered first
+      if time.monotonic() > deadline:
+        print(f"{name}: lockstep: no {', '.join(missing)} within {timeout_s} s", file=sys.stderr, flush=True)
+        step.give_up()
+        break
+      take(10)
+    if (t := step.deadline_ns()) is not None:
+      publish(pm, step.step([], t), t)
+
+
+def drive_source(daemon: str, step: SourceStep, inputs: Inputs, pm: PubMaster, lockstep: bool, timeout_s: float) -> None:
+  """A source's drivers: live on the monotonic clock, lockstep on the answers; both until it is finished."""
+  if lockstep:
+    run_lockstep_source(step, inputs, pm, timeout_s, daemon)
+  else:
+    run_live(step, inputs, pm, finished=lambda: step.finished)
+
+
+@dataclass(frozen=True)
+class DriveClock:
+  """A drive's time (s) on its source's step clock (ns). In lockstep the step clock is the drive's
+  own, so every stamp is drive time. Live it starts where the start handshake put the drive's
+  time `t0`, and runs at the replay's `speed`."""
+  t0: float
+  start_ns: int
+  speed: float
+  live: bool
+
+  def ns(self, t: float) -> int:
+    return self.start_ns + int((t - self.t0) / self.speed * 1e9) if self.live else int(round(t * 1e9))
+
+  def readout_ns(self, sof_ns: int) -> int | None:
+    """A frame's EOF: live the moment its copy into the ring completes (None: the ring's clock
+    says); on the drive's clock it ends as it starts (a fixed readout would shift every time alike)."""
+    return None if self.live else sof_ns
+
+
+def drive_clock(lockstep: bool, t0: float, start_ns: int, speed: float) -> DriveClock:
+  return DriveClock(t0, start_ns, speed, live=not lockstep)
