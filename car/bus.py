@@ -12,6 +12,7 @@ from typing import Any
 import can
 
 from car.bus_sockets import UDP_PORT, DatagramSender, RawFrame, SocketReader, socket_reader
+from common.can import CanFrame
 
 DEFAULT_CAN = "socketcan:vcan0"
 VCAN_HOWTO = "modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0"
@@ -41,10 +42,9 @@ def _iface_exists(name: str) -> bool:
     return False
 
 
-Received = tuple[int, bytes, int, int]  # address, data, panda bus, arrival (time.monotonic_ns)
-# a frame made ready for the wire: (address, data, panda bus) and what is sent (a python-can
-# Message, or on udp_multicast the datagram packed from it)
-Encoded = tuple[tuple[int, bytes, int], Any]
+# a frame made ready for the wire: the frame and what is sent (a python-can Message, or on
+# udp_multicast the datagram packed from it)
+Encoded = tuple[CanFrame, Any]
 
 
 def _wall_to_mono_ns() -> int:
@@ -64,7 +64,7 @@ class CanBus:
   shared: bool  # bus numbers ride in the channel field of one shared bus
   # python-can's udp_multicast hands a sender its own frames back (it cannot turn that off); a CAN
   # controller never receives what it sent, so those are recognised and dropped
-  own: dict = field(default_factory=dict)  # (address, data, bus) -> send times still expecting their echo
+  own: dict = field(default_factory=dict)  # a frame without its time -> send times still expecting their echo
   sends: int = 0
   reads: bool = True  # False: a sender that never reads (the CAN replay) expects no echoes
   readers: list[SocketReader | None] = field(init=False)  # bulk reads of each bus's socket
@@ -78,18 +78,20 @@ class CanBus:
     """How many panda buses it carries: one per socketcan channel; None on a shared bus (any)."""
     return None if self.shared else len(self.buses)
 
-  def encode(self, address: int, dat: bytes, bus: int) -> Encoded:
+  def encode(self, frame: CanFrame) -> Encoded:
     """The frame as it goes onto the wire. A sender that knows its frames ahead (the CAN replay)
     encodes them before the drive; `send` encodes as it sends."""
+    address, dat, bus, _ = frame
     if not self.shared and bus >= len(self.buses):
       raise BusError(f"{self.spec}: no channel for bus {bus} (it has {len(self.buses)}); name one per bus, "
                      f"e.g. socketcan:vcan0,vcan1,vcan2")
     msg = can.Message(arbitration_id=address, data=dat, is_extended_id=address > 0x7FF, channel=bus)
-    return (address, bytes(dat), bus), (self.datagrams.pack(msg) if self.datagrams is not None else msg)
+    return frame, (self.datagrams.pack(msg) if self.datagrams is not None else msg)
 
-  def send_encoded(self, frame: Encoded) -> None:
-    key, wire = frame
+  def send_encoded(self, encoded: Encoded) -> None:
+    frame, wire = encoded
     if self.shared and self.reads:  # the echo to expect (every reader sends and receives in one thread)
+      key = CanFrame(frame.address, bytes(frame.dat), frame.bus)
       now = time.monotonic()
       times = self.own.setdefault(key, deque())
       while times and now - times[0] > OWN_ECHO_S:  # a bus that seldom reads keeps none for long
@@ -102,12 +104,12 @@ class CanBus:
     if self.datagrams is not None:
       self.datagrams.send(wire)
     else:
-      (self.buses[0] if self.shared else self.buses[key[2]]).send(wire)
+      (self.buses[0] if self.shared else self.buses[frame.bus]).send(wire)
 
-  def send(self, address: int, dat: bytes, bus: int) -> None:
-    self.send_encoded(self.encode(address, dat, bus))
+  def send(self, frame: CanFrame) -> None:
+    self.send_encoded(self.encode(frame))
 
-  def _is_own(self, key: tuple[int, bytes, int], now: float) -> bool:
+  def _is_own(self, key: CanFrame, now: float) -> bool:
     times = self.own.get(key)
     if not times:
       return False
@@ -118,7 +120,7 @@ class CanBus:
       return True
     return False
 
-  def _received(self, frame: RawFrame, index: int, to_mono_ns: int, now: int) -> Received | None:
+  def _received(self, frame: RawFrame, index: int, to_mono_ns: int, now: int) -> CanFrame | None:
     """What bus `index` received; None when, on a shared bus, it is our own frame coming back.
     python-can has the kernel stamp each frame's receive time (SO_TIMESTAMPNS on socketcan and
     udp_multicast), on the wall clock: a reader that drains every 10 ms keeps each frame's own
@@ -128,20 +130,20 @@ class CanBus:
     bus = index
     if self.shared:
       bus = channel if channel is not None else 0
-      if self._is_own((address, dat, bus), now / 1e9):  # monotonic s, as the send times
+      if self._is_own(CanFrame(address, dat, bus), now / 1e9):  # monotonic s, as the send times
         return None
     arrival = stamp_ns + to_mono_ns if stamp_ns > 0 else now
-    return address, dat, bus, min(arrival, now)  # never ahead: the wall clock may step
+    return CanFrame(address, dat, bus, min(arrival, now))  # never ahead: the wall clock may step
 
-  def recv(self, timeout: float) -> Received | None:
-    """The next frame, or None."""
+  def recv(self, timeout: float) -> CanFrame | None:
+    """The next frame, arrived at its `t_ns` on the monotonic clock, or None."""
     share = timeout / len(self.buses)  # several socketcan channels: polled in turn
     for i, b in enumerate(self.buses):
       if (msg := b.recv(share)) is not None and (frame := _raw(msg)) is not None:
         return self._received(frame, i, _wall_to_mono_ns(), time.monotonic_ns())
     return None
 
-  def drain(self, limit: int) -> list[Received]:
+  def drain(self, limit: int) -> list[CanFrame]:
     """The frames already received, up to `limit` taken off each channel (a flood's rest waits in
     its socket buffer for the next call), without waiting; each with the time it arrived."""
     taken = [reader.read(limit) if reader is not None else _recv_now(b, limit)

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 from opendbc.can.packer import CANPacker
 from opendbc.can.parser import CANParser
 
-from car.interface import CanFrame, CarInterface
+from car.interface import CarInterface, can_data
+from common.can import CanFrame
 
 STEER_MESSAGE = "STEERING_LKA"
 STEER_SIGNAL = "STEER_TORQUE_CMD"
@@ -53,11 +54,12 @@ class SteerInjector:
     if not self.fault.active(t_s):
       return sends
     out = []
-    for address, dat, bus in sends:
-      if address == self.address and bus == 0:
-        self.parser.update([(nanos, [(address, dat, bus)])])
+    for f in sends:
+      if f.address == self.address and f.bus == 0:
+        self.parser.update([(nanos, can_data([f]))])
         values = {k: v for k, v in self.parser.vl[STEER_MESSAGE].items() if k != "CHECKSUM"}
         values[STEER_SIGNAL] = self.fault.torque
         _, dat, _ = self.packer.make_can_msg(STEER_MESSAGE, 0, values)
-      out.append((address, bytes(dat), bus))
+        f = f._replace(dat=bytes(dat))
+      out.append(f)
     return out

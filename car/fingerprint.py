@@ -23,8 +23,8 @@ from opendbc.car.car_helpers import can_fingerprint
 from opendbc.car.fingerprints import MIGRATION, all_legacy_fingerprint_cars
 from opendbc.car.values import PLATFORMS
 
-from car.interface import CarError
-from common.can import BATCH_S, batches
+from car.interface import CarError, can_data
+from common.can import BATCH_NS, CanFrame, batches
 
 MAX_BATCHES = 250  # can_fingerprint gives up after 200
 # comma2k19's cars by dongle id, only those checked here against their CAN (the example's RAV4)
@@ -34,16 +34,17 @@ MAX_ABSENT = 0.2  # of the platform's bus-0 CarState messages: its own CAN lacks
 CHECK_BATCHES = 200  # 2 s: the first second fingerprints the message set (car/interface.py)
 
 
-def can_data_batches(frames: Iterable[tuple[float, int, bytes, int]]) -> Iterator[list[CanData]]:
+def can_data_batches(frames: Iterable[CanFrame]) -> Iterator[list[CanData]]:
   """10 ms batches of what the car sent, as opendbc's can_fingerprint reads pandad's `can`."""
   for _, batch in batches(frames):
-    yield [CanData(a, d, b) for a, d, b in batch]
+    yield can_data(batch)
 
 
-def first_seconds(frames: Iterable[tuple[float, int, bytes, int]], seconds: float) -> list[tuple[float, int, bytes, int]]:
-  out: list[tuple[float, int, bytes, int]] = []
+def first_batches(frames: Iterable[CanFrame], count: int) -> list[CanFrame]:
+  """The frames of the log's first `count` batches."""
+  out: list[CanFrame] = []
   for f in frames:
-    if out and f[0] - out[0][0] >= seconds:
+    if out and f.t_ns - out[0].t_ns >= count * BATCH_NS:
       break
     out.append(f)
   return out
@@ -56,15 +57,15 @@ def dataset_car(path: str) -> str | None:
   return DATASET_DONGLES.get(match.group(1)) if match else None
 
 
-def carstate_fits(frames: list[tuple[float, int, bytes, int]], platform: str) -> bool:
+def carstate_fits(frames: list[CanFrame], platform: str) -> bool:
   """Whether the CAN is this platform's: its CarState parses valid from it, with at most
   MAX_ABSENT of the messages it reads on bus 0 never sent."""
   from car.interface import CarInterface
   car = CarInterface(platform)
   cs = None
   with contextlib.redirect_stderr(io.StringIO()):  # the parser's complaints about a wrong car
-    for k, (_, batch) in enumerate(batches((t, a, car.pad(a, d, b), b) for t, a, d, b in frames)):
-      cs = car.update(k * int(BATCH_S * 1e9) + 1, batch)
+    for k, (_, batch) in enumerate(batches(f._replace(dat=car.pad(f.address, f.dat, f.bus)) for f in frames)):
+      cs = car.update(k * BATCH_NS + 1, batch)
       if k >= CHECK_BATCHES:
         break
   wanted = sum(len(p.message_states) for p in car.ci.can_parsers.values() if p.bus == 0)
@@ -72,10 +73,10 @@ def carstate_fits(frames: list[tuple[float, int, bytes, int]], platform: str) ->
   return cs is not None and cs.canValid and wanted > 0 and absent <= MAX_ABSENT * wanted
 
 
-def identify(frames: Iterable[tuple[float, int, bytes, int]], source: str = "the drive") -> str:
+def identify(frames: Iterable[CanFrame], source: str = "the drive") -> str:
   """The platform the CAN fingerprints as; else the one a comma2k19 dongle id in `source` names,
   if the CAN is that platform's; else CarError with one line asking for --car."""
-  frames = first_seconds(frames, (MAX_BATCHES + 1) * BATCH_S)
+  frames = first_batches(frames, MAX_BATCHES + 1)
   it = iter(can_data_batches(frames))
   fed = 0
 

@@ -13,13 +13,14 @@ from opendbc.car import CanData, gen_empty_fingerprint, structs
 from opendbc.car.car_helpers import interfaces
 from opendbc.car.carlog import carlog
 
+from common.can import CanFrame
+
 # opendbc's parser warns about every message during the first second of a replay; LOGPRINT=INFO shows them
 carlog.setLevel(os.environ.get("LOGPRINT", "ERROR").upper())
 
 DEFAULT_CAR = "LEXUS_ES_TSS2"  # the paper's test car
 FINGERPRINT_S = 1.0  # s of traffic after which a message never seen is taken as absent from this car's bus
 
-CanFrame = tuple[int, bytes, int]  # address, data, bus
 CarControl = structs.CarControl    # what controlsd asks of the car, built once a step (opendbc's: cereal's fields)
 
 
@@ -58,7 +59,7 @@ class CarInterface:
   def update(self, nanos: int, frames: list[CanFrame]) -> structs.CarState:
     if self.first_nanos is None and frames:
       self.first_nanos = nanos
-    cs = self.ci.update([(nanos, [CanData(a, d, b) for a, d, b in frames])])
+    cs = self.ci.update([(nanos, can_data(frames))])
     if not self._fingerprinted and self.first_nanos is not None and nanos - self.first_nanos > FINGERPRINT_S * 1e9:
       self._mark_absent()
       cs = self.ci.update([(nanos, [])])  # re-judge validity without the absent messages
@@ -82,7 +83,12 @@ class CarInterface:
     """controlsd's CarControl (opendbc's, built once per step) -> the car controller's applied
     actuators and CAN frames."""
     actuators_out, sends = self.ci.apply(cc.as_reader(), nanos)
-    return actuators_out, [(int(a), bytes(d), int(b)) for a, d, b in sends]
+    return actuators_out, [CanFrame(int(a), bytes(d), int(b)) for a, d, b in sends]
+
+
+def can_data(frames: list[CanFrame]) -> list[CanData]:
+  """Frames as opendbc's parsers take them (its CanData has no time: the batch has one)."""
+  return [CanData(f.address, f.dat, f.bus) for f in frames]
 
 
 def fill_car_state(out, cs: structs.CarState) -> None:

@@ -6,12 +6,13 @@ quaternion w,x,y,z rotates device -> ECEF) and `processed_log/CAN/...`.
 """
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from common.can import ECHO_BUS, CanFrame
 from common.constants import T_IDXS
 from common.frames import DriveError, VideoFrame
 from common.video import decode_nv12, probe_video
@@ -64,6 +65,17 @@ class RawCan:
 
   def __len__(self) -> int:
     return len(self.t)
+
+  def frames(self, pad: Callable[[int, bytes, int], bytes] | None = None) -> list[CanFrame]:
+    """The columns as CanFrames in time order. `pad(address, dat, bus)` gives each frame the
+    length the log stripped; an echo is padded as the frame on its own bus was."""
+    order = np.argsort(self.t, kind="stable")
+    t_ns = np.round(self.t[order] * 1e9).astype(np.int64).tolist()
+    address, src = self.address[order].tolist(), self.src[order].tolist()
+    data = [bytes(d) for d in self.data[order]]
+    if pad is not None:
+      data = [pad(a, d, b % ECHO_BUS) for a, d, b in zip(address, data, src, strict=True)]
+    return [CanFrame(*f) for f in zip(address, data, src, t_ns, strict=True)]
 
 
 class Segment:
@@ -141,6 +153,10 @@ class Segment:
     if not (len(can.t) == len(can.address) == len(can.data) == len(can.src)):
       raise DriveError(f"{d}: t, address, data and src disagree in length")
     return can
+
+  def can_frames(self, pad: Callable[[int, bytes, int], bytes] | None = None) -> list[CanFrame]:
+    """raw_can's frames in time order (see RawCan.frames)."""
+    return self.raw_can().frames(pad)
 
   def decoded_can(self, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(t, value) of processed_log/CAN/<name> (`speed` in m/s, `steering_angle` in degrees)."""

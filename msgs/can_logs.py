@@ -1,4 +1,4 @@
-"""Logged CAN from any of the formats users have, as one stream of (t, address, data, bus).
+"""Logged CAN from any of the formats users have, as one stream of CanFrames on the log's clock.
 
 - a comma2k19 segment folder (processed_log/CAN/raw_can)
 - an openpilot rlog / qlog (`.bz2`, `.zst` or raw), or a route's segment folder holding one,
@@ -15,23 +15,13 @@ import re
 import struct
 import tempfile
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
+from common.can import CanFrame, seconds_ns
 from common.comma2k19 import DriveError, Segment
 from common.paths import log_segment_index, run_of_segment
 from msgs.cereal_can import can_frames
 from msgs.logreader import read_log, read_segment, route_log, segments
-
-
-@dataclass(frozen=True)
-class CanRecord:
-  t: float       # s, the log's own clock
-  address: int
-  data: bytes
-  bus: int
 
 
 def detect_format(path: Path) -> str:
@@ -59,7 +49,7 @@ def detect_format(path: Path) -> str:
   raise DriveError(f"{path}: unknown CAN log format (comma2k19 folder, rlog/qlog(.bz2|.zst), .log, .asc, .blf)")
 
 
-def read_can_log(path: str | Path, pad=None) -> Iterator[CanRecord]:
+def read_can_log(path: str | Path, pad=None) -> Iterator[CanFrame]:
   """Every frame of the log in time order. `pad(address, data, bus)` restores frame lengths where
   the log lost them (comma2k19 strips trailing zero bytes)."""
   path = Path(path)
@@ -77,28 +67,22 @@ def read_can_log(path: str | Path, pad=None) -> Iterator[CanRecord]:
     for ev in events:
       if ev.which() != "can":
         continue
-      for address, dat, bus in can_frames(ev.can):
-        yield CanRecord(ev.logMonoTime / 1e9, address, dat, bus)
+      yield from can_frames(ev.can, ev.logMonoTime)
   else:
     yield from _python_can(path)
 
 
-def _comma2k19(path: Path, pad) -> Iterator[CanRecord]:
-  can = Segment(path).raw_can()
-  order = np.argsort(can.t, kind="stable")
-  for k in order:
-    a, b = int(can.address[k]), int(can.src[k])
-    d = bytes(can.data[k])
-    yield CanRecord(float(can.t[k]), a, pad(a, d, b % 128) if pad else d, b)
+def _comma2k19(path: Path, pad) -> Iterator[CanFrame]:
+  yield from Segment(path).can_frames(pad)
 
 
-def _openpilot(path: Path) -> Iterator[CanRecord]:
+def _openpilot(path: Path) -> Iterator[CanFrame]:
   from opendbc.car.logreader import LogReader
 
-  def can_events(fn: str) -> list[tuple[int, list[tuple[int, bytes, int]]]]:
+  def can_events(fn: str) -> list[CanFrame]:
     # only_union_types: skip the events outside opendbc's 5-member union (every real rlog has them)
-    return [(e.logMonoTime, [(c.address, bytes(c.dat), c.src) for c in e.can])
-            for e in LogReader(fn, only_union_types=True) if e.which() == "can"]
+    return [CanFrame(c.address, bytes(c.dat), c.src, e.logMonoTime)
+            for e in LogReader(fn, only_union_types=True) if e.which() == "can" for c in e.can]
 
   try:
     if path.name.endswith(".bz2"):  # opendbc reads zstd and raw logs; bz2 (older routes) is unpacked first
@@ -111,12 +95,10 @@ def _openpilot(path: Path) -> Iterator[CanRecord]:
   except Exception as e:  # bz2's OSError, zstd's ZstdError, capnp's KjException: all mean "not an rlog"
     raise DriveError(f"{path}: not a readable openpilot rlog/qlog ({type(e).__name__}: "
                      f"{str(e).splitlines()[0][:120] if str(e) else 'no detail'})") from None
-  for mono, frames in sorted(events, key=lambda e: e[0]):
-    for a, d, b in frames:
-      yield CanRecord(mono / 1e9, a, d, b)
+  yield from sorted(events, key=lambda f: f.t_ns)  # stable: an event's frames keep their order
 
 
-def _python_can(path: Path) -> Iterator[CanRecord]:
+def _python_can(path: Path) -> Iterator[CanFrame]:
   import can
   from can.io.blf import BLFParseError
   if path.suffix.lower() == ".log":
@@ -126,7 +108,7 @@ def _python_can(path: Path) -> Iterator[CanRecord]:
     for msg in can.LogReader(str(path)):
       if msg.is_error_frame or msg.is_remote_frame:
         continue
-      yield CanRecord(msg.timestamp, msg.arbitration_id, bytes(msg.data), _bus_number(msg.channel, channels))
+      yield CanFrame(msg.arbitration_id, bytes(msg.data), _bus_number(msg.channel, channels), seconds_ns(msg.timestamp))
   except (ValueError, OSError, struct.error, can.CanError, BLFParseError) as e:
     detail = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
     raise DriveError(f"{path}: not a readable {path.suffix} CAN log ({detail})") from None

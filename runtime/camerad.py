@@ -221,7 +221,7 @@ class CameraStep:
       return None
     due = self.clock.ns(self.next[1]) if self.next is not None else self.end_ns()
     batch = self.log_can.peek() if self.log_can is not None else None
-    return due if batch is None else min(due, self.clock.ns(batch[0]))
+    return due if batch is None else min(due, self.clock.at_ns(batch[0]))
 
   def waiting_for(self) -> list[str]:
     if not self.sent or self.last_frame_id <= self.waived:
@@ -258,7 +258,7 @@ class CameraStep:
     """Logged CAN up to `until_ns`, one `can` every 10 ms of drive time (empty when nothing was
     logged), stamped on the drive's clock: its parsers judge timing by it."""
     out: list[Message] = []
-    while self.log_can is not None and (batch := self.log_can.peek()) is not None and (t := self.clock.ns(batch[0])) <= until_ns:
+    while self.log_can is not None and (batch := self.log_can.peek()) is not None and (t := self.clock.at_ns(batch[0])) <= until_ns:
       out.append(("can", can_event(batch[1], t)))
       self.log_can.pop()
     return out

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from car.bus import DEFAULT_CAN, BusError, CanBus, Encoded, open_bus
-from common.can import ECHO_BUS, REJECTED_BUS, is_echo
+from common.can import ECHO_BUS, REJECTED_BUS, CanFrame, is_echo, seconds_ns
 from common.comma2k19 import DriveError
 from msgs.can_logs import read_can_log
 from runtime.lib.daemon import daemon_setup, wait_for_start
@@ -48,15 +48,17 @@ def parse_bus_map(spec: str) -> dict[int, int] | None:
     raise ValueError(f"--bus-map {spec!r}: expected pairs like 0:0,1:1") from None
 
 
-def load_frames(source: Path, args: argparse.Namespace) -> list[tuple[float, int, bytes, int]]:
+def load_frames(source: Path, args: argparse.Namespace) -> list[CanFrame]:
   from car.interface import CarInterface
   car = CarInterface(args.car)
   bus_map = parse_bus_map(args.bus_map)
   frames = []
-  t0 = args.t0
+  t0 = None if args.t0 is None else seconds_ns(args.t0)
+  start = seconds_ns(args.start)
+  end = None if args.seconds is None else start + seconds_ns(args.seconds)
   for r in read_can_log(source, pad=lambda a, d, b: car.pad(a, d, b)):
-    t0 = r.t if t0 is None else t0
-    if r.t - t0 < args.start or (args.seconds is not None and r.t - t0 >= args.start + args.seconds):
+    t0 = r.t_ns if t0 is None else t0
+    if r.t_ns - t0 < start or (end is not None and r.t_ns - t0 >= end):
       continue
     bus = r.bus
     if is_echo(bus):
@@ -67,45 +69,42 @@ def load_frames(source: Path, args: argparse.Namespace) -> list[tuple[float, int
       if bus not in bus_map:
         continue
       bus = bus_map[bus]
-    frames.append((r.t, r.address, r.data, bus))
+    frames.append(r._replace(bus=bus))
   return frames
 
 
-def fit_channels(frames: list[tuple[float, int, bytes, int]], channels: int | None,
-                 args: argparse.Namespace) -> list[tuple[float, int, bytes, int]]:
+def fit_channels(frames: list[CanFrame], channels: int | None, args: argparse.Namespace) -> list[CanFrame]:
   """The stated default when the log has more buses than --can has channels: only the buses that
   have a channel are replayed (bus 0 alone onto one channel; mixing buses onto one channel
   would put e.g. the camera's and the car's copies of one address on the same wire)."""
   if channels is None:
     return frames
-  kept = [f for f in frames if f[3] < channels]
+  kept = [f for f in frames if f.bus < channels]
   if len(kept) < len(frames) and not args.quiet:
-    left = sorted({f[3] for f in frames if f[3] >= channels})
+    left = sorted({f.bus for f in frames if f.bus >= channels})
     print(f"can-replay: {args.can} has {channels} channel(s): {len(frames) - len(kept)} frames of bus "
           f"{', '.join(map(str, left))} left out; name a channel per bus (socketcan:vcan0,vcan1,...) or map them "
           f"with --bus-map (e.g. 0:0,1:0)", file=sys.stderr)
   return kept
 
 
-Timed = tuple[float, Encoded]  # a frame's log time (s) and the frame made ready for the wire
-
-
-def encode(bus: CanBus, frames: list[tuple[float, int, bytes, int]]) -> list[Timed]:
+def encode(bus: CanBus, frames: list[CanFrame]) -> list[Encoded]:
   """Every frame made ready for the wire before the drive (on udp_multicast, python-can's record
   packed once), so that during it a frame costs one send."""
-  return [(t, bus.encode(address, data, b)) for t, address, data, b in frames]
+  return [bus.encode(f) for f in frames]
 
 
-def replay(bus: CanBus, frames: list[Timed], speed: float, progress: bool,
-           t_log0: float | None = None, sync_start_ns: int = 0, skip_late: bool = False) -> int:
+def replay(bus: CanBus, frames: list[Encoded], speed: float, progress: bool,
+           t_log0_ns: int | None = None, sync_start_ns: int = 0, skip_late: bool = False) -> int:
   """Send every frame at its logged time / speed, against absolute deadlines (no drift);
   returns how many were sent."""
-  t_log0 = frames[0][0] if t_log0 is None else t_log0
+  t_log0_ns = frames[0][0].t_ns if t_log0_ns is None else t_log0_ns
   t_wall0 = sync_start_ns / 1e9 if sync_start_ns else time.monotonic()  # monotonic_ns()/1e9 == monotonic()
   last_report = t_wall0
   sent = 0
-  for i, (t, frame) in enumerate(frames):
-    delay = t_wall0 + (t - t_log0) / speed - time.monotonic()
+  for i, frame in enumerate(frames):
+    t = (frame[0].t_ns - t_log0_ns) / 1e9  # s into the log
+    delay = t_wall0 + t / speed - time.monotonic()
     if skip_late and delay < -LATE_S:
       continue
     if delay > 0.0005:
@@ -114,18 +113,19 @@ def replay(bus: CanBus, frames: list[Timed], speed: float, progress: bool,
     sent += 1
     if progress and time.monotonic() - last_report > 5.0:
       last_report = time.monotonic()
-      print(f"can-replay: {i + 1}/{len(frames)} frames, {t - t_log0:.1f} s of log", file=sys.stderr)
+      print(f"can-replay: {i + 1}/{len(frames)} frames, {t:.1f} s of log", file=sys.stderr)
   return sent
 
 
-def replay_laps(bus: CanBus, frames: list[Timed], args: argparse.Namespace) -> int:
+def replay_laps(bus: CanBus, frames: list[Encoded], args: argparse.Namespace) -> int:
   """--laps of the first --lap-seconds of the log, each lap a lap later on one schedule: the CAN
   of a looping drive stays where camerad's frames are, lap after lap."""
-  t_log0 = frames[0][0] if args.t0 is None else args.t0
-  lap = [f for f in frames if f[0] < t_log0 + args.start + args.lap_seconds]
+  t_log0 = frames[0][0].t_ns if args.t0 is None else seconds_ns(args.t0)
+  lap_ns = seconds_ns(args.lap_seconds)
+  lap = [f for f in frames if f[0].t_ns < t_log0 + seconds_ns(args.start) + lap_ns]
   start = wait_for_start(args.sync_file, "can_replay")
   for k in range(args.laps):
-    replay(bus, lap, args.speed, not args.quiet, t_log0 - k * args.lap_seconds, start, args.skip_late)
+    replay(bus, lap, args.speed, not args.quiet, t_log0 - k * lap_ns, start, args.skip_late)
   return 0
 
 
@@ -149,10 +149,10 @@ def run(args: argparse.Namespace) -> int:
       return replay_laps(bus, timed, args)
     while True:
       start = wait_for_start(args.sync_file, "can_replay")
-      n = replay(bus, timed, args.speed, not args.quiet, args.t0, start, args.skip_late)
+      n = replay(bus, timed, args.speed, not args.quiet, None if args.t0 is None else seconds_ns(args.t0), start, args.skip_late)
       args.sync_file = None  # a --loop starts again from now
       if not args.quiet:
-        print(f"can-replay: sent {n} frames ({frames[-1][0] - frames[0][0]:.1f} s of log) on {args.can}", file=sys.stderr)
+        print(f"can-replay: sent {n} frames ({(frames[-1].t_ns - frames[0].t_ns) / 1e9:.1f} s of log) on {args.can}", file=sys.stderr)
       if not args.loop:
         return 0
   except KeyboardInterrupt:

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from car.faults import SteerFault, SteerInjector
-from car.interface import DEFAULT_CAR, CanFrame, CarControl, CarError, CarInterface, fill_car_state
-from common.can import BATCH_S, is_echo
+from car.interface import DEFAULT_CAR, CarControl, CarError, CarInterface, fill_car_state
+from common.can import BATCH_NS, CanFrame, is_echo
 from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
-from msgs.cereal_can import can_frames
+from msgs.cereal_can import can_frames, fill_can
 from msgs.messaging import PubMaster, new_message
 from runtime import graph
 from runtime.lib.controls import (
@@ -46,7 +46,7 @@ from runtime.lib.controls import (
   lateral_delay,
   longitudinal_delay,
 )
-from runtime.lib.controls_msgs import fill_car_control, fill_controls_state, fill_selfdrive_state, fill_sendcan
+from runtime.lib.controls_msgs import fill_car_control, fill_controls_state, fill_selfdrive_state
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.step import Inputs, Message, drive_ticked
 
@@ -73,7 +73,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def car_frames(can) -> list[CanFrame]:
   """The car's own frames of a `can` event, the panda's echoes left out."""
-  return [f for f in can_frames(can) if not is_echo(f[2])]
+  return [f for f in can_frames(can) if not is_echo(f.bus)]
 
 
 @dataclass
@@ -82,7 +82,7 @@ class Step:
   cs: Any                # opendbc's CarState
   cc: Any                # opendbc's CarControl: what controlsd asked of the car
   actuators: Any         # opendbc's CarControl.Actuators, as the car's controller applied them
-  sends: list[tuple[int, bytes, int]]
+  sends: list[CanFrame]
   alerts: list[Alert]
   state: str
   trace: Any             # the controlsTrace message, filled but for its stamp and loop time
@@ -170,7 +170,7 @@ class Controlsd:
     times out."""
     if self.cs is not None:
       cs = self.cs
-    elif self.last_can_ns and now_ns - self.last_can_ns < 2 * BATCH_S * 1e9:
+    elif self.last_can_ns and now_ns - self.last_can_ns < 2 * BATCH_NS:
       cs = self.car.state
     else:
       cs = self.car.update(now_ns, [])
@@ -285,7 +285,7 @@ class Controlsd:
       return msg
 
     # the commands first, as openpilot's controlsd: sendcan goes out before the step's logs
-    sendcan = make("sendcan", lambda m: fill_sendcan(m, step.sends), len(step.sends), valid=valid)
+    sendcan = make("sendcan", lambda m: fill_can(m, step.sends), len(step.sends), valid=valid)
     step.trace.controlsTrace.sendcanMonoTime = sendcan.logMonoTime
     yield "sendcan", sendcan
     yield "carState", make("carState", lambda m: fill_car_state(m, step.cs), valid=valid)

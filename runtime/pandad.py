@@ -22,7 +22,7 @@ from typing import Any
 from car.bus import DEFAULT_CAN, BusError, CanBus, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from car.panda_safety import PandaSafety, SafetyBuildError
-from common.can import ECHO_BUS, REJECTED_BUS, Frame
+from common.can import ECHO_BUS, REJECTED_BUS, CanFrame
 from common.constants import LOCKSTEP_TIMEOUT
 from msgs.cereal_can import can_frames
 from msgs.messaging import PubMaster, new_message
@@ -40,7 +40,7 @@ DAEMON = "pandad"
 RX_PER_TICK = 1024
 READ_NS = 10_000_000  # boardd reads the panda's buffered CAN at 100 Hz
 STATES_EVERY = STATES_NS // READ_NS  # reads
-ARRIVAL = operator.itemgetter(3)  # of a received frame (address, dat, bus, when)
+ARRIVAL = operator.attrgetter("t_ns")  # a received frame's
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -73,7 +73,7 @@ class PandaStep:
     self.beats: deque = deque()
     self.sends: deque = deque()
     self.open_ns: int | None = None  # from the drive: the `can` whose commands are awaited
-    self.rx: list = []  # from the bus: the frames since the last read (address, dat, bus, when)
+    self.rx: list[CanFrame] = []  # from the bus: the frames since the last read, at their arrival
     self.next_read_ns, self.reads, self.next_state_ns = 0, 0, 0
 
   def deadline_ns(self) -> int | None:
@@ -101,9 +101,9 @@ class PandaStep:
         print(f"{DAEMON}: bus receive error: {e} (counted in pandaDebug.canRxErrs from now on)", file=sys.stderr)
     frames, self.rx = sorted(self.rx, key=ARRIVAL), []
     self.panda.receive(frames)
-    msg, times = can_event([f[:3] for f in frames]), new_message("canRecvTimes")
+    msg, times = can_event(frames), new_message("canRecvTimes")
     msg.logMonoTime = times.logMonoTime = 0  # one stamp, as they go out: it names the can event it times
-    times.canRecvTimes.recvMonoTime = list(map(ARRIVAL, frames))
+    times.canRecvTimes.recvMonoTime = [f.t_ns for f in frames]
     out: list[Message] = [("can", msg), ("canRecvTimes", times)]
     self.reads += 1
     if self.reads % STATES_EVERY == 0:
@@ -134,7 +134,7 @@ class PandaStep:
         return out
       ev = self.cans.popleft()
       t = self.open_ns = ev.logMonoTime
-      self.panda.receive([(*f, t) for f in can_frames(ev.can)])
+      self.panda.receive(can_frames(ev.can, t))
       self.panda.tick(t)
       if t >= self.next_state_ns:
         out += self.states(t)
@@ -160,15 +160,15 @@ class PandaStep:
       allowed, denied = self.panda.commands(self.sends.popleft(), now_ns)
       sent, refused = sent + self.send(allowed, echo), refused + len(denied)
       if echo:
-        self.rx += [(a, d, REJECTED_BUS + bus, now_ns) for a, d, bus in denied]  # as the panda returns them
+        self.rx += [f._replace(bus=REJECTED_BUS + f.bus, t_ns=now_ns) for f in denied]  # as the panda returns them
     return sent, refused
 
-  def send(self, frames: list[Frame], echo: bool) -> int:
+  def send(self, frames: list[CanFrame], echo: bool) -> int:
     """Onto the bus; how many went."""
     sent = 0
-    for address, dat, bus in frames:
+    for f in frames:
       try:
-        self.bus.send(address, dat, bus)
+        self.bus.send(f)
       except Exception as e:  # python-can raises CanError subclasses and OSError
         self.panda.send_errors += 1
         print(f"{DAEMON}: send failed: {e}", file=sys.stderr)
@@ -176,7 +176,7 @@ class PandaStep:
       self.panda.tx_count += 1
       sent += 1
       if echo:
-        self.rx.append((address, dat, ECHO_BUS + bus, self.bus_clock()))  # the panda's TX echo, when it went
+        self.rx.append(f._replace(bus=ECHO_BUS + f.bus, t_ns=self.bus_clock()))  # the panda's TX echo, when it went
     return sent
 
   def states(self, stamp: int) -> list[Message]:

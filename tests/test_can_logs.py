@@ -37,7 +37,7 @@ def _rlog_bytes():
 def test_openpilot_rlogs(tmp_path, name, pack):
   path = tmp_path / name
   path.write_bytes(pack(_rlog_bytes()))
-  got = [(round(r.t - 100, 3), r.address, r.data, r.bus) for r in read_can_log(path)]
+  got = [(round(r.t_ns / 1e9 - 100, 3), r.address, r.dat, r.bus) for r in read_can_log(path)]
   assert got == FRAMES
 
 
@@ -56,7 +56,7 @@ def _cereal_rlog_bytes() -> bytes:
 def test_a_real_rlog_of_any_content_gives_its_can_and_skips_the_rest(tmp_path):
   path = tmp_path / "rlog.zst"
   path.write_bytes(zstandard.ZstdCompressor().compress(_cereal_rlog_bytes()))
-  got = [(round(r.t - 100, 3), r.address, r.data, r.bus) for r in read_can_log(path)]
+  got = [(round(r.t_ns / 1e9 - 100, 3), r.address, r.dat, r.bus) for r in read_can_log(path)]
   assert got == FRAMES
   raw = tmp_path / "rlog"  # uncompressed, as in older routes
   raw.write_bytes(_cereal_rlog_bytes())
@@ -84,7 +84,7 @@ def test_a_route_folder_and_a_dualpilot_segment_file_are_told_apart_by_content(t
   segment = logger.path
   assert detect_format(tmp_path / "run") == "dualpilot" and detect_format(segment) == "dualpilot-segment"
   for path in (tmp_path / "run", segment):  # a segment passed directly gave 0 frames, silently
-    assert [(round(r.t - 100, 3), r.address, r.data, r.bus) for r in read_can_log(path)] == FRAMES
+    assert [(round(r.t_ns / 1e9 - 100, 3), r.address, r.dat, r.bus) for r in read_can_log(path)] == FRAMES
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc"])
@@ -94,9 +94,9 @@ def test_python_can_formats(tmp_path, suffix):
     for t, a, d, b in FRAMES:
       writer.on_message_received(can.Message(timestamp=1000 + t, arbitration_id=a, data=d, is_extended_id=False,
                                              channel=f"can{b}" if suffix == ".log" else b))
-  got = [(a, d, b) for r in read_can_log(path) for a, d, b in [(r.address, r.data, r.bus)]]
+  got = [(a, d, b) for r in read_can_log(path) for a, d, b in [(r.address, r.dat, r.bus)]]
   assert got == [(a, d, b) for _, a, d, b in FRAMES]
-  times = [r.t for r in read_can_log(path)]
+  times = [r.t_ns / 1e9 for r in read_can_log(path)]
   assert times[-1] - times[0] == pytest.approx(0.02, abs=1e-3)
 
 

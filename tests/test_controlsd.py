@@ -10,10 +10,11 @@ import pytest
 from opendbc.can.parser import CANParser
 
 from car.interface import CarInterface
-from common.can import batches
+from common.can import batches, seconds_ns
 from common.comma2k19 import Segment
 from common.constants import T_IDXS
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
+from runtime.lib.frame_out import can_event
 from runtime.lib.merge import plan_from_points
 from runtime.lib.parse_supercombo import fill_plan
 from tests.conftest import REPO
@@ -21,10 +22,8 @@ from tests.conftest import REPO
 
 def can_batches(seg, car, start_s=5.0):
   """The drive's CAN in 10 ms batches from start_s on, as pandad publishes it (common.can)."""
-  can = seg.raw_can()
-  frames = ((float(t), int(a), car.pad(int(a), bytes(d)), int(b)) for t, a, d, b in zip(can.t, can.address, can.data,
-                                                                                       can.src, strict=True))
-  return (batch for _, batch in batches(frames, start=float(can.t[0]) + start_s))
+  frames = seg.can_frames(car.pad)
+  return (batch for _, batch in batches(frames, start_ns=frames[0].t_ns + seconds_ns(start_s)))
 
 
 def test_real_can_gives_speed_and_steering_angle(example_segment):
@@ -88,10 +87,7 @@ class Feeder:
     t0, k = time.monotonic(), 0
     while not self.stop.is_set():
       frames = next(self.batches, [])
-      m = new_message("can", len(frames))
-      for f, (a, d, b) in zip(m.can, frames, strict=True):
-        f.address, f.dat, f.src = a, d, b
-      self.pm.send("can", m)
+      self.pm.send("can", can_event(frames))
       if k % 5 == 0 and (pts := self.plan_fn(time.monotonic() - t0)) is not None:
         msg = model_msg(k // 5, pts)
         msg.logMonoTime = time.monotonic_ns()  # when it goes out: building the plan is not controlsd's wait

@@ -546,6 +546,7 @@ def test_a_model_that_outputs_nan_publishes_invalid_finite_plans(tmp_path):
 def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive(synth_drive_10s):
   from car.interface import CarInterface
   from common.comma2k19 import Segment
+  from runtime.lib.frame_out import can_event
   from tests.test_controlsd import can_batches, model_msg, straight
   socks = {s: sub_sock(s) for s in ("controlsState", "selfdriveState", "controlsTrace")}
   p = subprocess.Popen([sys.executable, "-m", "runtime.controlsd", "--car", "TOYOTA_RAV4", "--engage"], cwd=REPO)
@@ -557,11 +558,7 @@ def test_controlsd_engaged_on_nan_plans_and_malformed_can_alerts_and_stays_alive
     t0 = time.monotonic()
     for k in range(400):  # 4 s: a good plan for 2 s (the first is initialisation), then NaN plans; real CAN with
       # malformed frames between
-      frames = next(batches)
-      m = new_message("can", len(frames))
-      for f, (a, d, b) in zip(m.can, frames, strict=True):
-        f.address, f.dat, f.src = a, d, b
-      pm.send("can", m)
+      pm.send("can", can_event(next(batches)))
       if k % 10 == 5:
         pm.send("can", oversized("can") if k % 20 == 5 else out_of_bounds("can"))
       if k % 5 == 0:
@@ -690,15 +687,17 @@ def test_a_two_bus_log_onto_one_channel_replays_bus_0_and_says_so(capsys):
   import can
 
   from car.bus import BusError, CanBus
+  from common.can import CanFrame
   from tools.can_replay import fit_channels
-  frames = [(0.0, 0x100, b"\x01", 0), (0.01, 0x200, b"\x02", 1), (0.02, 0x300, b"\x03", 2), (0.03, 0x101, b"\x04", 0)]
+  frames = [CanFrame(0x100, b"\x01", 0, 0), CanFrame(0x200, b"\x02", 1, 10_000_000), CanFrame(0x300, b"\x03", 2, 20_000_000),
+            CanFrame(0x101, b"\x04", 0, 30_000_000)]
   one = CanBus("socketcan:vcan0", [can.Bus(interface="virtual", channel="fit0")], shared=False)
   try:
     kept = fit_channels(frames, one.channels, argparse.Namespace(can=one.spec, quiet=False))
     assert kept == [frames[0], frames[3]]
     assert "2 frames of bus 1, 2 left out" in capsys.readouterr().err
     with pytest.raises(BusError, match="no channel for bus 1"):
-      one.send(0x200, b"\x02", 1)
+      one.send(CanFrame(0x200, b"\x02", 1))
   finally:
     one.close()
   assert fit_channels(frames, None, argparse.Namespace(can="udp_multicast:x", quiet=False)) == frames

@@ -10,12 +10,13 @@ from opendbc.car.gm.values import CAR
 
 from car.fingerprint import identify
 from car.interface import CarError
+from common.can import CanFrame
 from tests.conftest import REPO
 
 
-def traffic(fingerprint: dict[int, int], seconds: float = 1.5) -> list[tuple[float, int, bytes, int]]:
+def traffic(fingerprint: dict[int, int], seconds: float = 1.5) -> list[CanFrame]:
   """Every message of a fingerprint at 100 Hz on bus 0, as a car would send it."""
-  return [(k * 0.01, a, b"\0" * n, 0) for k in range(int(seconds * 100)) for a, n in sorted(fingerprint.items())]
+  return [CanFrame(a, b"\0" * n, 0, k * 10_000_000) for k in range(int(seconds * 100)) for a, n in sorted(fingerprint.items())]
 
 
 def test_can_built_from_a_platforms_fingerprint_is_that_platform():
@@ -43,9 +44,9 @@ def test_a_drive_without_a_car_file_is_never_run_as_a_default_car(tmp_path, synt
   assert r.returncode == 1 and len(lines) == 1 and "name the car with --car" in lines[0] and "Traceback" not in r.stderr
 
 
-def frames_of(segment) -> list[tuple[float, int, bytes, int]]:
+def frames_of(segment) -> list[CanFrame]:
   from msgs.can_logs import read_can_log
-  return [(r.t, r.address, r.data, r.bus) for r in read_can_log(segment)]
+  return list(read_can_log(segment))
 
 
 def test_the_example_segment_without_a_car_file_is_the_rav4(example_segment, tmp_path):

@@ -17,6 +17,7 @@ from opendbc.can.packer import CANPacker
 
 from car.bus import socketcan_supported
 from car.interface import CarInterface
+from common.can import CanFrame
 from msgs.can_logs import read_can_log
 from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
 from tests.conftest import REPO, in_netns
@@ -80,14 +81,14 @@ def test_can_replay_of_real_can_through_pandad_in_order_and_on_time(netns, examp
   from car.interface import CarInterface
   car = CarInterface("TOYOTA_RAV4")
   logged = [x for x in read_can_log(example_segment, pad=car.pad) if x.bus < 128]
-  t0 = logged[0].t
-  window = [x for x in logged if 10 <= x.t - t0 < 14]
+  t0 = logged[0].t_ns / 1e9
+  window = [x for x in logged if 10 <= x.t_ns / 1e9 - t0 < 14]
   assert len(window) > 5000
-  assert [(a, d, b) for a, d, b, _ in got] == [(x.address, x.data, x.bus) for x in window]  # every frame, in order
+  assert [(a, d, b) for a, d, b, _ in got] == [(x.address, x.dat, x.bus) for x in window]  # every frame, in order
   # spaced as logged: each frame's arrival against its log time, after the constant offset. 95% within
   # 5 ms; all within 50 ms, since this VM's CPU steal can stall a sender for 10-20 ms now and then
   # (a replay at the wrong speed or batched by 100 ms fails both by far)
-  offset = (np.array([t for *_, t in got]) / 1e9) - np.array([x.t for x in window])
+  offset = (np.array([t for *_, t in got]) - np.array([x.t_ns for x in window])) / 1e9
   dev = np.abs(offset - np.median(offset))
   assert np.percentile(dev, 95) <= 0.005 and dev.max() <= 0.050, (np.percentile(dev, 95), dev.max())
 
@@ -219,13 +220,14 @@ def test_damaged_pcm_cruise_through_pandad_never_engages(netns, tmp_path):
     lines = []
     t0 = None
     for r in read_can_log(DEFAULT_DRIVE, pad=car.pad):
-      t0 = r.t if t0 is None else t0
-      if r.bus >= 128 or not 8.0 <= r.t - t0 < 12.0:
+      t = r.t_ns / 1e9
+      t0 = t if t0 is None else t0
+      if r.bus >= 128 or not 8.0 <= t - t0 < 12.0:
         continue
-      d = r.data
+      d = r.dat
       if r.address == 0x1D2:
         d = d[:-1] + bytes([d[-1] ^ 0x5A]) if damage == "checksum" else d[:1]
-      lines.append(f"({r.t:.6f}) can{r.bus} {r.address:03X}#{d.hex().upper()}")
+      lines.append(f"({t:.6f}) can{r.bus} {r.address:03X}#{d.hex().upper()}")
     log.write_text("\n".join(lines) + "\n")
     p = pandad(netns)
     states = PandaSocks()
@@ -437,11 +439,12 @@ def test_shared_bus_drops_a_senders_own_frames_only(netns, tmp_path):
   code = """
 import time
 from car.bus import open_bus
+from common.can import CanFrame
 a, b = open_bus("udp_multicast:239.74.163.2"), open_bus("udp_multicast:239.74.163.2")
 time.sleep(0.2)
-a.send(0x412, b"\\x01" * 8, 0)
-a.send(0x412, b"\\x01" * 8, 0)
-b.send(0x412, b"\\x01" * 8, 0)
+a.send(CanFrame(0x412, b"\\x01" * 8, 0))
+a.send(CanFrame(0x412, b"\\x01" * 8, 0))
+b.send(CanFrame(0x412, b"\\x01" * 8, 0))
 got = []
 t_end = time.monotonic() + 1.0
 while time.monotonic() < t_end:
@@ -463,11 +466,12 @@ def test_a_frame_encoded_ahead_reaches_python_can_as_its_own_send(netns):
   code = """
 import time, can
 from car.bus import open_bus
+from common.can import CanFrame
 listener = can.Bus(interface="udp_multicast", channel="239.74.163.2")
 ours = open_bus("udp_multicast:239.74.163.2", reads=False)
 plain = can.Bus(interface="udp_multicast", channel="239.74.163.2")
 time.sleep(0.2)
-ours.send_encoded(ours.encode(0x2E4, bytes(range(8)), 1))
+ours.send_encoded(ours.encode(CanFrame(0x2E4, bytes(range(8)), 1)))
 plain.send(can.Message(arbitration_id=0x2E4, data=bytes(range(8)), is_extended_id=False, channel=1))
 got = []
 t_end = time.monotonic() + 2.0
@@ -493,25 +497,26 @@ def test_a_drained_frame_keeps_the_time_it_arrived(netns):
   code = """
 import time
 from car.bus import open_bus
+from common.can import CanFrame
 a, b = open_bus("udp_multicast:239.74.163.2"), open_bus("udp_multicast:239.74.163.2")
 # the kernel turns receive timestamps on a moment after a socket asks for them (deferred work;
 # until then a frame is stamped when read): a handshake until a probe read 50 ms late keeps its time
 deadline = time.monotonic() + 10
 while time.monotonic() < deadline:
-  b.send(0x7FF, b"", 0)
+  b.send(CanFrame(0x7FF, b"", 0))
   time.sleep(0.05)
   probes = a.drain(1024)
-  if probes and time.monotonic_ns() - probes[-1][3] > 40e6:
+  if probes and time.monotonic_ns() - probes[-1].t_ns > 40e6:
     break
 sent = []
 for i in range(2):
   sent.append(time.monotonic_ns())
-  b.send(0x100 + i, bytes([i]), 0)
+  b.send(CanFrame(0x100 + i, bytes([i]), 0))
   time.sleep(0.06)  # the gap under test
 got, deadline = [], time.monotonic() + 2
 while len(got) < 2 and time.monotonic() < deadline:
   got += a.drain(1024)
-print([(f[0], (f[3] - t) / 1e9) for f, t in zip(got, sent)])
+print([(f.address, (f.t_ns - t) / 1e9) for f, t in zip(got, sent)])
 a.close(); b.close()
 """
   r = subprocess.run(in_netns(netns, sys.executable, "-c", code), cwd=REPO, capture_output=True, text=True, timeout=60)
@@ -540,7 +545,7 @@ def test_a_drain_takes_at_most_its_limit_and_leaves_the_rest_for_the_next():
     sender.shutdown()
     bus.close()
   assert (len(first), len(rest), after) == (1024, 476, [])
-  assert [int.from_bytes(d, "big") for _, d, _, _ in first + rest] == list(range(1500))
+  assert [int.from_bytes(f.dat, "big") for f in first + rest] == list(range(1500))
 
 
 def test_a_bulk_drain_of_udp_multicast_reads_what_python_can_reads(netns):
@@ -551,11 +556,12 @@ def test_a_bulk_drain_of_udp_multicast_reads_what_python_can_reads(netns):
 import time
 import can
 from car.bus import open_bus
+from common.can import CanFrame
 a, b, ref = (open_bus("udp_multicast:239.74.163.2") for _ in range(3))
 time.sleep(0.2)
 sent = [(0x100 + i, bytes([i % 256]) * (i % 9), i % 3) for i in range(150)] + [(0x18DAF110, b"\\x02\\x10", 1)]
 for address, dat, bus in sent:
-  b.send(address, dat, bus)
+  b.send(CanFrame(address, dat, bus))
 b.buses[0].send(can.Message(arbitration_id=0x123, is_error_frame=True, channel=0))
 time.sleep(0.2)
 first, rest, after = a.drain(100), a.drain(100), a.drain(100)
@@ -601,16 +607,16 @@ def test_a_sender_that_never_reads_keeps_no_echo_longer_than_an_echo_takes(monke
   try:
     t_end = time.monotonic() + 0.4
     while time.monotonic() < t_end:
-      bus.send(0x2E4, b"\x00" * 8, 0)
+      bus.send(CanFrame(0x2E4, b"\x00" * 8, 0))
       time.sleep(0.005)
-    kept = bus.own[(0x2E4, b"\x00" * 8, 0)]
+    kept = bus.own[CanFrame(0x2E4, b"\x00" * 8, 0)]
     assert 0 < len(kept) <= 0.05 / 0.005 + 2  # the last 50 ms of sends, not all 80
   finally:
     bus.close()
   sender = car.bus.open_bus(f"virtual:echo{os.getpid()}", reads=False)  # as the CAN replay opens it
   try:
     for _ in range(10):
-      sender.send(0x2E4, b"\x00" * 8, 0)
+      sender.send(CanFrame(0x2E4, b"\x00" * 8, 0))
     assert sender.own == {}  # nothing to forget: it expects no echo at all
   finally:
     sender.close()

@@ -30,7 +30,7 @@ def make_route(folder: Path, drive: Path, fingerprint: str | None = "TOYOTA RAV4
   folder.mkdir(parents=True)
   car = CarInterface("TOYOTA_RAV4")
   seg = Segment(drive)
-  can = [(r.t, r.address, car.pad(r.address, r.data, r.bus % 128).hex(), r.bus) for r in read_can_log(drive)]
+  can = [(r.t_ns / 1e9, r.address, r.dat.hex(), r.bus) for r in read_can_log(drive, pad=car.pad)]
   spec = {"frame_times": seg.frame_times.tolist(), "can": can, "fingerprint": fingerprint, "rpy": RPY, "plan_y": PLAN_Y,
           "qcamera": video == "qcamera"}
   (folder / "spec.json").write_text(json.dumps(spec))

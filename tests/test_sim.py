@@ -13,6 +13,7 @@ import pytest
 
 from car.faults import SteerFault
 from car.interface import CarInterface
+from common.can import CanFrame
 from common.comma2k19 import Segment
 from common.constants import T_IDXS, X_IDXS
 from msgs.logreader import read_log
@@ -78,10 +79,10 @@ def test_the_simulated_cars_can_reads_as_that_car_and_its_commands_come_back():
   assert cs.steeringTorqueEps == pytest.approx(0.3 * 1500, rel=0.01)  # what the panda measures the command against
   from opendbc.can.packer import CANPacker
   lka = CANPacker(can.dbc).make_can_msg("STEERING_LKA", 0, {"STEER_TORQUE_CMD": 600, "STEER_REQUEST": 1, "SET_ME_1": 1})
-  cmd = can.read_commands(int(4e9), [(lka[0], bytes(lka[1]), 0)])
+  cmd = can.read_commands(int(4e9), [CanFrame(lka[0], bytes(lka[1]), 0)])
   assert cmd.requested and cmd.torque == pytest.approx(0.4) and cmd.accel is None
   acc = CANPacker(can.dbc).make_can_msg("ACC_CONTROL", 0, {"ACCEL_CMD": 1.0})
-  cmd = can.read_commands(int(4.01e9), [(acc[0], bytes(acc[1]), 0)])
+  cmd = can.read_commands(int(4.01e9), [CanFrame(acc[0], bytes(acc[1]), 0)])
   assert cmd.accel == pytest.approx(1.0) and cmd.torque is None
   for _ in range(300):  # 3 s of +1 m/s^2 through the powertrain's lag
     v.step(None, cmd.accel)

@@ -113,10 +113,10 @@ def test_every_format_replays_onto_vcan0_and_vcan1_complete_and_in_order(tmp_pat
     assert r.returncode == 0, (name, r.stderr)
     got = dump.frames()
     records = list(read_can_log(source, pad=lambda a, d, b: car.pad(a, d, b)))
-    t0 = records[0].t
+    t0 = records[0].t_ns / 1e9
     if extra:
-      records = [x for x in records if 10 <= x.t - t0 < 11]
-    want = [(f"vcan{x.bus}", x.address, x.data) for x in records if x.bus < 2]  # echoes (128+) are not replayed
+      records = [x for x in records if 10 <= x.t_ns / 1e9 - t0 < 11]
+    want = [(f"vcan{x.bus}", x.address, x.dat) for x in records if x.bus < 2]  # echoes (128+) are not replayed
     for iface in ("vcan0", "vcan1"):
       g, w = [x for x in got if x[0] == iface], [x for x in want if x[0] == iface]
       first = next((i for i, (a, b) in enumerate(zip(g, w, strict=False)) if a != b), min(len(g), len(w)))

@@ -127,7 +127,7 @@ def auto_car(seg: Segment | Route, drive: Path) -> str:
     return DEFAULT_CAR
   from car.fingerprint import identify
   from msgs.can_logs import read_can_log
-  return identify(((r.t, r.address, r.data, r.bus) for r in read_can_log(drive)), str(drive))
+  return identify(read_can_log(drive), str(drive))
 
 
 def choose_can(cfg: RunConfig, spec: str, seg_has_can: bool) -> tuple[str | None, str]:

@@ -80,7 +80,7 @@ def copy_can(src: Path, out: Path, t_end: float) -> None:
     from car.interface import CarError
     from msgs.can_logs import read_can_log
     with contextlib.suppress(CarError):
-      (out / "CAR").write_text(identify(((r.t, r.address, r.data, r.bus) for r in read_can_log(src)), str(src)) + "\n")
+      (out / "CAR").write_text(identify(read_can_log(src), str(src)) + "\n")
 
 
 _worker: tuple[Segment, RoadRenderer, np.ndarray] | None = None

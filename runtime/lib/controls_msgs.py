@@ -30,8 +30,3 @@ def fill_selfdrive_state(sd: Any, state: str, cc: Any, alerts: list[Alert]) -> N
   if alerts:
     top = max(alerts, key=lambda al: (al.status == "critical", al.disengage))
     sd.alertText1, sd.alertText2, sd.alertType, sd.alertStatus = top.text1, top.text2, top.name, top.status
-
-
-def fill_sendcan(sendcan: Any, frames: list[tuple[int, bytes, int]]) -> None:
-  for f, (addr, dat, bus) in zip(sendcan, frames, strict=True):
-    f.address, f.dat, f.src = addr, dat, bus

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import time
 
-from common.can import Frame
+from common.can import CanFrame
+from msgs.cereal_can import fill_can
 from msgs.messaging import SubMaster, new_message
 from runtime.lib.camera import FULL_H, FULL_W
 
@@ -30,12 +31,11 @@ def frame_buffer(fid: int, eof: int, drive_time: float, idx: int, seq: int, stam
   return msg
 
 
-def can_event(frames: list[Frame], stamp: int | None = None):
+def can_event(frames: list[CanFrame], stamp: int | None = None):
   msg = new_message("can", len(frames))
   if stamp is not None:
     msg.logMonoTime = stamp
-  for f, (address, dat, bus) in zip(msg.can, frames, strict=True):
-    f.address, f.dat, f.src = address, dat, bus
+  fill_can(msg.can, frames)
   return msg
 
 

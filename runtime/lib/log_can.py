@@ -8,36 +8,37 @@ from collections.abc import Iterator
 import numpy as np
 
 from car.interface import CarInterface
-from common.can import Frame, batches
+from common.can import CanFrame, batches, seconds_ns
 from common.comma2k19 import Segment
+
+Batch = tuple[int, list[CanFrame]]  # its end on the drive's clock (ns), its frames
 
 
 class LogCan:
   def __init__(self, seg: Segment, car: str, start: float, lap_s: float, laps: int = 1):
-    """The CAN of the span that starts at drive time `start`; each of its `laps` is `lap_s` long."""
-    can = seg.raw_can()
-    iface = CarInterface(car)
-    self.t = can.t
-    self.frames = [(float(t), int(a), iface.pad(int(a), bytes(d), int(b)), int(b))
-                   for t, a, d, b in zip(can.t, can.address, can.data, can.src, strict=True)]
-    self.start, self.lap_s, self.laps = start, lap_s, laps
+    """The CAN of the span that starts at drive time `start` (s); each of its `laps` is `lap_s` long."""
+    self.frames = seg.can_frames(CarInterface(car).pad)
+    self.t_ns = np.array([f.t_ns for f in self.frames], np.int64)
+    self.start, self.lap_ns, self.laps = seconds_ns(start), seconds_ns(lap_s), laps
     self.seek(start)
 
   def seek(self, t: float) -> None:
-    """Batches from drive time t on (in whichever lap t falls)."""
-    self._lap = max(0, min(self.laps - 1, int((t - self.start) // self.lap_s)))
-    self._batches = self._lap_batches(t - self._lap * self.lap_s)
-    self._next: tuple[float, list[Frame]] | None = None
+    """Batches from drive time t (s) on (in whichever lap t falls)."""
+    t_ns = seconds_ns(t)
+    self._lap = max(0, min(self.laps - 1, (t_ns - self.start) // self.lap_ns))
+    self._batches = self._lap_batches(t_ns - self._lap * self.lap_ns)
+    self._next: Batch | None = None
 
-  def _lap_batches(self, t: float) -> Iterator[tuple[float, list[Frame]]]:
-    """This lap's batches from its time t (on the span's clock) to the lap's end, on the drive's clock."""
-    offset = self._lap * self.lap_s
-    lo, hi = np.searchsorted(self.t, [t, self.start + self.lap_s]) if self.laps > 1 else (np.searchsorted(self.t, t), None)
-    for end, batch in batches(self.frames[lo:hi], start=t):
+  def _lap_batches(self, t_ns: int) -> Iterator[Batch]:
+    """This lap's batches from its time t_ns (on the span's clock) to the lap's end, on the drive's clock."""
+    offset = self._lap * self.lap_ns
+    lo = int(np.searchsorted(self.t_ns, t_ns))
+    hi = int(np.searchsorted(self.t_ns, self.start + self.lap_ns)) if self.laps > 1 else None
+    for end, batch in batches(self.frames[lo:hi], start_ns=t_ns):
       yield end + offset, batch
 
-  def peek(self) -> tuple[float, list[Frame]] | None:
-    """The next 10 ms batch (its end time, its frames), lap after lap; None after the last."""
+  def peek(self) -> Batch | None:
+    """The next 10 ms batch, lap after lap; None after the last."""
     while self._next is None:
       self._next = next(self._batches, None)
       if self._next is None:

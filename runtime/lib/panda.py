@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from car.panda_safety import PandaSafety, sendcan_fresh
-from common.can import Frame, is_echo
+from common.can import CanFrame, is_echo
 from msgs.cereal_can import can_frames
 from msgs.schema import car
 
@@ -21,10 +21,10 @@ class Panda:
     self.rx_count = self.tx_count = self.send_errors = self.rx_errors = self.stale = self.malformed = 0
     self.next_tick_ns: int | None = None
 
-  def receive(self, frames: list[tuple[int, bytes, int, int]]) -> None:
-    """Frames read off the bus, (address, dat, bus, when): the safety's RX hook, as the panda, on
-    each frame's arrival; the panda's own echoes (bus 128 + n) are not the car's."""
-    car = [(address, dat, bus, t_ns / 1e9) for address, dat, bus, t_ns in frames if not is_echo(bus)]
+  def receive(self, frames: list[CanFrame]) -> None:
+    """Frames read off the bus: the safety's RX hook, as the panda, on each frame's arrival
+    (`t_ns`); the panda's own echoes (bus 128 + n) are not the car's."""
+    car = [(f.address, f.dat, f.bus, f.t_ns / 1e9) for f in frames if not is_echo(f.bus)]
     self.safety.rx_batch(car)
     self.rx_count += len(car)
 
@@ -33,7 +33,7 @@ class Panda:
     self.safety.heartbeat(enabled)
     self.safety.restore_mode()  # the host sets the car's mode again after a lost heartbeat
 
-  def commands(self, sendcan: Any, now_ns: int) -> tuple[list[Frame], list[Frame]]:
+  def commands(self, sendcan: Any, now_ns: int) -> tuple[list[CanFrame], list[CanFrame]]:
     """The frames of one sendcan event that may go out now (fresh, and allowed by the TX hook),
     and those the TX hook refused."""
     self.safety.set_timer(now_ns / 1e9)
@@ -42,7 +42,7 @@ class Panda:
       return [], []
     allowed, refused = [], []
     for frame in can_frames(sendcan.sendcan):
-      (allowed if self.safety.tx(*frame) else refused).append(frame)
+      (allowed if self.safety.tx(frame.address, frame.dat, frame.bus) else refused).append(frame)
     return allowed, refused
 
   def tick(self, now_ns: int) -> None:

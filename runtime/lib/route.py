@@ -8,7 +8,7 @@ The rlog's clock (logMonoTime, the frames' timestamps) is the drive's clock here
 """
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,7 +16,8 @@ import av
 import cv2
 import numpy as np
 
-from common.comma2k19 import DriveError, RawCan, Segment, VideoFrame
+from common.can import ECHO_BUS, CanFrame
+from common.comma2k19 import DriveError, Segment, VideoFrame
 from common.video import decode_nv12, probe_video
 from msgs.cereal_can import can_frames
 from msgs.logreader import read_log, route_log
@@ -39,7 +40,7 @@ class RouteLog:
   frames: dict[int, tuple[int, int]] = field(default_factory=dict)      # fcamera index -> (camera frameId, SOF ns)
   qframes: dict[int, tuple[int, int]] = field(default_factory=dict)     # qcamera index -> (camera frameId, SOF ns)
   camera_states: list[tuple[int, int]] = field(default_factory=list)     # (frameId, SOF ns) of roadCameraState
-  can: list[tuple[float, int, bytes, int]] = field(default_factory=list)
+  can: list[CanFrame] = field(default_factory=list)                      # at their events' logMonoTime
   fingerprint: str | None = None
   calibrations: list[Calibration] = field(default_factory=list)
   plans: dict[int, np.ndarray] = field(default_factory=dict)             # camera frameId -> (33, 3) modelV2 position
@@ -58,7 +59,7 @@ def read_route_log(path: Path) -> RouteLog:
     elif which == "roadCameraState":
       out.camera_states.append((ev.roadCameraState.frameId, ev.roadCameraState.timestampSof))
     elif which == "can":
-      out.can += [(ev.logMonoTime / 1e9, *f) for f in can_frames(ev.can)]
+      out.can += can_frames(ev.can, ev.logMonoTime)
     elif which == "carParams":
       out.fingerprint = ev.carParams.carFingerprint or out.fingerprint
     elif which == "liveCalibration":
@@ -106,10 +107,10 @@ class Route:
   def has_can(self) -> bool:
     return bool(self.log.can)
 
-  def raw_can(self) -> RawCan:
-    can = sorted(self.log.can, key=lambda f: f[0])
-    return RawCan(np.array([f[0] for f in can], np.float64), np.array([f[1] for f in can], np.int64),
-                  np.array([f[2] for f in can], "S64"), np.array([f[3] for f in can], np.int64))
+  def can_frames(self, pad: Callable[[int, bytes, int], bytes] | None = None) -> list[CanFrame]:
+    """The logged CAN in time order, as Segment.can_frames gives it."""
+    can = sorted(self.log.can, key=lambda f: f.t_ns)
+    return can if pad is None else [f._replace(dat=pad(f.address, f.dat, f.bus % ECHO_BUS)) for f in can]
 
   @property
   def calibrations(self) -> list[Calibration]:

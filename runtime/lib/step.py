@@ -265,6 +265,10 @@ class DriveClock:
   def ns(self, t: float) -> int:
     return self.start_ns + int((t - self.t0) / self.speed * 1e9) if self.live else int(round(t * 1e9))
 
+  def at_ns(self, drive_ns: int) -> int:
+    """ns, as `ns`, of a drive time already in ns (a CAN frame's)."""
+    return self.start_ns + int((drive_ns - round(self.t0 * 1e9)) / self.speed) if self.live else drive_ns
+
   def readout_ns(self, sof_ns: int) -> int | None:
     """A frame's EOF: live the moment its copy into the ring completes (None: the ring's clock
     says); on the drive's clock it ends as it starts (a fixed readout would shift every time alike)."""

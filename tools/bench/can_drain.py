@@ -21,6 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 INSIDE = """
 import json, sys, time
 from car.bus import open_bus
+from common.can import CanFrame
 frames, rounds = int(sys.argv[1]), int(sys.argv[2])
 group = "udp_multicast:239.74.163.2"
 sender, bulk, plain = open_bus(group), open_bus(group), open_bus(group)
@@ -30,7 +31,7 @@ time.sleep(0.2)
 cpu, n = {"bulk": 0.0, "recv": 0.0}, {"bulk": 0, "recv": 0}
 for _ in range(rounds):
   for i in range(frames):
-    sender.send(0x100 + i % 50, bytes(8), i % 3)
+    sender.send(CanFrame(0x100 + i % 50, bytes(8), i % 3))
   time.sleep(0.02)
   for name, bus in (("bulk", bulk), ("recv", plain)):
     t0 = time.process_time()

@@ -32,14 +32,13 @@ def main() -> None:
   from common.comma2k19 import Segment
   from common.constants import T_IDXS
   from msgs.messaging import PubMaster, drain_sock, new_message, sub_sock
+  from runtime.lib.frame_out import can_event
   from runtime.lib.merge import plan_from_points
   from runtime.lib.parse_supercombo import fill_plan
   from runtime.manager import proc_usage
 
   seg, car = Segment(args.segment), CarInterface("TOYOTA_RAV4")
-  can = seg.raw_can()
-  batches = [b for _, b in can_batches((float(t), int(a), car.pad(int(a), bytes(d)), int(bus))
-                                       for t, a, d, bus in zip(can.t, can.address, can.data, can.src, strict=True))]
+  batches = [b for _, b in can_batches(seg.can_frames(car.pad))]
   plan = plan_from_points(np.stack([20 * T_IDXS, 0 * T_IDXS, 0 * T_IDXS], 1))
   controls, selfdrive = sub_sock("controlsTrace"), sub_sock("selfdriveState")
   pm = PubMaster(["can", "modelV2"])
@@ -50,10 +49,7 @@ def main() -> None:
     t0, k = time.monotonic(), 0
     while not stop.is_set():
       frames = batches[k % len(batches)]
-      m = new_message("can", len(frames))
-      for f, (a, d, b) in zip(m.can, frames, strict=True):
-        f.address, f.dat, f.src = a, d, b
-      pm.send("can", m)
+      pm.send("can", can_event(frames))
       if k % 5 == 0:
         md = new_message("modelV2")
         md.modelV2.frameId = k // 5

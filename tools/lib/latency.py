@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.can import ECHO_BUS, REJECTED_BUS, is_echo
+from common.can import ECHO_BUS, REJECTED_BUS, CanFrame, is_echo
 from msgs.cereal_can import can_frames
 
 HOPS = ("modelV2Supercombo", "deepdivePlan", "modelV2", "carControl", "sendcan", "canBus")
@@ -53,7 +53,7 @@ class FrameLatency:
     self.frame_ids[hop].append(fid)
 
 
-Echoes = dict[tuple[int, bytes, int], list[int]]
+Echoes = dict[CanFrame, list[int]]  # a frame as it was sent (no time) -> when it came back
 
 
 def echoes(events: dict[str, list]) -> tuple[Echoes, Echoes]:
@@ -64,11 +64,11 @@ def echoes(events: dict[str, list]) -> tuple[Echoes, Echoes]:
   sent: Echoes = defaultdict(list)
   refused: Echoes = defaultdict(list)
   for e in events["can"]:
-    for (address, dat, bus), t in zip(can_frames(e.can), recv.get(e.logMonoTime, ()), strict=False):
-      if bus >= REJECTED_BUS:
-        refused[(address, dat, bus - REJECTED_BUS)].append(t)
-      elif is_echo(bus):
-        sent[(address, dat, bus - ECHO_BUS)].append(t)
+    for f, t in zip(can_frames(e.can), recv.get(e.logMonoTime, ()), strict=False):
+      if f.bus >= REJECTED_BUS:
+        refused[f._replace(bus=f.bus - REJECTED_BUS)].append(t)
+      elif is_echo(f.bus):
+        sent[f._replace(bus=f.bus - ECHO_BUS)].append(t)
   for times in (*sent.values(), *refused.values()):
     times.sort()
   return sent, refused

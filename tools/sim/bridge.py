@@ -27,6 +27,7 @@ import numpy as np
 
 from car.bus import BusError, open_bus
 from car.interface import CarInterface
+from common.can import CanFrame
 from common.comma2k19 import Segment
 from common.constants import LOCKSTEP_TIMEOUT, T_IDXS, X_IDXS
 from msgs.messaging import PubMaster, SubMaster, new_message
@@ -141,7 +142,7 @@ class Simulator:
 
   # --- the car ---
 
-  def commands(self, t_ns: int, timeout_s: float) -> list[tuple[int, bytes, int]]:
+  def commands(self, t_ns: int, timeout_s: float) -> list[CanFrame]:
     """This step's frames off the bus: as many as pandad says it let through for the step
     (pandaStep, once they are on the bus), so none is left for the next step and none waited for."""
     deadline = time.monotonic() + timeout_s
@@ -152,15 +153,14 @@ class Simulator:
         sent = self.panda["pandaStep"].sent
     if sent is None:
       print(f"{DAEMON}: no pandaStep for the step at {t_ns / 1e9:.2f} s within {timeout_s} s", file=sys.stderr)
-    frames: list[tuple[int, bytes, int]] = []
+    frames: list[CanFrame] = []
     while (sent is None or len(frames) < sent) and (left := deadline - time.monotonic()) > 0:
       got = self.bus.recv(min(0.02, left) if sent is not None else 0.0)
       if got is None:
         if sent is None:
           break
         continue
-      address, dat, bus, _ = got
-      frames.append((address, dat, bus))
+      frames.append(got)
     return frames
 
   def step(self, k: int) -> None:
@@ -175,7 +175,7 @@ class Simulator:
       self.pm.send("simState", st)
     self.act(t_ns, self.commands(t_ns, self.args.lockstep_timeout))
 
-  def act(self, t_ns: int, received: list[tuple[int, bytes, int]]) -> None:
+  def act(self, t_ns: int, received: list[CanFrame]) -> None:
     """The car moves 10 ms with what came off the bus for it."""
     cmd = self.can_out.read_commands(t_ns, received)
     if cmd.torque is None:

@@ -14,7 +14,8 @@ from opendbc.can.packer import CANPacker
 from opendbc.can.parser import CANParser
 from opendbc.car.toyota.values import EPS_SCALE, CarControllerParams
 
-from car.interface import CarInterface
+from car.interface import CarInterface, can_data
+from common.can import CanFrame
 from common.comma2k19 import Segment
 from tools.sim.vehicle import Vehicle
 
@@ -48,14 +49,14 @@ class CarCan:
     window = (raw.t >= t0 + at_s - 2.0) & (raw.t < t0 + at_s) & (raw.src == 0)
     by_name = {m.address: m for m in self.packer.dbc.msgs.values()}
     parser = CANParser(self.dbc, [(m.name, 0) for m in by_name.values() if m.address in set(raw.address[window])], 0)
-    frames = [(int(a), car.pad(int(a), bytes(d)), 0) for a, d in zip(raw.address[window], raw.data[window], strict=True)]
-    parser.update([(int(at_s * 1e9), frames)])
+    frames = [CanFrame(int(a), car.pad(int(a), bytes(d)), 0) for a, d in zip(raw.address[window], raw.data[window], strict=True)]
+    parser.update([(int(at_s * 1e9), can_data(frames))])
     for address in sorted(set(int(a) for a in raw.address[window])):
       times = raw.t[window][raw.address[window] == address]
       period = max(1, int(round(float(np.median(np.diff(times))) / 0.01))) if len(times) > 1 else 100
       msg = by_name.get(address)
       if msg is None:  # not in the DBC: its logged bytes, as they were
-        last = [d for a, d, _ in frames if a == address][-1]
+        last = [f.dat for f in frames if f.address == address][-1]
         self.schedule.append((period, address, None, last))
         continue
       values = {k: v for k, v in parser.vl[msg.name].items() if k not in ("CHECKSUM", "COUNTER")}
@@ -79,7 +80,7 @@ class CarCan:
       **({"EPS_STATUS": {"LKA_STATE": float(LKA_FAULT)}} if v.fault else {}),
     }
 
-  def frames(self, step: int, v: Vehicle) -> list[tuple[int, bytes, int]]:
+  def frames(self, step: int, v: Vehicle) -> list[CanFrame]:
     """The car's bus-0 frames of 10 ms step `step`."""
     owned = self.owned(v)
     out = []
@@ -87,15 +88,15 @@ class CarCan:
       if step % period:
         continue
       if name is None:
-        out.append((address, template, 0))
+        out.append(CanFrame(address, template, 0))
       else:
         _, dat, _ = self.packer.make_can_msg(name, 0, {**template, **owned.get(name, {})})
-        out.append((address, bytes(dat), 0))
+        out.append(CanFrame(address, bytes(dat), 0))
     return out
 
-  def read_commands(self, nanos: int, frames: list[tuple[int, bytes, int]]) -> Commands:
+  def read_commands(self, nanos: int, frames: list[CanFrame]) -> Commands:
     """What the bus carried for the car."""
-    updated = self.commands.update([(nanos, frames)])
+    updated = self.commands.update([(nanos, can_data(frames))])
     out = Commands()
     if 0x2E4 in updated:
       lka = self.commands.vl["STEERING_LKA"]

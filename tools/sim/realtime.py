@@ -19,6 +19,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 
 import numpy as np
 
+from common.can import CanFrame
 from runtime.lib.daemon import daemon_setup
 from runtime.lib.frame_out import frame_buffer, frame_state
 from runtime.lib.frame_schedule import PairedOffer
@@ -52,7 +53,7 @@ class Realtime:
                                     initargs=(sim.road.lane_width,))
     self.pool.submit(int).result()  # started before the drive
     self.drawing: deque[tuple[int, int, float, Future]] = deque()  # frameId, SOF, sim time, the picture
-    self.received: list[tuple[int, bytes, int]] = []
+    self.received: list[CanFrame] = []
     self.sent = self.lost = 0
 
   def offer(self, fid: int, eof: int, drive_time: float, idx: int, seq: int) -> None:
@@ -79,7 +80,7 @@ class Realtime:
       self.frame_done()
       got = self.sim.bus.recv(min(left / 1e9, WAIT_S))
       if got is not None:
-        self.received.append(got[:3])
+        self.received.append(got)
       came = self.sim.answers.update(0)
       if self.paired is not None and (due := self.paired.answers(came, time.monotonic_ns())) is not None:
         self.offer(*due)
@@ -101,8 +102,8 @@ class Realtime:
       if k > 0:
         sim.act(now, self.received)
         self.received = []
-      for address, dat, bus in sim.can_out.frames(k, sim.vehicle):
-        sim.bus.send(address, dat, bus)
+      for frame in sim.can_out.frames(k, sim.vehicle):
+        sim.bus.send(frame)
       if k % FRAME_STEPS == 0 and len(self.drawing) < IN_FLIGHT:
         self.take_picture(k, now)
       else:
