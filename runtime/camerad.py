@@ -28,7 +28,7 @@ from collections.abc import Iterator
 from typing import Any, TypeVar
 
 from common.comma2k19 import DriveError, Segment, VideoFrame
-from common.constants import LOCKSTEP_TIMEOUT, MODEL_FREQ
+from common.constants import MODEL_FREQ
 from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime import graph
@@ -40,7 +40,7 @@ from runtime.lib.frame_out import can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES, PairedOffer
 from runtime.lib.log_can import LogCan
 from runtime.lib.route import Route, open_drive
-from runtime.lib.step import DriveClock, Inputs, Message, drive_clock, drive_source
+from runtime.lib.step import DriveClock, Inputs, Message, add_driver_arguments, drive_clock, drive_source
 
 DAEMON = "camerad"
 STREAM = "road"
@@ -56,13 +56,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog="camerad", description=__doc__)
   p.add_argument("--drive", required=True, help="comma2k19-layout segment folder, or an openpilot route's segment folder")
   p.add_argument("--speed", type=float, default=1.0, help="replay speed in realtime mode")
-  p.add_argument("--lockstep", action="store_true", help="wait for every model's output of each frame")
+  add_driver_arguments(p, "frame N+1 goes once every model has answered frame N", "the models' answers")
   p.add_argument("--model-outputs", default="modelV2", help="the models' output services it reads (comma-separated; "
                  "the process table's; none for the paper schedule in realtime): lockstep lets frame N+1 go once "
                  "each has answered frame N; `paired` offers a frame once each has answered the last one offered")
   p.add_argument("--schedule", choices=SCHEDULES, default="paper",
                  help="realtime: which frames the models are offered (default: every frame; runs pass theirs)")
-  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="s to wait for them in lockstep")
   p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
   p.add_argument("--laps", type=int, default=1, help="play it this many times over, frame ids and times going on")

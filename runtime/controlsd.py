@@ -25,7 +25,7 @@ from typing import Any
 from car.faults import SteerFault, SteerInjector
 from car.interface import DEFAULT_CAR, CarControl, CarError, CarInterface, fill_car_state
 from common.can import BATCH_NS, CanFrame, is_echo
-from common.constants import LOCKSTEP_MODEL_LATENCY, LOCKSTEP_TIMEOUT
+from common.constants import LOCKSTEP_MODEL_LATENCY
 from msgs.cereal_can import can_frames, fill_can
 from msgs.messaging import PubMaster, new_message
 from runtime import graph
@@ -48,7 +48,7 @@ from runtime.lib.controls import (
 )
 from runtime.lib.controls_msgs import fill_car_control, fill_controls_state, fill_selfdrive_state
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
-from runtime.lib.step import Inputs, Message, drive_ticked
+from runtime.lib.step import Inputs, Message, add_driver_arguments, drive_ticked
 
 DAEMON = "controlsd"
 CAN_TIMEOUT_S = 0.5
@@ -60,10 +60,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--car", default=DEFAULT_CAR, help="opendbc platform, e.g. LEXUS_ES_TSS2, TOYOTA_RAV4")
   p.add_argument("--engage", action="store_true", help="engaged whatever the car's cruise state (replays)")
   p.add_argument("--plan-timeout", type=float, default=0.12, help="s without a modelV2 before the plan is stale")
-  p.add_argument("--lockstep", action="store_true", help="step on the drive's clock: once per `can`, see above")
+  add_driver_arguments(p, "step on the drive's clock: once per `can`, see above", "a due plan")
   p.add_argument("--model-latency", type=float, default=LOCKSTEP_MODEL_LATENCY,
                  help="lockstep: s after its frame's EOF that a plan is stamped (and so used)")
-  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="lockstep: s to wait for a due plan")
   p.add_argument("--model-accel", action="store_true",
                  help="follow the model's acceleration output (0.8.10 never used it: by default the slope of its velocity)")
   p.add_argument("--inject-steer", type=SteerFault.parse, default=None, metavar="T:TORQUE[:SECONDS]",

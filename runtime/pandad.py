@@ -23,7 +23,6 @@ from car.bus import DEFAULT_CAN, BusError, CanBus, open_bus
 from car.interface import DEFAULT_CAR, CarError, CarInterface
 from car.panda_safety import PandaSafety, SafetyBuildError
 from common.can import ECHO_BUS, REJECTED_BUS, CanFrame
-from common.constants import LOCKSTEP_TIMEOUT
 from msgs.cereal_can import can_frames
 from msgs.messaging import PubMaster, new_message
 from runtime import graph
@@ -31,7 +30,7 @@ from runtime.graph import Ports
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.frame_out import can_event
 from runtime.lib.panda import STATES_NS, Panda
-from runtime.lib.step import Inputs, Message, drive
+from runtime.lib.step import Inputs, Message, add_driver_arguments, drive
 
 DAEMON = "pandad"
 # frames taken off each bus channel per 10 ms tick at most, as 0.8.10's boardd reads at most
@@ -47,8 +46,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   p.add_argument("--can", default=DEFAULT_CAN, help="socketcan:vcan0 | udp_multicast:GROUP | virtual:NAME")
   p.add_argument("--car", default=DEFAULT_CAR, help="opendbc platform whose safety configuration to enforce")
-  p.add_argument("--lockstep", action="store_true", help="on the drive's clock, with its CAN from `can`: see PandaStep")
-  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="lockstep: s to wait for a step's sendcan")
+  add_driver_arguments(p, "on the drive's clock, with its CAN from `can`: see PandaStep", "a step's sendcan")
   return p.parse_args(argv)
 
 

@@ -11,12 +11,11 @@ import sys
 from collections import deque
 from typing import Any
 
-from common.constants import LOCKSTEP_TIMEOUT
 from msgs.messaging import PubMaster, new_message
 from runtime import graph
 from runtime.lib.daemon import daemon_setup, mark_ready
 from runtime.lib.merge import MODES, MergePolicy, build_merged
-from runtime.lib.step import Inputs, Message, drive
+from runtime.lib.step import Inputs, Message, add_driver_arguments, drive
 
 DAEMON = "planmerger"
 
@@ -26,9 +25,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--mode", choices=MODES, default="dual")
   p.add_argument("--wait-budget", type=float, default=0.030, help="s to wait for the same frame's OP-Deepdive plan")
   p.add_argument("--max-age", type=float, default=0.200, help="s: the oldest OP-Deepdive plan still usable")
-  p.add_argument("--lockstep", action="store_true", help="on the drive's clock: each input at its logMonoTime")
-  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT,
-                 help="lockstep: s without input before a wait for a plan ends")
+  add_driver_arguments(p, "on the drive's clock, each input at its logMonoTime", "input before a wait for a plan ends")
   return p.parse_args(argv)
 
 

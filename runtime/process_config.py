@@ -199,12 +199,11 @@ def _camerad_ports(c: RunConfig) -> Ports:
 
 def _camerad(c: RunConfig) -> list[str]:
   a = ["--drive", str(c.drive), "--speed", str(c.speed), "--sync-file", str(c.sync_file),
-       "--readers", drive_readers(c, _camerad_ports(c).outputs), "--lockstep-timeout", str(c.lockstep_timeout),
-       *_seconds(c), *_laps(c)]
+       "--readers", drive_readers(c, _camerad_ports(c).outputs), *_driver(c), *_seconds(c), *_laps(c)]
   # in lockstep frame N+1 goes once every model has answered frame N: every frame is offered
   a += ["--schedule", "paper" if c.lockstep else c.schedule, "--model-outputs", ",".join(_camerad_ports(c).inputs)]
   if c.lockstep:  # nor is the drive decoded ahead: it plays as fast as the models answer
-    a += ["--lockstep", "--decode-ahead-mb", "0"]
+    a += ["--decode-ahead-mb", "0"]
   if c.can_mode in ("log", "log_tx"):
     a += ["--can-from-log", c.car]
   return a
@@ -216,13 +215,17 @@ def _can_replay(c: RunConfig) -> list[str]:
           *(_laps(c) + ["--lap-seconds", repr(c.lap_seconds)] if c.laps > 1 else [])]
 
 
+def _driver(c: RunConfig) -> list[str]:
+  """The drivers' options (runtime/lib/step.py), for every daemon that takes them."""
+  return ["--lockstep", "--lockstep-timeout", repr(c.lockstep_timeout)] if c.lockstep else []
+
+
 def _pandad(c: RunConfig) -> list[str]:
-  lockstep = ["--lockstep", "--lockstep-timeout", repr(c.lockstep_timeout)]
-  return ["--can", c.can, "--car", c.car, *(lockstep if c.lockstep else [])]
+  return ["--can", c.can, "--car", c.car, *_driver(c)]
 
 
 def _merger(c: RunConfig) -> list[str]:
-  a = ["--mode", c.mode, *(["--lockstep", "--lockstep-timeout", repr(c.lockstep_timeout)] if c.lockstep else [])]
+  a = ["--mode", c.mode, *_driver(c)]
   wait = 0.0 if c.schedule == "paper" and not c.lockstep else c.wait_budget  # the paper's: the newest plan, no wait
   if wait is not None:
     a += ["--wait-budget", str(wait)]
@@ -230,9 +233,9 @@ def _merger(c: RunConfig) -> list[str]:
 
 
 def _controlsd(c: RunConfig) -> list[str]:
-  lockstep = ["--lockstep", "--model-latency", repr(c.model_latency), "--lockstep-timeout", repr(c.lockstep_timeout)]
+  latency = ["--model-latency", repr(c.model_latency)] if c.lockstep else []
   inject = ["--inject-steer", c.inject_steer] if c.inject_steer else []
-  return ["--car", c.car, *(["--engage"] if c.engage else []), *(lockstep if c.lockstep else []), *inject]
+  return ["--car", c.car, *(["--engage"] if c.engage else []), *_driver(c), *latency, *inject]
 
 
 def _model(name: str) -> Callable[[RunConfig], list[str]]:

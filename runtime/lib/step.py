@@ -22,6 +22,7 @@ soon as what it sent is answered), which ends when it is finished.
 """
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from collections import deque
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 from itertools import groupby
 from typing import Any, Protocol
 
+from common.constants import LOCKSTEP_TIMEOUT
 from msgs.messaging import MalformedMessage, PubMaster, decode_event, drain_sock_raw, sub_sock_of
 from runtime.graph import Ports
 from runtime.lib.ratekeeper import Ratekeeper
@@ -84,6 +86,13 @@ def publish(pm: PubMaster, messages: Iterable[Message], stamp_ns: int = 0) -> No
     if msg.logMonoTime == 0:
       msg.logMonoTime = stamp_ns
     pm.send(service, msg)
+
+
+def add_driver_arguments(p: argparse.ArgumentParser, lockstep: str, waits_for: str) -> None:
+  """The drivers' two options, alike for every daemon: which driver (`lockstep` says what it means
+  for this one) and how long a lockstep wait lasts (`waits_for`: for what)."""
+  p.add_argument("--lockstep", action="store_true", help=f"the lockstep driver: {lockstep}")
+  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help=f"lockstep: s to wait for {waits_for}")
 
 
 def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns,
