@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from msgs.logreader import read_log
 from runtime.manager import Manager
 from runtime.process_config import RunConfig
 from tools.bench.common import machine
@@ -22,6 +23,19 @@ from tools.lib.cache import default_drive, stand_in_models
 from tools.lib.standin import SIZES
 from tools.report import analyse
 from tools.run import choose_can
+
+
+def drive_cpu_rate(out: Path, drive_started: float) -> float:
+  """The stack's CPU seconds per wall second while the drive played: between the first and the
+  last processStats sampled after its start (the monotonic clock, as the manager samples). The
+  report's share cannot say this in lockstep: its drive is on its own clock, so it holds loading."""
+  stats = [e for e in read_log(out, {"processStats"}) if e.logMonoTime >= drive_started * 1e9]
+  if len(stats) < 2:
+    raise RuntimeError(f"{out}: fewer than two processStats while the drive played: run longer (--seconds)")
+  first, last = stats[0], stats[-1]
+  before = {p.name: p.cpuSeconds for p in first.processStats.processes}
+  spent = sum(p.cpuSeconds - before.get(p.name, 0.0) for p in last.processStats.processes)
+  return spent / ((last.logMonoTime - first.logMonoTime) / 1e9)
 
 
 def one_run(out: Path, seconds: float, size: str) -> dict[str, float]:
@@ -38,7 +52,7 @@ def one_run(out: Path, seconds: float, size: str) -> dict[str, float]:
   wall = time.monotonic() - manager.drive_started  # the drive's start to the stack's stop (~0.3 s of it)
   r = analyse(out)  # (its duration is the drive's: lockstep stamps drive time)
   per_frame = max(m["execution_ms"]["p50"] + m["preprocess_ms"]["p50"] for m in r["models"].values())
-  cpu_s = sum(p.get("cpu_percent", 0.0) for p in r["processes"].values()) / 100 * r["duration_s"]
+  cpu_s = drive_cpu_rate(out, manager.drive_started) * wall
   cpu_bound = (os.cpu_count() or 1) * r["frames"] / cpu_s
   return {"frames": r["frames"], "fps": r["frames"] / wall, "bound_fps": 1e3 / per_frame, "slower_model_ms": per_frame,
           "cpu_ms": 1e3 * cpu_s / r["frames"], "cpu_bound_fps": cpu_bound}
