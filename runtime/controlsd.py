@@ -120,7 +120,8 @@ class Controlsd:
     self.initialized = False  # its inputs have held once (see alerts)
     self.first_can: float | None = None  # s, when the car's CAN first came
     self.plan_key: tuple[int, int] | None = None  # (logMonoTime, frameId) of the modelV2 `plan` is of
-    self.plan: Plan | None = None  # its plan, parsed once: the steps between two plans reuse it
+    self.plan: Plan | None = None  # its plan, parsed and checked once: the steps between two plans reuse it
+    self.plan_finite = True  # whether it is finite (a model's NaN or inf gives none to act on)
 
   rate_hz = 100.0  # live: the ticks on the monotonic clock
   tick_on = "can"  # lockstep: each one is a tick at its drive time
@@ -219,20 +220,21 @@ class Controlsd:
     yield from self.control(cs, ev.modelV2 if fresh else None, ev is not None and ev.valid,
                             ev.logMonoTime if ev is not None else 0, now_ns, lag_s * 1e3, t_start, stamp)
 
-  def plan_of(self, md, model_mono: int) -> Plan | None:
-    """The plan of modelV2 `md`, parsed when it is new (at 20 Hz), not at every 100 Hz step."""
+  def plan_of(self, md, model_mono: int) -> tuple[Plan | None, bool]:
+    """The plan of modelV2 `md` and whether it is finite, both found when it is new (at 20 Hz),
+    not at every 100 Hz step."""
     key = (model_mono, md.frameId)
     if key != self.plan_key:
       self.plan_key, self.plan = key, Plan.from_model(md)
-    return self.plan
+      self.plan_finite = self.plan is None or self.plan.finite()
+    return self.plan, self.plan_finite
 
   def control(self, cs, md, md_valid: bool, model_mono: int, now_ns: int, lag_ms: float, t_start: float,
               stamp: Callable[[], int]) -> Iterator[Message]:
     """The step itself: car state `cs`, the plan `md` (None: none fresh) at time `now_ns` -> commands."""
     now = now_ns / 1e9
     self.start = now if self.start is None else self.start
-    plan = self.plan_of(md, model_mono) if md is not None else None
-    finite = plan is None or plan.finite()
+    plan, finite = self.plan_of(md, model_mono) if md is not None else (None, True)
     if not finite:
       plan = None
     v_ego = cs.vEgo
