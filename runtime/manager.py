@@ -280,37 +280,53 @@ class Manager:
     return max(self.cfg.hang_seconds, periods) + m.cfg.may_wait(self.cfg)
 
   def hang_reason(self, m: Managed, now: float) -> str | None:
-    if m.proc_state() == "T":  # stopped (SIGSTOP, a debugger): it answers nothing
-      m.stopped_since = m.stopped_since or now
-      if now - m.stopped_since > self.cfg.hang_seconds:
-        return f"stopped for {now - m.stopped_since:.1f} s"
-    else:
-      m.stopped_since = 0.0
+    """Why `m` hangs, or None: the first of three detectors that finds it stopped by a signal,
+    silent on its output, or with its loop's heartbeat stale. The last two start once its
+    start-up grace has passed, from its start or the drive's, whichever is later."""
+    stopped = self.stopped(m, now)
     since = m.started_at if not m.cfg.drive else max(m.started_at, self.drive_started)
-    if not since or now - since < self.cfg.startup_grace:
-      return None
+    if stopped or not since or now - since < self.cfg.startup_grace:
+      return stopped
     timeout = self.hang_timeout(m)
-    if m.cfg.publishes:
-      last_out = max(self.heard.last[m.cfg.publishes], since)
-      if m.cfg.fed_by is None:
-        waiting = last_out
-      else:  # silent only counts from the first input it has not answered
-        if self.heard.last[m.cfg.fed_by] > last_out and not m.unanswered_since:
-          m.unanswered_since = now
-        elif self.heard.last[m.cfg.fed_by] <= last_out:
-          m.unanswered_since = 0.0
-        waiting = m.unanswered_since or now
-      if now - waiting > timeout:
-        after = f" after its {m.cfg.fed_by} came" if m.cfg.fed_by else ""
-        return f"published no {m.cfg.publishes} for {now - waiting:.1f} s{after}"
-    if m.cfg.heartbeat:  # both times on the wall clock: the mark's mtime and now
-      try:
-        idle = min(time.time() - ready_path(m.cfg.name).stat().st_mtime, now - since)
-      except FileNotFoundError:
-        idle = 0.0  # not ready yet: the start handshake's own deadline covers it
-      if idle > timeout:
-        return f"its loop stopped: no heartbeat for {idle:.1f} s"
-    return None
+    return self.silent(m, now, since, timeout) or self.heartbeat_stale(m, now, since, timeout)
+
+  def stopped(self, m: Managed, now: float) -> str | None:
+    """Stopped (SIGSTOP, a debugger) for longer than the hang time: it answers nothing."""
+    if m.proc_state() != "T":
+      m.stopped_since = 0.0
+      return None
+    m.stopped_since = m.stopped_since or now
+    return f"stopped for {now - m.stopped_since:.1f} s" if now - m.stopped_since > self.cfg.hang_seconds else None
+
+  def silent(self, m: Managed, now: float, since: float, timeout: float) -> str | None:
+    """No output for `timeout`; for a process fed by another, counted from the first input it
+    has not answered."""
+    if not m.cfg.publishes:
+      return None
+    last_out = max(self.heard.last[m.cfg.publishes], since)
+    if m.cfg.fed_by is None:
+      waiting = last_out
+    else:
+      if self.heard.last[m.cfg.fed_by] > last_out and not m.unanswered_since:
+        m.unanswered_since = now
+      elif self.heard.last[m.cfg.fed_by] <= last_out:
+        m.unanswered_since = 0.0
+      waiting = m.unanswered_since or now
+    if now - waiting <= timeout:
+      return None
+    after = f" after its {m.cfg.fed_by} came" if m.cfg.fed_by else ""
+    return f"published no {m.cfg.publishes} for {now - waiting:.1f} s{after}"
+
+  def heartbeat_stale(self, m: Managed, now: float, since: float, timeout: float) -> str | None:
+    """Its loop's ready mark not touched for `timeout` (both times on the wall clock: the mark's
+    mtime and now)."""
+    if not m.cfg.heartbeat:
+      return None
+    try:
+      idle = min(time.time() - ready_path(m.cfg.name).stat().st_mtime, now - since)
+    except FileNotFoundError:
+      idle = 0.0  # not ready yet: the start handshake's own deadline covers it
+    return f"its loop stopped: no heartbeat for {idle:.1f} s" if idle > timeout else None
 
   def check_liveness(self) -> None:
     self.heard.update()
