@@ -1,5 +1,6 @@
 """Which frames the models run when they cannot keep up: the paired schedule's logic on a fake
 clock, then the whole stack with models slower than the camera (a device budget)."""
+import dataclasses
 import itertools
 import os
 from pathlib import Path
@@ -120,12 +121,12 @@ def test_a_device_budget_the_dual_model_cannot_meet(tmp_path, synth_drive_10s, t
                     model_ms={"supercombo": 120.0, "deepdive": 120.0})
   assert Manager(cfg, quiet=True).run() == 0
   r = analyse(cfg.out)
-  assert r["schedule"] == "paired"
-  for m in r["models"].values():
-    assert m["budget_ms"] == pytest.approx(120.0) and m["execution_ms"]["p50"] >= 120.0
-    assert 45 <= m["dropped_pct"] <= 75, m
-  assert r["merge"]["same_frame_fraction"] >= 0.9, r["merge"]
-  assert "modeldLagging" in r["alerts"], r["alerts"]
+  assert r.schedule == "paired"
+  for m in r.models.values():
+    assert m.budget_ms == pytest.approx(120.0) and m.execution_ms.p50 >= 120.0
+    assert 45 <= m.dropped_pct <= 75, m
+  assert r.merge.same_frame_fraction >= 0.9, r.merge
+  assert "modeldLagging" in r.alerts, r.alerts
 
 
 def stalled_frames(run_dir: Path, period_ns: int) -> set[int]:
@@ -169,14 +170,14 @@ def test_a_budget_the_dual_model_meets_drops_nothing(tmp_path, synth_drive_10s, 
     assert policy == {"modeld_supercombo": os.SCHED_FIFO, "modeld_deepdive": os.SCHED_FIFO}
   r = analyse(cfg.out)
   stalled = stalled_frames(cfg.out, 50 * MS)
-  for name, m in r["models"].items():
-    assert m["budget_ms"] == pytest.approx(budgets[name]) and m["execution_ms"]["p50"] >= budgets[name], m
-    done = set(r["_timeline"][name])
-    assert set(r["_timeline"]["eof"]) - done <= stalled, (m, sorted(stalled))
-  assert r["merge"]["same_frame_fraction"] == 1.0 and "modeldLagging" not in r["alerts"]
-  assert r["device"] is None  # budgets given by hand, not a device profile: `compare` says so
-  rows = {label: (x, y) for label, x, y in compare_rows(r, {**r, "device": "rk3588-npu"})}
-  dropped = f"{r['models']['deepdive']['dropped_pct']:.2f}%"
+  for name, m in r.models.items():
+    assert m.budget_ms == pytest.approx(budgets[name]) and m.execution_ms.p50 >= budgets[name], m
+    done = set(getattr(r.timeline, name))
+    assert set(r.timeline.eof) - done <= stalled, (m, sorted(stalled))
+  assert r.merge.same_frame_fraction == 1.0 and "modeldLagging" not in r.alerts
+  assert r.device is None  # budgets given by hand, not a device profile: `compare` says so
+  rows = {label: (x, y) for label, x, y in compare_rows(r, dataclasses.replace(r, device="rk3588-npu"))}
+  dropped = f"{r.models['deepdive'].dropped_pct:.2f}%"
   assert rows["device"] == ("—", "rk3588-npu") and rows["deepdive frames dropped"] == (dropped, dropped)
 
 

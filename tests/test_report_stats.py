@@ -263,13 +263,13 @@ def test_cpu_counts_only_while_the_drive_plays_and_the_stack_is_all_but_the_mode
                             for t, c, m, k in ((1.0, 5.0, 9.0, 0.5), (10.5, 5.1, 9.4, 0.6), (19.5, 7.1, 13.9, 1.5),
                                                (21.0, 7.5, 14.0, 1.6))]
   procs = process_stats(events, int(10e9), int(20e9))
-  assert procs["controlsd"]["cpu_percent"] == pytest.approx(100 * 2.0 / 9.0)
-  assert procs["modeld_deepdive"]["cpu_percent"] == pytest.approx(100 * 4.5 / 9.0)
+  assert procs["controlsd"].cpu_percent == pytest.approx(100 * 2.0 / 9.0)
+  assert procs["modeld_deepdive"].cpu_percent == pytest.approx(100 * 4.5 / 9.0)
   assert stack_cpu(procs) == pytest.approx(100 * (2.0 + 0.9) / 9.0)
   # a drive with fewer than two samples in it (lockstep: the drive's own clock): the run's first to last
   lockstep = process_stats(events, 0, int(3e9))
-  assert lockstep["controlsd"]["cpu_percent"] == pytest.approx(100 * 2.5 / 20.0)
+  assert lockstep["controlsd"].cpu_percent == pytest.approx(100 * 2.5 / 20.0)
   # one sample in all: it, over the drive's length
   single = process_stats({**events, "processStats": events["processStats"][-1:]}, int(10e9), int(12e9))
-  assert single["controlsd"]["cpu_percent"] == pytest.approx(100 * 7.5 / 2.0)
+  assert single["controlsd"].cpu_percent == pytest.approx(100 * 7.5 / 2.0)
   assert stack_cpu({}) is None

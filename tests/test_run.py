@@ -1,4 +1,5 @@
 """The whole stack: manager, every daemon as its own process, loggerd, the report."""
+import json
 import os
 import signal
 import subprocess
@@ -21,6 +22,7 @@ from runtime.process_config import RunConfig
 from tests.conftest import REPO, wait_for_frame
 from tests.test_cereal_wire import cereal, cereal_name
 from tests.test_graph import NO_CALIBRATION, assert_the_log_holds_the_graph
+from tools.lib.run_report import Report
 from tools.report import analyse, write_report
 from tools.run import choose_can
 from tools.synth_drive import DEFAULT_DRIVE
@@ -64,22 +66,25 @@ def test_lockstep_run_drops_nothing_and_pairs_every_frame(lockstep_run, synth_dr
   assert theirs == [cereal_name(e.which()) for e in events]
   report = write_report(cfg.out)
   assert (cfg.out / "report.json").exists() and (cfg.out / "latency.png").exists() and (cfg.out / "timeline.png").exists()
+  written = json.loads((cfg.out / "report.json").read_text())  # the typed report is the file, and reads back as it
+  assert written == report.to_json() and Report.from_json(written).to_json() == written
+  assert written["models"]["deepdive"]["execution_ms"]["n"] == 201 and "exit_code" in written["processes"]["controlsd"]
   # every service the stack publishes was logged, and the report counts them: no panda with the
   # log's CAN, no calibrationd (the models warp with the default calibration), no simulator
   assert {name for name in SERVICES if by.get(name, 0) == 0} == {"pandaStates", "pandaDebug", "pandaStep", "canRecvTimes",
                                                                  "liveCalibration", "simState"}
   cam_times = [e.logMonoTime for e in events if e.which() == "roadCameraState"]
   for name in SERVICES:  # over the drive, and apart what came before its first frame and after its last
-    s = report["services"][name]
-    assert s["count"] + s["outside_drive"] == by.get(name, 0), name
-    assert s["count"] == sum(e.which() == name and cam_times[0] <= e.logMonoTime <= max(cam_times) for e in events), name
+    s = report.services[name]
+    assert s.count + s.outside_drive == by.get(name, 0), name
+    assert s.count == sum(e.which() == name and cam_times[0] <= e.logMonoTime <= max(cam_times) for e in events), name
   for model, service in (("supercombo", "modelV2Supercombo"), ("deepdive", "deepdivePlan")):
-    assert report["models"][model]["frames_in"] == 201
-    assert report["models"][model]["processed"] == by[service] == 201
-    assert report["models"][model]["dropped"] == 0
-  assert report["merge"]["sources"] == {"deepdiveSameFrame": 201} and report["merge"]["same_frame_fraction"] == 1.0
+    assert report.models[model].frames_in == 201
+    assert report.models[model].processed == by[service] == 201
+    assert report.models[model].dropped == 0
+  assert report.merge.sources == {"deepdiveSameFrame": 201} and report.merge.same_frame_fraction == 1.0
   # controlsd acted on the plans; in lockstep frames can come faster than its 100 Hz, it takes the newest
-  assert report["latency_ms"]["carControl"]["n"] > 100
+  assert report.latency_ms["carControl"].n > 100
 
 
 
@@ -106,11 +111,11 @@ def test_view_writes_every_frame_plan_and_latency_into_a_recording_rerun_reads(l
       frames, strips = column(entity, "LineStrips2D:strips")
       assert frames == list(range(201)) and all(s is not None for s in strips), entity
   report = analyse(cfg.out)
-  for hop, figures in report["latency_ms"].items():
+  for hop, figures in report.latency_ms.items():
     if figures is None:
       continue
     _, values = column(f"/latency/{hop}", "Scalars:scalars")
-    assert pct(v[0] for v in values) == pytest.approx(figures), hop
+    assert pct(v[0] for v in values) == pytest.approx(vars(figures)), hop
   _, dropped = column("/dropped/deepdive", "Scalars:scalars")
   assert [v[0] for v in dropped] == [0.0] * 201
   events = [e for e in read_log(cfg.out) if e.which() == "carState"]
@@ -127,21 +132,21 @@ def test_realtime_run_keeps_the_services_table_rates(tmp_path, synth_drive_10s, 
   assert_the_log_holds_the_graph(cfg, list(read_log(cfg.out)), quiet=NO_CALIBRATION)
   r = analyse(cfg.out)
   checked = []
-  for name, s in r["services"].items():
+  for name, s in r.services.items():
     if name in ("pandaStates", "pandaDebug", "canRecvTimes") and cfg.can_mode != "bus":
       continue
     if name in ("liveCalibration", "simState", "pandaStep"):
-      assert s["count"] == 0  # no calibrationd in a run (the default calibration), no simulator, not lockstep
+      assert s.count == 0  # no calibrationd in a run (the default calibration), no simulator, not lockstep
       continue
     if name in ("cameraReplayState", "managerState", "processStats"):
       continue  # 1-2 Hz over 10 s: a single message is already 5-10%; checked below with a wider margin
-    assert abs(s["rate_ratio"] - 1.0) <= 0.05, (name, s)
+    assert abs(s.rate_ratio - 1.0) <= 0.05, (name, s)
     checked.append(name)
   assert {"roadCameraState", "modelV2", "carState", "sendcan", "can"} <= set(checked)
   for name in ("cameraReplayState", "managerState", "processStats"):
-    assert abs(r["services"][name]["rate_ratio"] - 1.0) <= 0.25, (name, r["services"][name])
+    assert abs(r.services[name].rate_ratio - 1.0) <= 0.25, (name, r.services[name])
   if cfg.can_mode == "bus":
-    assert r["latency_ms"]["canBus"]["n"] > 100  # commands reached the CAN bus
+    assert r.latency_ms["canBus"].n > 100  # commands reached the CAN bus
     # the drive's CAN played on the bus at the drive's clock, in step with its frames
     events = list(read_log(cfg.out, services={"roadCameraState", "roadCameraBuffer", "can", "canRecvTimes"}))
     first = next(e.roadCameraState for e in events if e.which() == "roadCameraState")
@@ -188,7 +193,7 @@ def test_killed_model_falls_back_restarts_and_the_run_finishes(tmp_path, synth_d
   assert any(not p.running for s in states for p in s.processes if p.name == "modeld_deepdive")  # the gap was logged
   frames = [e.roadCameraState.frameId for e in events if e.which() == "roadCameraState"]
   assert frames[-1] == 200  # the drive played to its end
-  assert analyse(cfg.out)["models"]["deepdive"]["dropped"] > 5
+  assert analyse(cfg.out).models["deepdive"].dropped > 5
 
 
 def test_sigkilled_loggerd_leaves_a_log_readable_to_its_last_second(tmp_path):

@@ -210,9 +210,9 @@ def test_the_whole_stack_in_lockstep_on_vcan0_processes_every_frame_and_sends_th
   report = analyse(out)
   times = Segment(drive).frame_times
   frames = int((times < times[0] + 2 - 1e-3).sum())  # the drive's first 2 s, as camerad counts them
-  assert report["frames"] == frames and report["merge"]["count"] == frames, report["merge"]
+  assert report.frames == frames and report.merge.count == frames, report.merge
   for name in ("supercombo", "deepdive"):
-    assert report["models"][name]["dropped"] == 0, report["models"]
+    assert report.models[name].dropped == 0, report.models
   events = list(read_log(out))
   expected = [(f"vcan{b}", a, d) for a, d, b in commands_on_the_bus(events)]
   assert on_bus == expected and expected, (len(on_bus), len(expected), on_bus[:3], expected[:3])

@@ -68,7 +68,7 @@ def run_segment(seg: str, out: str, mode: str, lockstep: bool, supercombo: str |
   result with its one-line reason."""
   from runtime.manager import Manager
   from tools.eval import evaluate
-  from tools.report import public, write_report
+  from tools.report import write_report
   from tools.run import add_arguments as run_arguments
   from tools.run import choose_can, resolve
   out_dir = Path(out)
@@ -89,7 +89,7 @@ def run_segment(seg: str, out: str, mode: str, lockstep: bool, supercombo: str |
     report = write_report(out_dir)
     if report is None:
       raise RuntimeError("the run logged no frames")
-    r = public(report)
+    r = report.to_json()  # the results hold its figures as report.json has them
     ev = evaluate(out_dir, Path(seg))
     (out_dir / "eval.json").write_text(json.dumps(ev, indent=1))
     entry.update(status="ok", frames=r["frames"], models={m: {"dropped_pct": v["dropped_pct"],

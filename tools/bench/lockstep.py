@@ -51,11 +51,11 @@ def one_run(out: Path, seconds: float, size: str) -> dict[str, float]:
   assert manager.run() == 0
   wall = time.monotonic() - manager.drive_started  # the drive's start to the stack's stop (~0.3 s of it)
   r = analyse(out)  # (its duration is the drive's: lockstep stamps drive time)
-  per_frame = max(m["execution_ms"]["p50"] + m["preprocess_ms"]["p50"] for m in r["models"].values())
+  per_frame = max(m.execution_ms.p50 + m.preprocess_ms.p50 for m in r.models.values() if m.execution_ms and m.preprocess_ms)
   cpu_s = drive_cpu_rate(out, manager.drive_started) * wall
-  cpu_bound = (os.cpu_count() or 1) * r["frames"] / cpu_s
-  return {"frames": r["frames"], "fps": r["frames"] / wall, "bound_fps": 1e3 / per_frame, "slower_model_ms": per_frame,
-          "cpu_ms": 1e3 * cpu_s / r["frames"], "cpu_bound_fps": cpu_bound}
+  cpu_bound = (os.cpu_count() or 1) * r.frames / cpu_s
+  return {"frames": r.frames, "fps": r.frames / wall, "bound_fps": 1e3 / per_frame, "slower_model_ms": per_frame,
+          "cpu_ms": 1e3 * cpu_s / r.frames, "cpu_bound_fps": cpu_bound}
 
 
 def main() -> None:

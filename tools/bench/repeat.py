@@ -18,6 +18,7 @@ import numpy as np
 from runtime.lib.merge import MODES
 from tools.lib.argtypes import non_negative_float, positive_float, positive_int
 from tools.lib.latency import HOPS
+from tools.lib.run_report import Report
 
 CPU_FIELDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
 
@@ -55,21 +56,21 @@ def schedule(modes: list[str], repeat: int) -> list[tuple[str, int]]:
   return [(mode, k) for k in range(repeat) for mode in modes]
 
 
-def figures(report: dict, cpu: dict[str, float]) -> dict[str, Any]:
+def figures(report: Report, cpu: dict[str, float]) -> dict[str, Any]:
   """What one run contributes: the numbers compared across runs."""
-  out: dict[str, Any] = {**cpu, "same_frame_pct": None, "stack_cpu_pct": report.get("stack_cpu_pct")}
-  if report["merge"]["same_frame_fraction"] is not None:
-    out["same_frame_pct"] = 100.0 * report["merge"]["same_frame_fraction"]
-  for name, p in report["processes"].items():  # each process's share of a core while the drive played
-    if "cpu_percent" in p:
-      out[f"cpu_{name}_pct"] = p["cpu_percent"]
-  for name, m in report["models"].items():
-    out[f"{name}_dropped_pct"] = m["dropped_pct"]
-    out[f"{name}_execution_p50_ms"] = m["execution_ms"]["p50"] if m["execution_ms"] else None
-  latencies = {**{h: report["latency_ms"].get(h) for h in HOPS}, "stack_overhead": report["stack_overhead_ms"],
-               **{f"overhead_{s}": p for s, p in report.get("stack_overhead_stages_ms", {}).items()}}
-  for name, p in latencies.items():
-    out[f"{name}_p50_ms"], out[f"{name}_p99_ms"] = (p["p50"], p["p99"]) if p else (None, None)
+  out: dict[str, Any] = {**cpu, "same_frame_pct": None, "stack_cpu_pct": report.stack_cpu_pct}
+  if report.merge.same_frame_fraction is not None:
+    out["same_frame_pct"] = 100.0 * report.merge.same_frame_fraction
+  for name, p in report.processes.items():  # each process's share of a core while the drive played
+    if p.cpu_percent is not None:
+      out[f"cpu_{name}_pct"] = p.cpu_percent
+  for name, m in report.models.items():
+    out[f"{name}_dropped_pct"] = m.dropped_pct
+    out[f"{name}_execution_p50_ms"] = m.execution_ms.p50 if m.execution_ms else None
+  latencies = {**{h: report.latency_ms.get(h) for h in HOPS}, "stack_overhead": report.stack_overhead_ms,
+               **{f"overhead_{s}": p for s, p in report.stack_overhead_stages_ms.items()}}
+  for name, pc in latencies.items():
+    out[f"{name}_p50_ms"], out[f"{name}_p99_ms"] = (pc.p50, pc.p99) if pc else (None, None)
   return out
 
 

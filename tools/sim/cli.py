@@ -184,8 +184,8 @@ def run(args: argparse.Namespace) -> int:
   m["models"] = model_weights(cfg)
   report = write_report(cfg.out)
   if report is not None:
-    m["frames_dropped_pct"] = {k: v["dropped_pct"] for k, v in report["models"].items()}
-    m["latency_ms"] = report["latency_ms"]
+    m["frames_dropped_pct"] = {k: v.dropped_pct for k, v in report.models.items()}
+    m["latency_ms"] = report.to_json()["latency_ms"]
   (args.out / "sim.json").write_text(json.dumps(m, indent=1))
   print(json.dumps(m, indent=1) if args.json else metrics_text(m))
   return rc
