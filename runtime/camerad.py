@@ -40,7 +40,7 @@ from runtime.lib.frame_out import can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES, PairedOffer
 from runtime.lib.log_can import LogCan
 from runtime.lib.route import Route, open_drive
-from runtime.lib.step import DriveClock, Inputs, Message, add_driver_arguments, drive_clock, drive_source
+from runtime.lib.step import DriveClock, Inputs, Message, add_driver_arguments, drive_source
 
 DAEMON = "camerad"
 STREAM = "road"
@@ -212,13 +212,16 @@ class CameraStep:
     self.next_state_ns: int | None = None
     self.finished = False
 
-  def end_ns(self) -> int:
+  def due_ns(self) -> int:
+    """When the next frame plays; after the last, when the drive ends (at its last frame's time)."""
+    if self.next is not None:
+      return self.clock.ns(self.next[1])
     return self.clock.ns(self.last_time if self.sent else self.replay.drive_time(self.replay.first))
 
   def deadline_ns(self) -> int | None:
     if self.finished:
       return None
-    due = self.clock.ns(self.next[1]) if self.next is not None else self.end_ns()
+    due = self.due_ns()
     batch = self.log_can.peek() if self.log_can is not None else None
     return due if batch is None else min(due, self.clock.at_ns(batch[0]))
 
@@ -242,7 +245,7 @@ class CameraStep:
     if events:  # its deadlines pass only in a step given no input (runtime/lib/step.py)
       return out
     while not self.finished:
-      due = self.clock.ns(self.next[1]) if self.next is not None else self.end_ns()
+      due = self.due_ns()
       out += self.logged_can(min(now_ns, due))
       if due > now_ns:
         break
@@ -344,7 +347,7 @@ def camerad(seg: Segment | Route, args: argparse.Namespace) -> None:
   frames = replay.lap_frames(held) if held is not None else prefetched(replay.lap_frames(None))
   first = next(frames, None)  # the clock starts once the decoder has produced its first frame
   start_ns = wait_for_start(args.sync_file, DAEMON)
-  clock = drive_clock(args.lockstep, replay.t0, start_ns, args.speed)
+  clock = DriveClock(replay.t0, start_ns, args.speed, live=not args.lockstep)
   step = CameraStep(replay, itertools.chain([first] if first else [], frames), ports, clock, server, log_can, args)
   drive_source(DAEMON, step, inputs, pm, args.lockstep, args.lockstep_timeout)
 

@@ -26,7 +26,7 @@ import argparse
 import sys
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from itertools import groupby
 from typing import Any, Protocol
@@ -88,6 +88,13 @@ def publish(pm: PubMaster, messages: Iterable[Message], stamp_ns: int = 0) -> No
     pm.send(service, msg)
 
 
+def at_their_times(events: Iterable[Any]) -> Iterator[tuple[int, list[Any]]]:
+  """Events grouped by logMonoTime, in time order: in lockstep each input is stepped at its own
+  drive time, even when another publisher's later one came first."""
+  ordered = sorted(events, key=lambda e: e.logMonoTime)
+  return ((t, list(same)) for t, same in groupby(ordered, key=lambda e: e.logMonoTime))
+
+
 def add_driver_arguments(p: argparse.ArgumentParser, lockstep: str, waits_for: str) -> None:
   """The drivers' two options, alike for every daemon: which driver (`lockstep` says what it means
   for this one) and how long a lockstep wait lasts (`waits_for`: for what)."""
@@ -120,9 +127,8 @@ def run_lockstep(step: Step, inputs: Inputs, pm: PubMaster, timeout_s: float) ->
     events = inputs.receive(IDLE_MS)
     step.malformed = inputs.malformed
     if events:
-      # each input at its own drive time, even when another publisher's later one came first
-      for stamp, same_time in groupby(sorted(events, key=lambda e: e.logMonoTime), key=lambda e: e.logMonoTime):
-        publish(pm, step.step(list(same_time), stamp), stamp)
+      for stamp, same_time in at_their_times(events):
+        publish(pm, step.step(same_time, stamp), stamp)
     deadline = step.deadline_ns()
     if deadline != waiting[0]:
       waiting = (deadline, time.monotonic())
@@ -189,9 +195,8 @@ def run_lockstep_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, timeout
   def take(timeout_ms: int) -> None:
     """The inputs that came: each at its drive time, the ticks queued in their order."""
     events = inputs.receive(timeout_ms)
-    others = sorted((e for e in events if e.which() != step.tick_on), key=lambda e: e.logMonoTime)
-    for stamp, same_time in groupby(others, key=lambda e: e.logMonoTime):
-      step.step(list(same_time), stamp)
+    for stamp, same_time in at_their_times(e for e in events if e.which() != step.tick_on):
+      step.step(same_time, stamp)
     ticks.extend(e for e in events if e.which() == step.tick_on)
 
   while True:
@@ -238,8 +243,8 @@ def run_lockstep_source(step: SourceStep, inputs: Inputs, pm: PubMaster, timeout
   def take(timeout_ms: int) -> None:
     events = inputs.receive(timeout_ms)
     step.malformed = inputs.malformed
-    for stamp, same_time in groupby(sorted(events, key=lambda e: e.logMonoTime), key=lambda e: e.logMonoTime):
-      publish(pm, step.step(list(same_time), stamp), stamp)
+    for stamp, same_time in at_their_times(events):
+      publish(pm, step.step(same_time, stamp), stamp)
 
   while not step.finished:
     deadline = time.monotonic() + timeout_s
@@ -283,6 +288,3 @@ class DriveClock:
     says); on the drive's clock it ends as it starts (a fixed readout would shift every time alike)."""
     return None if self.live else sof_ns
 
-
-def drive_clock(lockstep: bool, t0: float, start_ns: int, speed: float) -> DriveClock:
-  return DriveClock(t0, start_ns, speed, live=not lockstep)

@@ -36,7 +36,7 @@ from runtime import graph
 from runtime.graph import readers_arg
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_readers, wait_for_start
-from runtime.lib.frame_out import ModelAnswers, can_event, frame_buffer, frame_state
+from runtime.lib.frame_out import can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES
 from tools.sim.car_can import CarCan
 from tools.sim.road import from_file, return_path
@@ -62,6 +62,30 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--wait-subscriber", type=float, default=30.0)
   p.add_argument("--schedule", choices=SCHEDULES, default="paired", help="realtime: which frames the models are offered")
   return p.parse_args(argv)
+
+
+class ModelAnswers:
+  """The newest frame each model has answered (each model's output names the frame it ran)."""
+
+  def __init__(self, services: list[str]):
+    self.services = services
+    self.sm = SubMaster(services)
+    self.taken = dict.fromkeys(services, -1)
+
+  def update(self, timeout_ms: int) -> list[tuple[str, int]]:
+    """Wait up to timeout_ms; the (model's service, frameId) answers that came."""
+    self.sm.update(timeout_ms)
+    came = [(s, self.sm[s].frameId) for s in self.services if self.sm.updated[s]]
+    for s, fid in came:
+      self.taken[s] = max(self.taken[s], fid)
+    return came
+
+  def wait_for(self, frame_id: int, timeout_s: float) -> list[str]:
+    """Until every model answered `frame_id` (or later), at most timeout_s; the ones still behind."""
+    deadline = time.monotonic() + timeout_s
+    while min(self.taken.values()) < frame_id and time.monotonic() < deadline:
+      self.update(20)
+    return [s for s, fid in self.taken.items() if fid < frame_id]
 
 
 class Simulator:
