@@ -289,13 +289,15 @@ class Controlsd:
     sendcan = make("sendcan", lambda m: fill_can(m, step.sends), len(step.sends), valid=valid)
     step.trace.controlsTrace.sendcanMonoTime = sendcan.logMonoTime
     yield "sendcan", sendcan
-    yield "carState", make("carState", lambda m: fill_car_state(m, step.cs), valid=valid)
+    # the logs go out together once made: ZeroMQ's I/O thread then wakes about once for them, not once each
+    car_state = make("carState", lambda m: fill_car_state(m, step.cs), valid=valid)
     control = make("carControl", lambda m: fill_car_control(m, step.cc, step.actuators), valid=valid)
-    yield "carControl", control
-    yield "controlsState", make("controlsState", lambda m: fill_controls_state(m, step.cc))
-    yield "selfdriveState", make("selfdriveState", lambda m: fill_selfdrive_state(m, step.state, step.cc, step.alerts))
+    logs = [("carState", car_state), ("carControl", control),
+            ("controlsState", make("controlsState", lambda m: fill_controls_state(m, step.cc))),
+            ("selfdriveState", make("selfdriveState", lambda m: fill_selfdrive_state(m, step.state, step.cc, step.alerts)))]
     step.trace.logMonoTime = control.logMonoTime  # the trace carries the step's carControl time: latency chains join on it
     step.trace.controlsTrace.loopTimeMs = (time.perf_counter() - t_start) * 1e3
+    yield from logs
     yield "controlsTrace", step.trace
 
 

@@ -35,10 +35,11 @@ DAEMON = "loggerd"
 BEAT_S = 0.5  # the loop tells the manager it turns this often (the manager's hang limit is seconds)
 QUIET_MS = 100  # the final drain ends after this long without a message ...
 FINAL_DRAIN_S = 2.0  # ... or after this long
+NICE = 10  # loggerd is no part of the path from a frame to the car: it yields the CPU to the ones that are
 MAX_BUFFER_BYTES = 512 << 20  # events kept in memory while the disk refuses them; beyond, the oldest go
 COMPRESSION = {"level": 3, "write_checksum": True}
 SEAL_CHUNK = 1 << 20  # bytes a seal decompresses at a time
-BATCH_S = 0.01  # after a wake-up loggerd rests this long: the messages of 10 ms are taken together
+BATCH_S = 0.1  # after a wake-up loggerd rests this long: the messages of 100 ms are taken together (it flushes each second)
 
 
 def next_free_index(out: Path, route: str) -> int:
@@ -196,6 +197,7 @@ def seal(path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
+  os.nice(NICE)  # as openpilot's loggerd, not realtime; raising one's own niceness needs no privilege
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   p.add_argument("--out", required=True, type=Path, help="the run folder: the route's segment folders go in it")
   p.add_argument("--route", default=None, help="the route's name, <dongle>|<YYYY-MM-DD--HH-MM-SS> (default: now, "
