@@ -84,7 +84,7 @@ class Step:
   sends: list[CanFrame]
   alerts: list[Alert]
   state: str
-  trace: Any             # the controlsTrace message, filled but for its stamp and loop time
+  trace: Any             # the controlsTrace message, filled but for its stamps, lag and loop time
 
 
 class Controlsd:
@@ -216,9 +216,9 @@ class Controlsd:
     t_start = time.perf_counter()
     cs = self.car_state(now_ns)
     ev, came = self.plan_at(now_ns)
-    fresh = ev is not None and now_ns - came < self.plan_timeout_ns
-    yield from self.control(cs, ev.modelV2 if fresh else None, ev is not None and ev.valid,
-                            ev.logMonoTime if ev is not None else 0, now_ns, lag_s * 1e3, t_start, stamp)
+    step = self.control(cs, ev, ev is not None and now_ns - came < self.plan_timeout_ns, now_ns)
+    step.trace.controlsTrace.cumLagMs = lag_s * 1e3
+    yield from self.messages(step, stamp, t_start)
 
   def plan_of(self, md, model_mono: int) -> tuple[Plan | None, bool]:
     """The plan of modelV2 `md` and whether it is finite, both found when it is new (at 20 Hz),
@@ -229,9 +229,11 @@ class Controlsd:
       self.plan_finite = self.plan is None or self.plan.finite()
     return self.plan, self.plan_finite
 
-  def control(self, cs, md, md_valid: bool, model_mono: int, now_ns: int, lag_ms: float, t_start: float,
-              stamp: Callable[[], int]) -> Iterator[Message]:
-    """The step itself: car state `cs`, the plan `md` (None: none fresh) at time `now_ns` -> commands."""
+  def control(self, cs, ev, fresh: bool, now_ns: int) -> Step:
+    """The step itself: car state `cs` and the newest modelV2 event `ev` (None: none yet; acted on
+    only when `fresh`) at time `now_ns` -> what to command and publish."""
+    md = ev.modelV2 if fresh else None
+    md_valid, model_mono = ev is not None and ev.valid, ev.logMonoTime if ev is not None else 0
     now = now_ns / 1e9
     self.start = now if self.start is None else self.start
     plan, finite = self.plan_of(md, model_mono) if md is not None else (None, True)
@@ -269,11 +271,11 @@ class Controlsd:
     trace = new_message("controlsTrace")
     tr = trace.controlsTrace
     tr.modelFrameId, tr.modelMonoTime, tr.canMonoTime = md.frameId if md else 0, model_mono, self.last_can_mono
-    tr.cumLagMs, tr.desire, tr.laneChangeState = lag_ms, desire, self.lane_change.state
+    tr.desire, tr.laneChangeState = desire, self.lane_change.state
     tr.desiredAccel, tr.forwardCollisionWarning = a.accel, fcw
     tr.malformedMessages = self.malformed
     tr.alerts = [a.name for a in alerts]
-    yield from self.messages(Step(cs, cc, actuators, sends, alerts, state, trace), stamp, t_start)
+    return Step(cs, cc, actuators, sends, alerts, state, trace)
 
   def messages(self, step: Step, stamp: Callable[[], int], t_start: float) -> Iterator[Message]:
     """cereal's carState, carControl, controlsState, selfdriveState and sendcan, and our trace."""
