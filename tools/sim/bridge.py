@@ -12,7 +12,8 @@ Lockstep, on the simulation's clock, every 10 ms step k:
   - it reads those frames off the bus, as many as pandad's pandaStep says went (the car sees
     only what the panda let through), decodes them with opendbc and moves the car 10 ms
     (tools/sim/vehicle.py).
-The same road, start and stack give the same log on any machine.
+The same road, start and stack give the same log on any machine. In lockstep it is a drive's
+source on the stack's shared driver (runtime/lib/step.py), as camerad is: `LockstepSim`.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +32,7 @@ from car.interface import CarInterface
 from common.can import CanFrame
 from common.comma2k19 import Segment
 from common.constants import LOCKSTEP_TIMEOUT, T_IDXS, X_IDXS
-from msgs.messaging import PubMaster, SubMaster, new_message
+from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 from runtime import graph
 from runtime.graph import readers_arg
@@ -38,6 +40,7 @@ from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_readers, wait_for_start
 from runtime.lib.frame_out import can_event, frame_buffer, frame_state
 from runtime.lib.frame_schedule import SCHEDULES
+from runtime.lib.step import Inputs, Message, drive_source
 from tools.sim.car_can import CarCan
 from tools.sim.road import from_file, return_path
 from tools.sim.vehicle import Vehicle
@@ -64,30 +67,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   return p.parse_args(argv)
 
 
-class ModelAnswers:
-  """The newest frame each model has answered (each model's output names the frame it ran)."""
-
-  def __init__(self, services: list[str]):
-    self.services = services
-    self.sm = SubMaster(services)
-    self.taken = dict.fromkeys(services, -1)
-
-  def update(self, timeout_ms: int) -> list[tuple[str, int]]:
-    """Wait up to timeout_ms; the (model's service, frameId) answers that came."""
-    self.sm.update(timeout_ms)
-    came = [(s, self.sm[s].frameId) for s in self.services if self.sm.updated[s]]
-    for s, fid in came:
-      self.taken[s] = max(self.taken[s], fid)
-    return came
-
-  def wait_for(self, frame_id: int, timeout_s: float) -> list[str]:
-    """Until every model answered `frame_id` (or later), at most timeout_s; the ones still behind."""
-    deadline = time.monotonic() + timeout_s
-    while min(self.taken.values()) < frame_id and time.monotonic() < deadline:
-      self.update(20)
-    return [s for s, fid in self.taken.items() if fid < frame_id]
-
-
 class Simulator:
   def __init__(self, args: argparse.Namespace, realtime: bool = False):
     self.args, self.realtime = args, realtime
@@ -106,10 +85,8 @@ class Simulator:
     self.renderer = renderer_for(self.road) if not realtime else None  # realtime: the camera process has its own
     self.server = VisionIpcServer(STREAM, FULL_W, FULL_H)
     self.ports = graph.simulator(not realtime, tuple(args.model_outputs.split(",")))
-    self.pm = PubMaster([s for s in self.ports.outputs if s != "can"])
-    self.can_pm = PubMaster(["can"]) if "can" in self.ports.outputs else None  # the car's CAN, on its own socket
-    self.answers = ModelAnswers([s for s in self.ports.inputs if s != "pandaStep"])
-    self.panda = SubMaster(["pandaStep"]) if "pandaStep" in self.ports.inputs else None
+    self.models = [s for s in self.ports.inputs if s != "pandaStep"]
+    self.pm = PubMaster(self.ports.outputs)
     try:
       self.bus = open_bus(args.can)
     except BusError as e:
@@ -151,53 +128,15 @@ class Simulator:
     st.commandsMissing = self.missing
     return msg, ahead
 
-  def show_frame(self, k: int, t_ns: int) -> None:
+  def show_frame(self, k: int, t_ns: int) -> list[Message]:
+    """Step k's simState, then its frame into the ring, announced."""
     msg, ahead = self.state(k, t_ns)
-    self.pm.send("simState", msg)
     y, uv = camera_frame(self.renderer, ahead, msg.simState.distance)
     idx, seq, eof = self.server.send(y, uv, self.frame_id, t_ns, t_ns)
-    self.pm.send("roadCameraBuffer", frame_buffer(self.frame_id, eof, t_ns / 1e9, idx, seq, eof))
-    self.pm.send("roadCameraState", frame_state(self.frame_id, t_ns, eof, eof))
-
-  def wait_for_models(self) -> None:
-    if self.answers.wait_for(self.frame_id, self.args.lockstep_timeout):
-      self.timeouts += 1
-      print(f"{DAEMON}: no model output for frame {self.frame_id} within {self.args.lockstep_timeout} s", file=sys.stderr)
+    return [("simState", msg), ("roadCameraBuffer", frame_buffer(self.frame_id, eof, t_ns / 1e9, idx, seq, eof)),
+            ("roadCameraState", frame_state(self.frame_id, t_ns, eof, eof))]
 
   # --- the car ---
-
-  def commands(self, t_ns: int, timeout_s: float) -> list[CanFrame]:
-    """This step's frames off the bus: as many as pandad says it let through for the step
-    (pandaStep, once they are on the bus), so none is left for the next step and none waited for."""
-    deadline = time.monotonic() + timeout_s
-    sent = None
-    while sent is None and (left := deadline - time.monotonic()) > 0:
-      self.panda.update(int(min(left, 0.1) * 1e3) + 1)
-      if self.panda.updated["pandaStep"] and self.panda["pandaStep"].stepMonoTime >= t_ns:
-        sent = self.panda["pandaStep"].sent
-    if sent is None:
-      print(f"{DAEMON}: no pandaStep for the step at {t_ns / 1e9:.2f} s within {timeout_s} s", file=sys.stderr)
-    frames: list[CanFrame] = []
-    while (sent is None or len(frames) < sent) and (left := deadline - time.monotonic()) > 0:
-      got = self.bus.recv(min(0.02, left) if sent is not None else 0.0)
-      if got is None:
-        if sent is None:
-          break
-        continue
-      frames.append(got)
-    return frames
-
-  def step(self, k: int) -> None:
-    t_ns = T0_NS + k * STEP_NS
-    self.can_pm.send("can", can_event(self.can_out.frames(k, self.vehicle), t_ns))
-    if k % 5 == 0:
-      self.frame_id = k // 5
-      self.show_frame(k, t_ns)
-      self.wait_for_models()
-    else:
-      st, _ = self.state(k, t_ns)
-      self.pm.send("simState", st)
-    self.act(t_ns, self.commands(t_ns, self.args.lockstep_timeout))
 
   def act(self, t_ns: int, received: list[CanFrame]) -> None:
     """The car moves 10 ms with what came off the bus for it."""
@@ -206,7 +145,7 @@ class Simulator:
       self.missing += 1
     self.vehicle.step(cmd.torque, cmd.accel, requested=cmd.requested)
 
-  def publish_state(self, done: bool, sent: int, stamp_ns: int | None = None, skipped: int = 0) -> None:
+  def replay_state(self, done: bool, sent: int, stamp_ns: int | None = None, skipped: int = 0) -> Message:
     msg = new_message("cameraReplayState")
     if stamp_ns is not None:
       msg.logMonoTime = stamp_ns
@@ -214,27 +153,109 @@ class Simulator:
     st.framesSent, st.lastFrameId, st.done, st.speed = sent, self.frame_id, done, 1.0
     st.lockstep, st.lockstepTimeouts, st.framesSkipped = not self.realtime, self.timeouts, skipped
     st.schedule = self.args.schedule if self.realtime else "paired"
-    self.pm.send("cameraReplayState", msg)
+    return "cameraReplayState", msg
 
   def start(self) -> int:
     """Every reader connected, the manager's start: the monotonic ns the drive starts at."""
     # the log is to hold every step's simState, and lockstep loses no CAN either
-    wait_for_readers(DAEMON, [self.pm, *([self.can_pm] if self.can_pm else [])], self.args.readers, self.args.wait_subscriber)
+    wait_for_readers(DAEMON, [self.pm], self.args.readers, self.args.wait_subscriber)
     return wait_for_start(self.args.sync_file, DAEMON)
 
-  def run_lockstep(self) -> None:
-    self.start()
-    for k in range(self.steps):
-      self.step(k)
-      if k % 100 == 99:
-        self.publish_state(False, self.frame_id + 1, T0_NS + k * STEP_NS)
-    self.publish_state(True, self.frame_id + 1, T0_NS + self.steps * STEP_NS)
-    self.bus.close()
+
+class LockstepSim:
+  """The simulator in lockstep, as a drive's source step: step k at k * 10 ms of simulated time,
+  once step k-1 is answered. A step sends the car's CAN as `can`, then its simState (and every
+  5th step a frame). It is answered when every model has answered its frame (a step without one
+  waits for none) and pandad's pandaStep says how many of its commands went onto the bus. Those
+  are read off the bus, and the car moves 10 ms with them, at the start of the next step."""
+
+  def __init__(self, sim: Simulator):
+    self.sim, self.ports = sim, sim.ports
+    self.malformed = 0  # the driver's count
+    self.k = 0  # the next step to begin
+    self.open_ns: int | None = None  # the time of the step begun last, until it is finished
+    self.frame_open = False  # whether it showed a frame
+    self.sent: int | None = None  # how many of its commands pandad put onto the bus
+    self.taken = dict.fromkeys(sim.models, -1)  # the newest frame each model answered
+    self.finished = False
+
+  def deadline_ns(self) -> int | None:
+    return None if self.finished else T0_NS + self.k * STEP_NS
+
+  def waiting_for(self) -> list[str]:
+    if self.open_ns is None:
+      return []
+    behind = [s for s, fid in self.taken.items() if fid < self.sim.frame_id] if self.frame_open else []
+    return behind + (["pandaStep"] if self.sent is None else [])
+
+  def give_up(self) -> None:
+    """The answers are not coming: the step goes on without them (a model behind is counted)."""
+    if self.frame_open and any(fid < self.sim.frame_id for fid in self.taken.values()):
+      self.sim.timeouts += 1
+    self.frame_open = False
+    if self.sent is None:
+      self.sent = -1  # read only what is on the bus now
+
+  def step(self, events: list[Any], now_ns: int) -> list[Message]:
+    for ev in events:
+      which = ev.which()
+      if which == "pandaStep":
+        if self.open_ns is not None and ev.pandaStep.stepMonoTime >= self.open_ns:
+          self.sent = ev.pandaStep.sent
+      else:
+        self.taken[which] = max(self.taken[which], getattr(ev, which).frameId)
+    if events:
+      return []
+    out: list[Message] = []
+    if self.open_ns is not None:
+      out += self.finish()
+    if self.k == self.sim.steps:
+      self.finished = True
+      self.sim.bus.close()
+      return [*out, self.sim.replay_state(True, self.sim.frame_id + 1, now_ns)]
+    return out + self.begin(now_ns)
+
+  def begin(self, t_ns: int) -> list[Message]:
+    sim, k = self.sim, self.k
+    self.k += 1
+    out: list[Message] = [("can", can_event(sim.can_out.frames(k, sim.vehicle), t_ns))]
+    self.frame_open = k % 5 == 0
+    if self.frame_open:
+      sim.frame_id = k // 5
+      out += sim.show_frame(k, t_ns)
+    else:
+      out.append(("simState", sim.state(k, t_ns)[0]))
+    self.open_ns, self.sent = t_ns, None
+    return out
+
+  def finish(self) -> list[Message]:
+    """The open step's commands off the bus, the car moved with them."""
+    t_ns, k = self.open_ns, self.k - 1
+    self.sim.act(t_ns, self.commands(self.sent))
+    self.open_ns = None
+    return [self.sim.replay_state(False, self.sim.frame_id + 1, t_ns)] if k % 100 == 99 else []
+
+  def commands(self, sent: int) -> list[CanFrame]:
+    """As many frames as pandad let through for the step, all on the bus by now (pandad sends
+    them before its pandaStep); -1: pandad never said, so only what is there."""
+    frames: list[CanFrame] = []
+    deadline = time.monotonic() + self.sim.args.lockstep_timeout
+    while (sent < 0 or len(frames) < sent) and (left := deadline - time.monotonic()) > 0:
+      got = self.sim.bus.recv(min(0.02, left) if sent >= 0 else 0.0)
+      if got is None and sent < 0:
+        break
+      if got is not None:
+        frames.append(got)
+    return frames
 
 
 def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON)
-  Simulator(parse_args(argv)).run_lockstep()
+  sim = Simulator(parse_args(argv))
+  step = LockstepSim(sim)
+  inputs = Inputs(sim.ports)  # subscribed before the start: no answer is lost
+  sim.start()
+  drive_source(DAEMON, step, inputs, sim.pm, True, sim.args.lockstep_timeout)
   return 0
 
 

@@ -20,6 +20,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 import numpy as np
 
 from common.can import CanFrame
+from msgs.messaging import SubMaster
 from runtime.lib.daemon import daemon_setup
 from runtime.lib.frame_out import frame_buffer, frame_state
 from runtime.lib.frame_schedule import PairedOffer
@@ -44,10 +45,24 @@ def _draw(ahead: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
   return camera_frame(_renderer, ahead, s)
 
 
+class ModelAnswers:
+  """The models' answers as they come: each model's output names the frame it ran."""
+
+  def __init__(self, services: list[str]):
+    self.services = services
+    self.sm = SubMaster(services)
+
+  def update(self, timeout_ms: int) -> list[tuple[str, int]]:
+    """Wait up to timeout_ms; the (model's service, frameId) answers that came."""
+    self.sm.update(timeout_ms)
+    return [(s, self.sm[s].frameId) for s in self.services if self.sm.updated[s]]
+
+
 class Realtime:
   def __init__(self, sim: Simulator):
     self.sim = sim
-    self.paired = PairedOffer(sim.answers.services) if sim.args.schedule == "paired" else None
+    self.answers = ModelAnswers(sim.models)
+    self.paired = PairedOffer(sim.models) if sim.args.schedule == "paired" else None
     # spawned, not forked: the camera process must not inherit this one's ZeroMQ sockets
     self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_start_camera,
                                     initargs=(sim.road.lane_width,))
@@ -81,7 +96,7 @@ class Realtime:
       got = self.sim.bus.recv(min(left / 1e9, WAIT_S))
       if got is not None:
         self.received.append(got)
-      came = self.sim.answers.update(0)
+      came = self.answers.update(0)
       if self.paired is not None and (due := self.paired.answers(came, time.monotonic_ns())) is not None:
         self.offer(*due)
 
@@ -110,10 +125,10 @@ class Realtime:
         self.lost += k % FRAME_STEPS == 0  # the camera is still drawing the last ones: this one is lost
         sim.pm.send("simState", sim.state(k, now)[0])
       if now >= next_state:  # 1 Hz, on a fixed schedule
-        sim.publish_state(False, self.sent, skipped=self.lost)
+        sim.pm.send(*sim.replay_state(False, self.sent, skipped=self.lost))
         next_state += 100 * STEP_NS
     self.serve_until(time.monotonic_ns() + 200_000_000)  # the last pictures out
-    sim.publish_state(True, self.sent, skipped=self.lost)
+    sim.pm.send(*sim.replay_state(True, self.sent, skipped=self.lost))
     self.pool.shutdown()
     sim.bus.close()
 
