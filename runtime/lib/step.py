@@ -44,7 +44,7 @@ class Step(Protocol):
   ports: Ports
   malformed: int  # its inputs' malformed messages: the driver keeps it at their count
 
-  def step(self, events: list[Any], now_ns: int) -> list[Message]: ...
+  def step(self, events: list[Any], now_ns: int) -> Iterable[Message]: ...
 
   def deadline_ns(self) -> int | None:
     """When, on the step's clock, it must step again though nothing came (None: only on input).

@@ -22,6 +22,8 @@ import json
 import math
 import sys
 import time
+from collections.abc import Iterable, Iterator
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -196,7 +198,7 @@ class LockstepSim:
     if self.sent is None:
       self.sent = -1  # read only what is on the bus now
 
-  def step(self, events: list[Any], now_ns: int) -> list[Message]:
+  def step(self, events: list[Any], now_ns: int) -> Iterable[Message]:
     for ev in events:
       which = ev.which()
       if which == "pandaStep":
@@ -213,20 +215,26 @@ class LockstepSim:
       self.finished = True
       self.sim.bus.close()
       return [*out, self.sim.replay_state(True, self.sim.frame_id + 1, now_ns)]
-    return out + self.begin(now_ns)
+    return chain(out, self.begin(now_ns))
 
-  def begin(self, t_ns: int) -> list[Message]:
-    sim, k = self.sim, self.k
+  def begin(self, t_ns: int) -> Iterator[Message]:
+    """Step k opened, and its messages, each made as the last goes out: the car's CAN is on its
+    way to pandad and controlsd while the frame is drawn."""
+    k = self.k
     self.k += 1
-    out: list[Message] = [("can", can_event(sim.can_out.frames(k, sim.vehicle), t_ns))]
     self.frame_open = k % 5 == 0
-    if self.frame_open:
-      sim.frame_id = k // 5
-      out += sim.show_frame(k, t_ns)
-    else:
-      out.append(("simState", sim.state(k, t_ns)[0]))
     self.open_ns, self.sent = t_ns, None
-    return out
+    if self.frame_open:
+      self.sim.frame_id = k // 5
+    return self.messages(k, t_ns)
+
+  def messages(self, k: int, t_ns: int) -> Iterator[Message]:
+    sim = self.sim
+    yield "can", can_event(sim.can_out.frames(k, sim.vehicle), t_ns)
+    if self.frame_open:
+      yield from sim.show_frame(k, t_ns)
+    else:
+      yield "simState", sim.state(k, t_ns)[0]
 
   def finish(self) -> list[Message]:
     """The open step's commands off the bus, the car moved with them."""
