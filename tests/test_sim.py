@@ -239,3 +239,6 @@ def test_the_oracle_loop_in_realtime_keeps_its_lane_and_reports_frame_loss_and_l
   assert 0 in sources and 128 in sources  # pandad's: the car's frames off the bus and its own sends echoed
   assert set(m["frames_dropped_pct"]) == {"supercombo", "deepdive"} and m["latency_ms"]["canBus"]["n"] > 0
   assert m["lane_center_deviation_max_m"] < 0.3 and m["lane_departures"] == 0, m
+  # the stack's commands reach the car: a straight lane is kept for 8 s without any, so count them
+  # (a step misses one when pandad's send falls just after it: about 10% here, 50 more at the start)
+  assert m["commands_missing"] < 400, m  # of 800 steps
