@@ -231,7 +231,7 @@ class LockstepSim:
   def messages(self, k: int, t_ns: int) -> Iterator[Message]:
     sim = self.sim
     yield "can", can_event(sim.can_out.frames(k, sim.vehicle), t_ns)
-    if self.frame_open:
+    if k % 5 == 0:  # from k, not from frame_open: a give_up may clear that before these are made
       yield from sim.show_frame(k, t_ns)
     else:
       yield "simState", sim.state(k, t_ns)[0]
