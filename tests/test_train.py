@@ -71,8 +71,6 @@ def test_a_hundred_steps_bring_the_validation_error_well_below_the_untrained_net
 
 
 def test_a_checkpoint_from_train_exports_and_onnxruntime_reproduces_torch_over_three_recurrent_steps(trained: Path, tmp_path):
-  import onnxruntime as ort
-
   from tools.lib.deepdive_torch import load_network
   ckpt = sorted(trained.glob("epoch_*.pth"), key=lambda p: int(p.stem.split("_")[1]))[-1]
   state = torch.load(ckpt, weights_only=False)
@@ -83,8 +81,13 @@ def test_a_checkpoint_from_train_exports_and_onnxruntime_reproduces_torch_over_t
   check = dualpilot("models", "check", str(onnx_path), "--runs", "3")
   assert "contract:  deepdive" in check.stdout and "trained in a test" in check.stdout, check.stdout
   net = load_network(ckpt)
+  assert_onnx_runs_as_torch(net, onnx_path, np.random.default_rng(3))
+
+
+def assert_onnx_runs_as_torch(net, onnx_path: Path, rng: np.random.Generator) -> None:
+  """Three recurrent steps of random frames: the file's plan and state are torch's."""
+  import onnxruntime as ort
   sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-  rng = np.random.default_rng(3)
   h_torch = torch.zeros(2, 1, 512)
   h_onnx = np.zeros((2, 1, 512), np.float32)
   for _ in range(3):
@@ -130,15 +133,66 @@ def test_a_model_train_cannot_start_from_gets_one_line(drives: Path, tmp_path, b
   assert expected in lines[0], lines[0]
 
 
-def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does():
+@pytest.mark.parametrize("motion", [False, True])
+def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does(motion: bool):
+  """With `motion` the network gains a motion branch the file does not have; the file is
+  compared with the branch off."""
   from tools.lib.deepdive_torch import SequencePlanningNetwork
   from tools.train.from_onnx import start_from
   model = Path(__file__).parent.parent / "tools" / "data" / "models" / "deepdive-synthetic.onnx"
-  net = SequencePlanningNetwork(backbone="convnet", tip_width=512)
+  net = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion=motion)
   imgs = torch.from_numpy(np.random.default_rng(5).standard_normal((8, 6, 128, 256)).astype(np.float32))
   assert start_from(net, model, imgs) < 1e-5
   bn = net.backbone.stages[0][1]
   assert torch.all(bn.running_var > 0) and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
+
+
+def test_the_motion_branch_matches_the_two_frames_where_the_road_moved_at_the_cars_speed(drives: Path):
+  """Real rendered and HEVC-coded frames at 25 m/s: 1.25 m a frame, the branch's shift 12.5.
+  Where the patch holds a dash's ends, the costs are lowest there. Between dashes the road's
+  smooth shading can match best unshifted; the branch's MLP learns to read past that."""
+  from tools.lib.deepdive_torch import MOTION_SHIFTS, MOTION_STEP_M, MOTION_STRIPS, MotionBranch
+  branch = MotionBranch()
+  expected = 25.0 * 0.05 / MOTION_STEP_M
+  for drive in load_drives([d for d in sorted(drives.iterdir()) if d.is_dir()], "exact"):
+    imgs, _ = step_inputs([drive], [Window(0, i, 1) for i in range(1, drive.labelled)], 0)
+    with torch.no_grad():
+      costs = branch.costs(torch.from_numpy(imgs)).reshape(len(imgs), MOTION_STRIPS, MOTION_SHIFTS)
+    best = costs.mean(1).argmin(1).numpy()
+    moved = best > 2
+    assert moved.mean() >= 0.5, np.bincount(best, minlength=MOTION_SHIFTS)
+    assert np.mean(np.abs(best[moved] - expected) < 1) >= 0.9, np.bincount(best, minlength=MOTION_SHIFTS)
+
+
+def test_the_motion_branch_keeps_its_speed_in_the_states_last_unit_and_exports_as_torch_runs_it(tmp_path):
+  """The plan's scale along the road is a moving average of each frame's estimate, carried in
+  the GRU state's last unit. The ONNX file does the same."""
+
+  from tools.lib.deepdive_torch import MOTION_MEMORY, SequencePlanningNetwork, architecture, export_onnx, load_network
+  torch.manual_seed(0)
+  net = SequencePlanningNetwork(backbone="convnet", tip_width=64, motion=True).eval()
+  with torch.no_grad():
+    for layer in (net.motion_in, net.motion_scale):  # as training would leave them (they start at zero)
+      layer.weight.normal_(0.0, 0.05)
+  estimates = []
+  net.motion_scale.register_forward_hook(lambda _m, _i, out: estimates.append(float(out[0, 0])))
+  rng = np.random.default_rng(4)
+  h = torch.zeros(2, 1, 512)
+  for _ in range(3):
+    x = torch.from_numpy(rng.standard_normal((1, 6, 128, 256)).astype(np.float32))
+    with torch.no_grad():
+      before = float(h[1, 0, -1])
+      _, h = net.raw(x, h)
+    assert float(h[1, 0, -1]) == pytest.approx(before + MOTION_MEMORY * (estimates[-1] - before), abs=1e-6)
+  assert len(set(estimates)) == 3 and float(h[1, 0, -1]) != 0.0
+  state = {"net." + k: v for k, v in net.state_dict().items()}
+  assert architecture(state)["motion"]
+  assert "motion" not in architecture(SequencePlanningNetwork(backbone="convnet", tip_width=64).state_dict())
+  ckpt, onnx_path = tmp_path / "epoch_0.pth", tmp_path / "dd.onnx"
+  torch.save(state, ckpt)
+  net = load_network(ckpt)  # as export-deepdive reads a checkpoint
+  export_onnx(net, onnx_path, stand_in=False)
+  assert_onnx_runs_as_torch(net, onnx_path, rng)
 
 
 def test_training_inputs_are_what_modeld_deepdive_feeds_the_network(drives: Path):

@@ -6,15 +6,23 @@ The one definition that training, export and the tests use. Its defaults are the
 (EfficientNet-B2, a 4096-wide tip); `backbone="convnet"` and a narrower tip make a network small
 enough to train on a CPU and ship, with the same I/O contract: (6, 128, 256) in, the GRU state
 (2, 1, 512) carried, 500 raw floats out. A checkpoint says which it is by its own tensors
-(`architecture`)."""
+(`architecture`).
+
+`motion=True` adds a motion branch (`MotionBranch`): how far the road moved between the two
+frames, read off a flat-road patch. Its features join the GRU's input and estimate the plan's
+scale along the road, so the plan can follow the car's speed. One frame's estimate is a few
+per cent off, so the scale is a moving average kept in the GRU state's last unit. The I/O
+contract stays the same."""
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from efficientnet_pytorch import EfficientNet
 from torch import nn
 
+from runtime.lib.camera import CAMERA_HEIGHT, MODEL_H, MODEL_INTRINSICS, MODEL_W, project_device_points
 from runtime.lib.model_contract import CONTRACT_KEY, DEEPDIVE, WEIGHTS_KEY
 
 M, NUM_PTS = 5, 33
@@ -43,6 +51,78 @@ class ConvBackbone(nn.Module):
     """EfficientNet's export switch; this stack has no swish."""
 
 
+# The motion branch's ground patch: where the model frame's rows are 0.07-0.5 m of road apart.
+MOTION_AHEAD_M = (5.6, 17.6)
+MOTION_SIDE_M = 3.0      # either side of the car
+MOTION_STEP_M = 0.1      # the patch's row spacing along the road
+MOTION_COLS = 24
+MOTION_SHIFTS = 25       # 0-2.4 m between two frames: up to 48 m/s at 20 fps
+MOTION_STRIPS = 3        # left, middle and right thirds of the patch, each its own costs
+MOTION_WIDTH = 64
+MOTION_MEMORY = 0.1      # how much of the speed memory each frame renews: a time constant of 10 frames (0.5 s)
+
+
+def ground_grid(width: int = 256, height: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
+  """grid_sample coordinates (1, rows, cols, 2) of a flat-road patch ahead of the car in the
+  network's input frame, row k MOTION_AHEAD_M[0] + k * MOTION_STEP_M ahead; and (rows, cols),
+  1 where the point is inside the frame."""
+  ahead = np.arange(MOTION_AHEAD_M[0], MOTION_AHEAD_M[1] + 1e-9, MOTION_STEP_M)
+  side = np.linspace(-MOTION_SIDE_M, MOTION_SIDE_M, MOTION_COLS)
+  x, y = np.meshgrid(ahead, side, indexing="ij")
+  pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, CAMERA_HEIGHT)], axis=1)
+  uv = (project_device_points(pts, MODEL_INTRINSICS) + 0.5) * np.array([width / MODEL_W, height / MODEL_H]) - 0.5
+  inside = (uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
+  norm = (2 * uv + 1) / np.array([width, height]) - 1  # grid_sample's align_corners=False
+  return (torch.tensor(norm.reshape(1, len(ahead), MOTION_COLS, 2), dtype=torch.float32),
+          torch.tensor(inside.reshape(len(ahead), MOTION_COLS), dtype=torch.float32))
+
+
+def shift_weights(inside: torch.Tensor) -> torch.Tensor:
+  """(shifts, n, cols): at each shift, the points compared, both inside the frame, weighed to a
+  sum of 1 per strip."""
+  n = inside.shape[0] - MOTION_SHIFTS + 1
+  w = torch.stack([inside[s:s + n] * inside[:n] for s in range(MOTION_SHIFTS)])
+  per_strip = w.reshape(MOTION_SHIFTS, n, MOTION_STRIPS, -1).sum(dim=(1, 3), keepdim=True)
+  return (w.reshape(MOTION_SHIFTS, n, MOTION_STRIPS, -1) / per_strip.clamp(min=1)).reshape(w.shape)
+
+
+class MotionBranch(nn.Module):
+  """How far the road moved between the two frames: the older frame's ground patch against the
+  newer one's, shifted 0-2.4 m along the road; the mean absolute difference at each shift, per
+  strip, over the points inside both. The car's speed is the shift where they match over the
+  frame time. A small MLP turns the costs into features."""
+
+  def __init__(self):
+    super().__init__()
+    grid, inside = ground_grid()
+    self.register_buffer("grid", grid, persistent=False)
+    self.register_buffer("weights", shift_weights(inside), persistent=False)
+    self.mlp = nn.Sequential(nn.Linear(MOTION_SHIFTS * MOTION_STRIPS, MOTION_WIDTH), nn.ELU(),
+                             nn.Linear(MOTION_WIDTH, MOTION_WIDTH), nn.ELU())
+
+  def costs(self, x: torch.Tensor) -> torch.Tensor:
+    """(B, strips * shifts): each strip's costs, normalised over its shifts."""
+    grid = self.grid.expand(x.shape[0], -1, -1, -1)
+    older = nn.functional.grid_sample(x[:, 0:3].mean(1, keepdim=True), grid, align_corners=False)[:, 0]
+    newer = nn.functional.grid_sample(x[:, 3:6].mean(1, keepdim=True), grid, align_corners=False)[:, 0]
+    n = self.weights.shape[1]
+    diffs = torch.stack([(older[:, s:s + n] - newer[:, :n]).abs() for s in range(MOTION_SHIFTS)], 1)  # (B, S, n, cols)
+    c = (diffs * self.weights).reshape(x.shape[0], MOTION_SHIFTS, n, MOTION_STRIPS, -1).sum(dim=(2, 4))  # (B, S, strips)
+    c = (c - c.mean(1, keepdim=True)) / (c.std(1, keepdim=True) + 1e-3)
+    return c.transpose(1, 2).flatten(1)
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    return self.mlp(self.costs(x))
+
+
+def zero_linear(n_in: int, n_out: int) -> nn.Linear:
+  """A Linear that starts at zero: a network that gains it computes what it computed before."""
+  layer = nn.Linear(n_in, n_out)
+  nn.init.zeros_(layer.weight)
+  nn.init.zeros_(layer.bias)
+  return layer
+
+
 def make_backbone(name: str, widths: tuple[int, ...] = CONVNET_WIDTHS) -> tuple[nn.Module, int]:
   if name == "efficientnet-b2":
     # from_name: the architecture without downloading ImageNet weights (the repo used
@@ -56,10 +136,11 @@ def make_backbone(name: str, widths: tuple[int, ...] = CONVNET_WIDTHS) -> tuple[
 
 class SequencePlanningNetwork(nn.Module):
   def __init__(self, m: int = M, num_pts: int = NUM_PTS, backbone: str = "efficientnet-b2", tip_width: int = TIP_WIDTH,
-               widths: tuple[int, ...] = CONVNET_WIDTHS):
+               widths: tuple[int, ...] = CONVNET_WIDTHS, motion: bool = False):
     super().__init__()
     self.M, self.num_pts = m, num_pts
-    self.arch = {"backbone": backbone, "tip_width": tip_width, **({"widths": list(widths)} if backbone == "convnet" else {})}
+    self.arch = {"backbone": backbone, "tip_width": tip_width, **({"widths": list(widths)} if backbone == "convnet" else {}),
+                 **({"motion": True} if motion else {})}
     self.backbone, channels = make_backbone(backbone, widths)
     self.plan_head = nn.Sequential(
       nn.BatchNorm2d(channels),
@@ -68,6 +149,15 @@ class SequencePlanningNetwork(nn.Module):
       nn.Flatten(),
       nn.ELU(),
     )
+    if motion:  # the motion branch's features join the GRU's input, and set the plan's scale along the road
+      self.motion = MotionBranch()
+      self.motion_in = zero_linear(MOTION_WIDTH, 1024)
+      self.motion_scale = zero_linear(1024 + MOTION_WIDTH, 1)
+      along = torch.zeros(m * (num_pts * 3 + 1))
+      along[m::3] = 1.0  # every mode's x: the raw output's log distance ahead
+      self.register_buffer("along", along, persistent=False)
+    else:
+      self.motion = None
     self.gru = nn.GRU(input_size=1024, hidden_size=512, bidirectional=True, batch_first=True)
     self.plan_head_tip = nn.Sequential(
       nn.Flatten(),
@@ -80,8 +170,18 @@ class SequencePlanningNetwork(nn.Module):
   def raw(self, x: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     features = self.backbone.extract_features(x)
     raw = self.plan_head(features)
-    raw, hidden = self.gru(raw[:, None, :], hidden)
-    return self.plan_head_tip(raw), hidden
+    if self.motion is None:
+      raw, hidden = self.gru(raw[:, None, :], hidden)
+      return self.plan_head_tip(raw), hidden
+    moved = self.motion(x)
+    remembered = hidden[1, :, -1:]  # the speed memory: the state's last unit (its backward half's)
+    raw, hidden = self.gru((raw + self.motion_in(moved))[:, None, :], hidden)
+    raw = raw.flatten(1)
+    frame_scale = self.motion_scale(torch.cat((raw, moved), 1))  # log of the speed over the one the tip assumes
+    scale = remembered + MOTION_MEMORY * (frame_scale - remembered)
+    raw = torch.cat((raw[:, :-1], scale), 1)
+    hidden = torch.cat((hidden[:, :, :-1], torch.stack((hidden[0, :, -1:], scale))), 2)
+    return self.plan_head_tip(raw) + scale * self.along, hidden
 
   def forward(self, x: torch.Tensor, hidden: torch.Tensor):
     raw, hidden = self.raw(x, hidden)
@@ -135,6 +235,8 @@ def architecture(state: object) -> dict:
       widths[int(rest[1].split(".")[0])] = int(v.shape[0])
     if k.endswith("plan_head_tip.2.weight") and hasattr(v, "shape"):
       arch["tip_width"] = int(v.shape[0])
+    if "motion_scale." in k:
+      arch["motion"] = True
   if widths:
     arch["backbone"], arch["widths"] = "convnet", [widths[i] for i in sorted(widths)]
   return arch
@@ -142,7 +244,7 @@ def architecture(state: object) -> dict:
 
 def build_network(arch: dict) -> SequencePlanningNetwork:
   return SequencePlanningNetwork(backbone=arch["backbone"], tip_width=arch["tip_width"],
-                                 widths=tuple(arch.get("widths", CONVNET_WIDTHS)))
+                                 widths=tuple(arch.get("widths", CONVNET_WIDTHS)), motion=bool(arch.get("motion")))
 
 
 def network_state(state: object, arch: dict | None = None) -> dict:
@@ -187,7 +289,7 @@ def export_onnx(net: SequencePlanningNetwork, out: Path, stand_in: bool, weights
   x = torch.zeros(DEEPDIVE.inputs["input_imgs"])
   h = torch.zeros(DEEPDIVE.inputs["hidden_state"])
   with torch.no_grad():
-    torch.onnx.export(_RawExport(net), (x, h), str(out), dynamo=False, opset_version=17,
+    torch.onnx.export(_RawExport(net).eval(), (x, h), str(out), dynamo=False, opset_version=17,
                       input_names=list(DEEPDIVE.inputs), output_names=list(DEEPDIVE.outputs))
   model = onnx.load(str(out))
   props = {CONTRACT_KEY: DEEPDIVE.name, "dualpilot_stand_in": "true" if stand_in else "false",

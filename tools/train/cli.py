@@ -54,6 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--labels", choices=LABELS, default=DEFAULTS["labels"],
                  help="repo: its time axis (200 frames taken as linspace(0, 10)); exact: the drive's timestamps")
   p.add_argument("--backbone", choices=BACKBONES, default=DEFAULTS["backbone"])
+  p.add_argument("--motion", action="store_true", help="add a motion branch: how far the road moved between the two "
+                 "frames, so the plan follows the car's speed (same I/O contract; a run from a file without it starts it fresh)")
+  p.add_argument("--motion-lr", type=non_negative_float, default=DEFAULTS["motion_lr"], metavar="LR",
+                 help="the motion branch's learning rate (default: --lr); a fine-tune's new branch learns faster than the rest")
   p.add_argument("--tip-width", type=int, default=DEFAULTS["tip_width"], help="the MLP's hidden width (the repo's 4096)")
   p.add_argument("--init-bias", choices=INIT_BIAS, default=DEFAULTS["init_bias"],
                  help="labels: the plan's output bias starts at the training labels' mean, one fan of headings over the "
@@ -93,7 +97,7 @@ def init_problem(cfg: Config) -> str | None:
   from tools.lib.deepdive_torch import SequencePlanningNetwork
   from tools.train.from_onnx import InitError, load_weights
   try:
-    load_weights(SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width), Path(cfg.init_from))
+    load_weights(SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width, motion=cfg.motion), Path(cfg.init_from))
   except InitError as e:
     return str(e)
   return None

@@ -33,6 +33,8 @@ class Config:
   labels: str = "repo"
   backbone: str = "efficientnet-b2"
   tip_width: int = 4096
+  motion: bool = False        # add the motion branch (tools/lib/deepdive_torch.py): the plan's speed read off the frames' motion
+  motion_lr: float = 0.0      # the motion branch's learning rate (0: lr)
   init_bias: str = "labels"   # the plan's output bias: the training labels' mean (fanned out per mode), or torch's
   init_from: str = ""         # an exported OP-Deepdive ONNX file whose weights the run starts from ("": fresh weights)
   seed: int = 0

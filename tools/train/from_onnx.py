@@ -17,6 +17,7 @@ from tools.lib.deepdive_torch import SequencePlanningNetwork
 
 NAMED_PREFIX = "net."  # the export's own names for the tensors it did not fold (its wrapper holds the network as `.net`)
 MIN_VARIANCE = 1e-6  # a channel that hardly varies on the frames measured keeps a usable scale
+MOTION_PREFIXES = ("motion.", "motion_in.", "motion_scale.")  # the branch a network may gain (deepdive_torch.py)
 MATCH_TOLERANCE = 1e-3  # the largest difference from the file's raw outputs, relative to their largest magnitude
 
 
@@ -97,7 +98,9 @@ def load_weights(net: SequencePlanningNetwork, path: Path) -> list[tuple[nn.Conv
       done.add(f"{prefix}.bias")
   _load_gru(net.gru, graph, tensors)
   done |= {k for k in state if k.startswith("gru.")}
-  missing = [k for k in state if k not in done and not k.endswith("num_batches_tracked")]
+  missing = [k for k in net.state_dict() if k not in done and not k.endswith("num_batches_tracked")]
+  if missing and all(k.startswith(MOTION_PREFIXES) for k in missing):
+    missing = []  # a file without the motion branch: the branch starts fresh and adds nothing at first
   if missing:
     raise InitError(f"nothing in the file for {len(missing)} of the network's tensors, first {missing[0]}")
   return folded
@@ -175,7 +178,18 @@ def check_matches(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) 
 
 def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> float:
   """`net` set to the file's weights, its folded BatchNorms measured on `imgs` (N, 6, 128, 256);
-  returns how closely it computes what the file does."""
+  returns how closely it computes what the file does. A network that gains the motion branch
+  is compared with the branch off: the file has none."""
   folded = load_weights(net, path)
   measure_folded(net, folded, imgs)
-  return check_matches(net, path, imgs)
+  gained = net.motion is not None and not any(n.startswith("net.motion") for n in _initializer_names(path))
+  motion, net.motion = net.motion, (None if gained else net.motion)
+  try:
+    return check_matches(net, path, imgs)
+  finally:
+    net.motion = motion
+
+
+def _initializer_names(path: Path) -> list[str]:
+  import onnx
+  return [t.name for t in onnx.load(str(path)).graph.initializer]

@@ -23,7 +23,7 @@ from tools.lib.deepdive_torch import SequencePlanningNetwork
 from tools.lib.metrics import imitation, imitation_paper, straight_ahead
 from tools.train.config import Config
 from tools.train.data import Drive, Window, batches, step_inputs, windows
-from tools.train.from_onnx import start_from
+from tools.train.from_onnx import MOTION_PREFIXES, start_from
 from tools.train.loss import MTPLoss
 from tools.train.progress import Progress
 
@@ -34,9 +34,26 @@ RESUME_FILE = "resume.pth"
 SCHEDULE_EPOCHS, SCHEDULE_GAMMA = 20, 0.9  # main.py's StepLR
 
 
+def base_rates(cfg: Config) -> list[float]:
+  """The learning rate of each parameter group: the network's, then the motion branch's."""
+  return [cfg.lr, cfg.motion_lr or cfg.lr] if cfg.motion else [cfg.lr]
+
+
+def param_groups(net: SequencePlanningNetwork, cfg: Config) -> list[dict]:
+  """The network's parameters; with the motion branch, its own in a second group at its own
+  rate (new layers fine-tuned onto trained ones learn at a higher rate than those)."""
+  if not cfg.motion:
+    return [{"params": list(net.parameters())}]
+  new = [p for n, p in net.named_parameters() if n.startswith(MOTION_PREFIXES)]
+  ids = {id(p) for p in new}
+  return [{"params": [p for p in net.parameters() if id(p) not in ids], "lr": cfg.lr},
+          {"params": new, "lr": cfg.motion_lr or cfg.lr}]
+
+
 def make_optimizer(cfg: Config, params) -> tuple[optim.Optimizer, optim.lr_scheduler.StepLR]:
   """As main.py's configure_optimizers: SGD momentum 0.9 and Adam with weight decay 0.01, AdamW
-  (the paper's) with torch's defaults; StepLR(20, 0.9) stepped per epoch."""
+  (the paper's) with torch's defaults; StepLR(20, 0.9) stepped per epoch. `params`: parameters
+  or parameter groups."""
   if cfg.optimizer == "sgd":
     opt: optim.Optimizer = optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=0.01)
   elif cfg.optimizer == "adam":
@@ -138,7 +155,7 @@ class Trainer:
     self.cfg, self.train, self.val, self.out, self.rank, self.world = cfg, train, val, out, rank, world
     self.device = torch.device("cuda", rank % max(torch.cuda.device_count(), 1)) if torch.cuda.is_available() else torch.device("cpu")
     torch.manual_seed(cfg.seed)
-    self.net = SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width)
+    self.net = SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width, motion=cfg.motion)
     if cfg.init_from:  # every rank the same: the frames measured are
       start_from(self.net, Path(cfg.init_from), torch.from_numpy(spread_frames(train, CALIBRATION_FRAMES)))
     elif cfg.init_bias == "labels":
@@ -148,7 +165,7 @@ class Trainer:
     if ddp:  # as main.py: gradients all-reduced, BatchNorm buffers each rank's own (SyncBatchNorm needs CUDA)
       self.model = nn.parallel.DistributedDataParallel(self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
                                                        broadcast_buffers=False)
-    self.opt, self.sched = make_optimizer(cfg, self.net.parameters())
+    self.opt, self.sched = make_optimizer(cfg, param_groups(self.net, cfg))
     self.ema = self.new_ema()
     self.history: list[dict] = []
     self.epoch = 0
@@ -180,9 +197,10 @@ class Trainer:
     self.net.load_state_dict(st["net"])
     self.opt.load_state_dict(st["opt"])
     self.sched.load_state_dict(st["sched"])
-    for group in self.opt.param_groups:  # the learning rate asked for now, e.g. lower to fine-tune, after StepLR's steps so far
-      group["lr"] = self.cfg.lr * SCHEDULE_GAMMA ** (st["epoch"] // SCHEDULE_EPOCHS)
-    self.sched.base_lrs = [self.cfg.lr] * len(self.opt.param_groups)
+    rates = base_rates(self.cfg)
+    for group, lr in zip(self.opt.param_groups, rates, strict=True):  # the rates asked for now, after StepLR's steps so far
+      group["lr"] = lr * SCHEDULE_GAMMA ** (st["epoch"] // SCHEDULE_EPOCHS)
+    self.sched.base_lrs = rates
     self.ema = self.new_ema()  # a run that had no average starts one at the weights it resumes
     if self.ema is not None and st.get("ema") is not None:
       self.ema.load_state_dict(st["ema"])
