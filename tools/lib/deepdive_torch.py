@@ -116,7 +116,7 @@ class MotionBranch(nn.Module):
 
 
 def zero_linear(n_in: int, n_out: int) -> nn.Linear:
-  """A Linear that starts at zero: a network that gains it computes what it computed before."""
+  """A Linear that starts at zero, so what it adds starts at nothing."""
   layer = nn.Linear(n_in, n_out)
   nn.init.zeros_(layer.weight)
   nn.init.zeros_(layer.bias)
