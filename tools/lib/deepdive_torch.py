@@ -60,6 +60,7 @@ MOTION_SHIFTS = 25       # 0-2.4 m between two frames: up to 48 m/s at 20 fps
 MOTION_STRIPS = 3        # left, middle and right thirds of the patch, each its own costs
 MOTION_WIDTH = 64
 MOTION_MEMORY = 0.1      # how much of the speed memory each frame renews: a time constant of 10 frames (0.5 s)
+MOTION_PREFIXES = ("motion.", "motion_in.", "motion_scale.")  # the branch's tensors in the network's state
 
 
 def ground_grid(width: int = 256, height: int = 128) -> tuple[torch.Tensor, torch.Tensor]:

@@ -13,11 +13,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from tools.lib.deepdive_torch import SequencePlanningNetwork
+from tools.lib.deepdive_torch import MOTION_PREFIXES, SequencePlanningNetwork
 
 NAMED_PREFIX = "net."  # the export's own names for the tensors it did not fold (its wrapper holds the network as `.net`)
 MIN_VARIANCE = 1e-6  # a channel that hardly varies on the frames measured keeps a usable scale
-MOTION_PREFIXES = ("motion.", "motion_in.", "motion_scale.")  # the branch a network may gain (deepdive_torch.py)
 MATCH_TOLERANCE = 1e-3  # the largest difference from the file's raw outputs, relative to their largest magnitude
 
 
@@ -50,9 +49,10 @@ def _put(tensor: torch.Tensor, value: np.ndarray, what: str) -> None:
     tensor.copy_(torch.from_numpy(np.array(value, np.float32)))  # a copy: the file's arrays are read-only
 
 
-def load_weights(net: SequencePlanningNetwork, path: Path) -> list[tuple[nn.Conv2d, nn.BatchNorm2d]]:
+def load_weights(net: SequencePlanningNetwork, path: Path) -> tuple[list[tuple[nn.Conv2d, nn.BatchNorm2d]], bool]:
   """Copy the file's weights into `net`. A BatchNorm the export folded becomes the identity with the
-  folded bias; the folded pairs are returned for `measure_folded`."""
+  folded bias; the folded pairs are returned for `measure_folded`, and whether `net` gained a
+  motion branch the file does not have (it stays at its start, which adds nothing)."""
   import onnx
   from onnx import numpy_helper
   try:
@@ -99,11 +99,10 @@ def load_weights(net: SequencePlanningNetwork, path: Path) -> list[tuple[nn.Conv
   _load_gru(net.gru, graph, tensors)
   done |= {k for k in state if k.startswith("gru.")}
   missing = [k for k in net.state_dict() if k not in done and not k.endswith("num_batches_tracked")]
-  if missing and all(k.startswith(MOTION_PREFIXES) for k in missing):
-    missing = []  # a file without the motion branch: the branch starts fresh and adds nothing at first
-  if missing:
+  gained = bool(missing) and all(k.startswith(MOTION_PREFIXES) for k in missing)
+  if missing and not gained:
     raise InitError(f"nothing in the file for {len(missing)} of the network's tensors, first {missing[0]}")
-  return folded
+  return folded, gained
 
 
 def _load_gru(gru: nn.GRU, graph, tensors: dict[str, np.ndarray]) -> None:
@@ -180,16 +179,10 @@ def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> 
   """`net` set to the file's weights, its folded BatchNorms measured on `imgs` (N, 6, 128, 256);
   returns how closely it computes what the file does. A network that gains the motion branch
   is compared with the branch off: the file has none."""
-  folded = load_weights(net, path)
+  folded, gained = load_weights(net, path)
   measure_folded(net, folded, imgs)
-  gained = net.motion is not None and not any(n.startswith("net.motion") for n in _initializer_names(path))
   motion, net.motion = net.motion, (None if gained else net.motion)
   try:
     return check_matches(net, path, imgs)
   finally:
     net.motion = motion
-
-
-def _initializer_names(path: Path) -> list[str]:
-  import onnx
-  return [t.name for t in onnx.load(str(path)).graph.initializer]

@@ -19,11 +19,11 @@ from torch import nn, optim
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from common.constants import T_IDXS_F64
-from tools.lib.deepdive_torch import SequencePlanningNetwork
+from tools.lib.deepdive_torch import MOTION_PREFIXES, SequencePlanningNetwork
 from tools.lib.metrics import imitation, imitation_paper, straight_ahead
 from tools.train.config import Config
 from tools.train.data import Drive, Window, batches, step_inputs, windows
-from tools.train.from_onnx import MOTION_PREFIXES, start_from
+from tools.train.from_onnx import start_from
 from tools.train.loss import MTPLoss
 from tools.train.progress import Progress
 
@@ -42,12 +42,9 @@ def base_rates(cfg: Config) -> list[float]:
 def param_groups(net: SequencePlanningNetwork, cfg: Config) -> list[dict]:
   """The network's parameters; with the motion branch, its own in a second group at its own
   rate (new layers fine-tuned onto trained ones learn at a higher rate than those)."""
-  if not cfg.motion:
-    return [{"params": list(net.parameters())}]
-  new = [p for n, p in net.named_parameters() if n.startswith(MOTION_PREFIXES)]
-  ids = {id(p) for p in new}
-  return [{"params": [p for p in net.parameters() if id(p) not in ids], "lr": cfg.lr},
-          {"params": new, "lr": cfg.motion_lr or cfg.lr}]
+  named = list(net.named_parameters())
+  groups = [[p for n, p in named if not n.startswith(MOTION_PREFIXES)], [p for n, p in named if n.startswith(MOTION_PREFIXES)]]
+  return [{"params": params, "lr": lr} for params, lr in zip(groups, base_rates(cfg), strict=False)]  # no branch: one group
 
 
 def make_optimizer(cfg: Config, params) -> tuple[optim.Optimizer, optim.lr_scheduler.StepLR]:
