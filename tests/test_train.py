@@ -311,6 +311,28 @@ def test_a_wandering_drive_spreads_as_asked_and_turns_back_towards_the_centre():
   assert far.sum() > 500 and later.mean() < 0.6 * np.abs(y[:-40][far]).mean()
 
 
+def test_radius_draws_each_roads_smallest_bend_radius_and_the_default_keeps_every_seeds_drive():
+  from tools.lib.synth import Look
+  from tools.sim.drives import MIN_RADII
+  tight = [DriveSpec.random(seed, 30.0, radii=(250.0, 300.0)) for seed in range(40)]
+  bends = [s.min_radius for s in tight if s.min_radius > 0]
+  assert len(bends) > 25 and all(250.0 <= r <= 300.0 for r in bends)
+  road = next(s for s in tight if s.min_radius > 0).road(Look())
+  assert 1 / (3 * 300.0) < np.abs(road.curvature).max() < 1.02 / 250.0  # its bends are R to 3R
+  for seed in range(40):  # the range only rescales the draw: the same speeds, starts and straight roads
+    default = DriveSpec.random(seed, 30.0)
+    assert tight[seed].speed == default.speed and (tight[seed].min_radius > 0) == (default.min_radius > 0)
+  assert MIN_RADII == (250.0, 700.0)  # the shipped model's drives (its card) keep their seeds' roads
+  assert DriveSpec.random(9300, 30.0).min_radius == pytest.approx(606.2904140202972)  # drive 9300 of BENCHMARKS.md
+
+
+@pytest.mark.parametrize("bad", [["--radius", "400", "300"], ["--returns", "2", "1"], ["--seconds", "31"]])
+def test_bad_drive_options_get_one_line_and_write_nothing(tmp_path, bad: list[str]):
+  p = dualpilot("synth-drives", str(tmp_path / "out"), "--count", "1", *bad)
+  assert p.returncode == 1 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
+  assert not (tmp_path / "out").exists()
+
+
 def test_a_nudged_drive_turns_off_its_heading_and_returns_each_time():
   from tools.sim.drives import FPS, kicks, lateral_path
   spec = DriveSpec(seed=5, seconds=30, speed=25.0, min_radius=0.0, start_s=0.0, offset=0.0, heading=0.0, return_s=2.0,

@@ -9,8 +9,10 @@ import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from tools.lib.argtypes import positive_float
+from tools.sim.drives import MIN_RADII, make_drive
 
 INDEX = "index.txt"
 
@@ -24,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--speed-change", type=float, default=0.0, metavar="M/S", help="change each drive's speed every 3-7 s, "
                  "up to this far either side of its own (at most 2 m/s^2): the speed must then be read from the motion, "
                  "not the look (default: 0, one speed a drive)")
+  p.add_argument("--radius", type=positive_float, nargs=2, default=MIN_RADII, metavar=("MIN", "MAX"),
+                 help="m: each road's bends have radii from R to 3R, R drawn from MIN-MAX (default %(default)s)")
   p.add_argument("--recover", type=float, default=0.75, help="the share of drives that start off centre and recover")
   p.add_argument("--max-offset", type=positive_float, default=1.3, help="m: the furthest off centre a drive starts")
   p.add_argument("--max-heading", type=positive_float, default=4.0, help="degrees: the furthest off the road's heading")
@@ -41,14 +45,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--quiet", action="store_true")
 
 
-def _one(job: tuple[Path, int, float, bool, float | None, float, float, float, float, float, tuple[float, float], float,
-                    float]) -> str:
-  from tools.sim.drives import make_drive
+def _one(job: tuple[Path, int, float, bool, dict[str, Any]]) -> str:
   from tools.synth_drive import DEFAULT_DRIVE
-  out, seed, seconds, default_look, speed, recover, max_offset, max_heading, wander, kicks, returns, jumps, change = job
-  make_drive(out, seed, seconds, DEFAULT_DRIVE, default_look, speed=speed, recover=recover, max_offset=max_offset,
-             max_heading=max_heading, wander=wander, kick_every=kicks, returns=returns, jump_every=jumps, speed_change=change)
+  out, seed, seconds, default_look, options = job
+  make_drive(out, seed, seconds, DEFAULT_DRIVE, default_look, **options)
   return out.name
+
+
+def drive_options(args: argparse.Namespace) -> dict[str, Any]:
+  """The options of each drive's random spec (`DriveSpec.random`), from the command line."""
+  return {"speed": args.speed, "recover": args.recover, "max_offset": args.max_offset, "max_heading": args.max_heading,
+          "wander": args.wander, "kick_every": args.kicks, "returns": tuple(args.returns), "jump_every": args.jumps,
+          "speed_change": args.speed_change, "radii": tuple(args.radius)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,12 +69,15 @@ def run(args: argparse.Namespace) -> int:
   if args.wander < 0 or args.kicks < 0 or args.jumps < 0 or args.speed_change < 0:
     print("synth-drives: --wander, --kicks, --jumps and --speed-change must be 0 or more", file=sys.stderr)
     return 1
+  if args.radius[0] > args.radius[1]:
+    print("synth-drives: --radius MIN MAX needs MIN <= MAX (m)", file=sys.stderr)
+    return 1
   if args.seconds > 30.0:
     print("synth-drives: --seconds is at most 30 (the bundled drive's CAN and clock)", file=sys.stderr)
     return 1
   args.out.mkdir(parents=True, exist_ok=True)
-  jobs = [(args.out / f"drive-{args.seed + k:05d}", args.seed + k, args.seconds, args.default_look, args.speed, args.recover,
-           args.max_offset, args.max_heading, args.wander, args.kicks, tuple(args.returns), args.jumps, args.speed_change)
+  options = drive_options(args)
+  jobs = [(args.out / f"drive-{args.seed + k:05d}", args.seed + k, args.seconds, args.default_look, options)
           for k in range(args.count)]
   done: list[str] = []
   t0 = time.monotonic()

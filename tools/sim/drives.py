@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +30,7 @@ KICK_DEGREES = 2.5  # the largest nudge off the car's heading
 DEFAULT_LOOK_SHARE = 0.25  # drives in the closed loop's own look; the rest in a random one
 ACCEL_MAX = 2.0  # m/s^2: the firmest change of speed a drive makes (brisk, not an emergency)
 MIN_SPEED = 5.0  # m/s: the slowest a changing speed goes
+MIN_RADII = (250.0, 700.0)  # m: the range of R, a road's smallest bend radius (its bends are R to 3R)
 
 
 @dataclass(frozen=True)
@@ -55,20 +57,20 @@ class DriveSpec:
   def random(cls, seed: int, seconds: float, recover: float = 0.75, speed: float | None = None,
              max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0,
              kick_every: float = 0.0, returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0,
-             speed_change: float = 0.0) -> DriveSpec:
-    """A drive of this seed: speed 15-33 m/s (unless given), bends down to 250 m radius (a
-    straight road one time in seven), and with probability `recover` a start up to `max_offset`
-    m off centre and `max_heading` degrees off the road's heading, back within `returns` s. With
-    `wander`, the car then drifts about the centre all drive long (`wander_path`), turning back
-    within 4-8 s. With `kick_every`, it is nudged off its heading that often and each time
-    returns again (`kicks`). With `jump_every`, it is put elsewhere in its lane that often, as
-    far off as a start may be, and returns from there (`jumps`). With `speed_change`, its speed
-    changes every few seconds (`speed_profile`)."""
+             speed_change: float = 0.0, radii: tuple[float, float] = MIN_RADII) -> DriveSpec:
+    """A drive of this seed: speed 15-33 m/s (unless given), a road whose bends have radii from R
+    to 3R, R drawn from `radii` (a straight road one time in seven), and with probability
+    `recover` a start up to `max_offset` m off centre and `max_heading` degrees off the road's
+    heading, back within `returns` s. With `wander`, the car then drifts about the centre all
+    drive long (`wander_path`), turning back within 4-8 s. With `kick_every`, it is nudged off its
+    heading that often and each time returns again (`kicks`). With `jump_every`, it is put
+    elsewhere in its lane that often, as far off as a start may be, and returns from there
+    (`jumps`). With `speed_change`, its speed changes every few seconds (`speed_profile`)."""
     rng = np.random.default_rng(seed)
     off = rng.random() < recover
     drawn = float(rng.uniform(15.0, 33.0))
     return cls(seed=seed, seconds=seconds, speed=drawn if speed is None else float(speed),
-               min_radius=0.0 if rng.random() < 1 / 7 else float(rng.uniform(250.0, 700.0)),
+               min_radius=0.0 if rng.random() < 1 / 7 else float(rng.uniform(*radii)),
                start_s=float(rng.uniform(0.0, 1500.0)),
                offset=float(rng.uniform(-max_offset, max_offset)) if off else 0.0,
                heading=float(np.radians(rng.uniform(-max_heading, max_heading))) if off else 0.0,
@@ -271,15 +273,12 @@ def render(out: Path, spec: DriveSpec, road: Road, look: Look, poses: Poses) -> 
 
 
 def make_drive(out: Path, seed: int, seconds: float, template: Path, default_look: bool = False,
-               spec: DriveSpec | None = None, speed: float | None = None, recover: float = 0.75,
-               max_offset: float = 1.3, max_heading: float = 4.0, wander: float = 0.0, kick_every: float = 0.0,
-               returns: tuple[float, float] = (1.5, 3.5), jump_every: float = 0.0, speed_change: float = 0.0) -> DriveSpec:
+               spec: DriveSpec | None = None, **options: Any) -> DriveSpec:
   """One training drive into `out` (a comma2k19 segment folder); the spec and look in drive.json.
   A quarter of the drives (all with `default_look`) keep the closed loop's look; `spec` is this
-  seed's random one unless given."""
+  seed's random one (`DriveSpec.random` with `options`) unless given."""
   from tools.synth_drive import copy_can
-  spec = spec or DriveSpec.random(seed, seconds, recover, speed, max_offset, max_heading, wander, kick_every, returns, jump_every,
-                                  speed_change)
+  spec = spec or DriveSpec.random(seed, seconds, **options)
   rng = np.random.default_rng([seed, 1])
   look = Look() if default_look or rng.random() < DEFAULT_LOOK_SHARE else Look.random(rng)
   road = spec.road(look)
