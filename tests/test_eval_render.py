@@ -128,12 +128,16 @@ def test_eval_command_gives_both_methods_by_name(tmp_path):
   pos = md.init("position")
   pos.x, pos.y, pos.z, pos.t = gt[:, 0].tolist(), gt[:, 1].tolist(), gt[:, 2].tolist(), T_IDXS.tolist()
   logger.write("modelV2Supercombo", m.to_bytes())  # the human's own trajectory as the plan of frame 0
+  run_record = new_message("supercomboRun")
+  run_record.supercomboRun.standIn = True
+  logger.write("supercomboRun", run_record.to_bytes())
   logger.close()
   r = subprocess.run([sys.executable, "-m", "tools.cli", "eval", str(run), "--drive", str(DEFAULT_DRIVE), "--paper",
                       "--json"], cwd=REPO, capture_output=True, text=True, timeout=120)
   assert r.returncode == 0, r.stderr
   out = json.loads(r.stdout)
   assert set(out["methods"]) == {"imitation", "imitation_paper"}
+  assert out["stand_in_weights"] and out["stand_in_models"] == ["supercombo"]  # the note names the untrained model
   sc = out["sources"]["supercombo"]
   assert sc["imitation"]["10-20"]["de"] == pytest.approx(0.0, abs=1e-4)  # exact against exact labels
   assert 0.0 < sc["imitation_paper"]["50+"]["de"] < 1.5  # the repo's labels sit 0.5% short

@@ -273,3 +273,20 @@ def test_cpu_counts_only_while_the_drive_plays_and_the_stack_is_all_but_the_mode
   single = process_stats({**events, "processStats": events["processStats"][-1:]}, int(10e9), int(12e9))
   assert single["controlsd"].cpu_percent == pytest.approx(100 * 7.5 / 2.0)
   assert stack_cpu({}) is None
+
+
+def test_the_stand_in_note_names_the_model_that_ran_stand_in_weights():
+  from collections import defaultdict
+
+  from tools.lib.run_report import Report
+  from tools.report import model_stats, stand_in_note
+  events = defaultdict(list)
+  for service, stand_in in (("supercomboRun", True), ("deepdivePlan", False)):
+    ev = new_message(service)
+    getattr(ev, service).standIn = stand_in
+    events[service].append(ev)
+  events["modelV2Supercombo"].append(new_message("modelV2Supercombo"))
+  models, any_stand_in = model_stats(events, {0: 0})
+  assert any_stand_in and models["supercombo"].stand_in and not models["deepdive"].stand_in
+  note = stand_in_note(Report(run="r", duration_s=1.0, frames=1, stand_in_weights=True, models=models))
+  assert "for supercombo" in note and "deepdive" not in note

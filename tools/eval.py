@@ -53,17 +53,17 @@ def plan_points(ev) -> np.ndarray | None:
   return pts if pts.shape == (33, 3) and np.isfinite(pts).all() else None
 
 
-def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], bool, str]:
-  """Plans by source and frameId, whether any came from stand-in weights, and where OP-Deepdive's
+def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], set[str], str]:
+  """Plans by source and frameId, the models that ran stand-in weights, and where OP-Deepdive's
   weights came from (as its model file says)."""
   plans: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
   wanted = {v: k for k, v in SOURCES.items()}
-  stand_in = False
+  stand_in: set[str] = set()
   weights = ""
   for ev in read_log(run_dir, services=set(wanted) | {"supercomboRun"}):
     msg = getattr(ev, ev.which())
-    if ev.which() in ("supercomboRun", "deepdivePlan"):  # where the models say what weights they ran
-      stand_in |= msg.standIn
+    if ev.which() in ("supercomboRun", "deepdivePlan") and msg.standIn:  # where the models say what weights they ran
+      stand_in.add("supercombo" if ev.which() == "supercomboRun" else "deepdive")
     if ev.which() == "deepdivePlan":
       weights = weights or str(msg.weights)
     if ev.which() == "supercomboRun":
@@ -95,7 +95,8 @@ def evaluate(run_dir: Path, drive: Path, paper: bool = False) -> dict:
     for fid in frame_ids:
       if (gt := paper_future_trajectory(seg.positions, seg.orientations, fid)) is not None:
         paper_truth[fid] = gt
-  out = {"run": str(run_dir), "drive": str(drive), "frames_with_truth": len(truth), "stand_in_weights": stand_in,
+  out = {"run": str(run_dir), "drive": str(drive), "frames_with_truth": len(truth), "stand_in_weights": bool(stand_in),
+         "stand_in_models": sorted(stand_in),
          "deepdive_weights": weights or None, "methods": {k: v for k, v in METHODS.items() if paper or k == "imitation"}, "sources": {}}
   for name in SOURCES:
     fids = sorted(f for f in plans.get(name, {}) if f in truth)
@@ -124,7 +125,8 @@ def tables(r: dict) -> str:
   ranges = [range_name(lo, hi) for lo, hi in RANGES]
   lines = [f"eval {r['run']} against {r['drive']} ({r['frames_with_truth']} frames with 10 s of human trajectory)"]
   if r["stand_in_weights"]:
-    lines.append("NOTE: stand-in weights: these plans come from untrained models; the metrics show the pipeline works")
+    names = " and ".join(r.get("stand_in_models") or ["some models"])
+    lines.append(f"NOTE: stand-in weights for {names}: those plans come from untrained models; their metrics show the pipeline works")
   if r.get("deepdive_weights"):
     lines.append(f"OP-Deepdive weights: {r['deepdive_weights']}")
   lines.append("")

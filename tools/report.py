@@ -63,14 +63,15 @@ def model_stats(events: dict[str, list], eof: dict[int, int]) -> tuple[dict[str,
     if not outs:
       continue
     done = {o.frameId for o in outs}
-    stand_in |= any(r.standIn for r in runs)
+    its_stand_in = any(r.standIn for r in runs)
+    stand_in |= its_stand_in
     budget = max((r.executionBudget for r in runs), default=0.0)
     models[name] = ModelStats(frames_in=len(eof), processed=len(done & set(eof)), dropped=len(set(eof) - done),
                               dropped_pct=100.0 * len(set(eof) - done) / len(eof),
                               budget_ms=budget * 1e3 if budget else None,
                               weights=next((str(r.weights) for r in runs if getattr(r, "weights", "")), None),
                               execution_ms=Pct.read(pct(o.modelExecutionTime * 1e3 for o in outs)),
-                              preprocess_ms=Pct.read(pct(r.preprocessTime * 1e3 for r in runs)))
+                              preprocess_ms=Pct.read(pct(r.preprocessTime * 1e3 for r in runs)), stand_in=its_stand_in)
   return models, stand_in
 
 
@@ -214,12 +215,19 @@ def _fmt_pct(p: Pct | None, unit: str = "ms") -> str:
   return f"p50 {p.p50:.1f} / p90 {p.p90:.1f} / p99 {p.p99:.1f} / max {p.max:.1f} {unit}"
 
 
+def stand_in_note(r: Report) -> str:
+  names = [name for name, m in r.models.items() if m.stand_in]
+  if not names:  # a report from before the models said so one by one
+    return "NOTE: stand-in weights (no trained model here): compute and timing are real, plans are not"
+  return f"NOTE: stand-in weights for {' and '.join(names)} (untrained): compute and timing are real, its plans are not"
+
+
 def summary_text(r: Report) -> str:
   lines = [f"run {r.run}: {r.frames} frames in {r.duration_s:.1f} s, mode {r.mode}, "
            f"{'lockstep' if r.lockstep else 'realtime'}" + (f", {r.schedule} schedule" if r.schedule else "")
            + (f", device {r.device}" if r.device else "")]
   if r.stand_in_weights:
-    lines.append("NOTE: stand-in weights (no trained model here): compute and timing are real, plans are not")
+    lines.append(stand_in_note(r))
   lines += [f"{name} weights: {m.weights}" for name, m in r.models.items() if m.weights]
   lines += [f"NOTE: log damaged, figures are of what was left: {line}" for line in r.log_damage]
   lines.append("")

@@ -41,6 +41,7 @@ class ModelStats:
   weights: str | None
   execution_ms: Pct | None
   preprocess_ms: Pct | None
+  stand_in: bool = False  # it ran stand-in weights
 
   @staticmethod
   def read(d: dict) -> ModelStats:
