@@ -193,6 +193,9 @@ def test_the_motion_branch_keeps_its_speed_in_the_states_last_unit_and_exports_a
   net = load_network(ckpt)  # as export-deepdive reads a checkpoint
   export_onnx(net, onnx_path, stand_in=False)
   assert_onnx_runs_as_torch(net, onnx_path, rng)
+  from tools.train.from_onnx import InitError, start_from
+  with pytest.raises(InitError, match="give --motion"):  # a network without the branch refuses the file
+    start_from(SequencePlanningNetwork(backbone="convnet", tip_width=64), onnx_path, torch.zeros(1, 6, 128, 256))
 
 
 def test_training_inputs_are_what_modeld_deepdive_feeds_the_network(drives: Path):

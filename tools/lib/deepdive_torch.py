@@ -15,6 +15,7 @@ per cent off, so the scale is a moving average kept in the GRU state's last unit
 contract stays the same."""
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -289,7 +290,10 @@ def export_onnx(net: SequencePlanningNetwork, out: Path, stand_in: bool, weights
   import onnx
   x = torch.zeros(DEEPDIVE.inputs["input_imgs"])
   h = torch.zeros(DEEPDIVE.inputs["hidden_state"])
-  with torch.no_grad():
+  with torch.no_grad(), warnings.catch_warnings():
+    # torch warns of a GRU exported with a batch other than 1 and no state input: this file has
+    # batch 1 and the state as an input, what the warning asks for
+    warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
     torch.onnx.export(_RawExport(net).eval(), (x, h), str(out), dynamo=False, opset_version=17,
                       input_names=list(DEEPDIVE.inputs), output_names=list(DEEPDIVE.outputs))
   model = onnx.load(str(out))

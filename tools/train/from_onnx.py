@@ -67,6 +67,8 @@ def load_weights(net: SequencePlanningNetwork, path: Path) -> tuple[list[tuple[n
     if name.startswith(NAMED_PREFIX) and key in state:
       _put(state[key], value, key)
       done.add(key)
+  if net.motion is None and any(k.removeprefix(NAMED_PREFIX).startswith(MOTION_PREFIXES) for k in tensors):
+    raise InitError("the file has a motion branch (train --motion); give --motion")
   names = {id(m): n for n, m in net.named_modules()}
   convs = [n for n in graph.node if n.op_type == "Conv"]
   pairs = conv_bn_pairs(net)
