@@ -276,6 +276,7 @@ def test_cpu_counts_only_while_the_drive_plays_and_the_stack_is_all_but_the_mode
 
 
 def test_the_stand_in_note_names_the_model_that_ran_stand_in_weights():
+  import dataclasses
   from collections import defaultdict
 
   from tools.lib.run_report import Report
@@ -289,4 +290,7 @@ def test_the_stand_in_note_names_the_model_that_ran_stand_in_weights():
   models, any_stand_in = model_stats(events, {0: 0})
   assert any_stand_in and models["supercombo"].stand_in and not models["deepdive"].stand_in
   note = stand_in_note(Report(run="r", duration_s=1.0, frames=1, stand_in_weights=True, models=models))
-  assert "for supercombo" in note and "deepdive" not in note
+  assert "for supercombo" in note and "deepdive" not in note and "its plans" in note
+  both_models = {**models, "deepdive": dataclasses.replace(models["deepdive"], stand_in=True)}
+  both = stand_in_note(Report(run="r", duration_s=1.0, frames=1, stand_in_weights=True, models=both_models))
+  assert "for supercombo and deepdive" in both and "their plans" in both

@@ -27,6 +27,8 @@ from tools.lib.metrics import (
 )
 
 SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merged": "modelV2"}
+# the service each model says its weights on (its standIn flag)
+WEIGHTS_SAID_ON = {"supercomboRun": "supercombo", "deepdivePlan": "deepdive"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,13 +62,13 @@ def collect(run_dir: Path) -> tuple[dict[str, dict[int, np.ndarray]], set[str], 
   wanted = {v: k for k, v in SOURCES.items()}
   stand_in: set[str] = set()
   weights = ""
-  for ev in read_log(run_dir, services=set(wanted) | {"supercomboRun"}):
+  for ev in read_log(run_dir, services=set(wanted) | set(WEIGHTS_SAID_ON)):
     msg = getattr(ev, ev.which())
-    if ev.which() in ("supercomboRun", "deepdivePlan") and msg.standIn:  # where the models say what weights they ran
-      stand_in.add("supercombo" if ev.which() == "supercomboRun" else "deepdive")
+    if ev.which() in WEIGHTS_SAID_ON and msg.standIn:
+      stand_in.add(WEIGHTS_SAID_ON[ev.which()])
     if ev.which() == "deepdivePlan":
       weights = weights or str(msg.weights)
-    if ev.which() == "supercomboRun":
+    if ev.which() not in wanted:
       continue
     pts = plan_points(ev)
     if pts is not None:

@@ -219,7 +219,9 @@ def stand_in_note(r: Report) -> str:
   names = [name for name, m in r.models.items() if m.stand_in]
   if not names:  # a report from before the models said so one by one
     return "NOTE: stand-in weights (no trained model here): compute and timing are real, plans are not"
-  return f"NOTE: stand-in weights for {' and '.join(names)} (untrained): compute and timing are real, its plans are not"
+  whose = "its" if len(names) == 1 else "their"
+  return (f"NOTE: stand-in weights for {' and '.join(names)} (untrained): compute and timing are real, "
+          f"{whose} plans are not")
 
 
 def summary_text(r: Report) -> str:
