@@ -44,10 +44,12 @@ from runtime.lib.controls import (
   desired_curvature,
   forward_collision_warning,
   lateral_delay,
+  lateral_references,
   longitudinal_delay,
 )
 from runtime.lib.controls_msgs import fill_car_control, fill_controls_state, fill_selfdrive_state
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
+from runtime.lib.lateral_mpc import LateralPlanner, Solution
 from runtime.lib.step import Inputs, Message, add_driver_arguments, drive_ticked
 
 DAEMON = "controlsd"
@@ -122,6 +124,9 @@ class Controlsd:
     self.plan_key: tuple[int, int] | None = None  # (logMonoTime, frameId) of the modelV2 `plan` is of
     self.plan: Plan | None = None  # its plan, parsed and checked once: the steps between two plans reuse it
     self.plan_finite = True  # whether it is finite (a model's NaN or inf gives none to act on)
+    self.lateral_planner = LateralPlanner()  # plannerd's lateral MPC: once per new plan
+    self.lateral_key: tuple[int, int] | None = None  # the plan_key the solution is of
+    self.lateral: Solution | None = None
 
   rate_hz = 100.0  # live: the ticks on the monotonic clock
   tick_on = "can"  # lockstep: each one is a tick at its drive time
@@ -259,10 +264,13 @@ class Controlsd:
     a = cc.actuators
     a.accel = 0.0
     if plan is not None:
-      self.curvature = desired_curvature(plan, v_ego, self.lat_delay, self.curvature)
+      if self.lateral is None or self.lateral_key != self.plan_key:
+        self.lateral_key, self.lateral = self.plan_key, self.lateral_planner.update(*lateral_references(plan, v_ego), v_ego)
+      self.curvature = desired_curvature(self.lateral, v_ego, self.lat_delay, self.curvature)
       a.accel = desired_accel(plan, v_ego, self.long_delay, self.args.model_accel)
     else:
       self.curvature = 0.0
+      self.lateral_planner.reset()
     a.curvature, a.longControlState = self.curvature, "pid" if cc.longActive else "off"
     a.torque = self.lat.update(cc.latActive, v_ego, cs.steeringAngleDeg, self.curvature)
     actuators, sends = self.car.apply(cc, now_ns)

@@ -16,7 +16,10 @@ from runtime.lib.controls import (
   desired_accel,
   desired_curvature,
   forward_collision_warning,
+  lateral_references,
 )
+from runtime.lib.lateral_mpc import DT_MDL, LateralPlanner, Solution
+from runtime.lib.lateral_mpc import T as MPC_T
 from runtime.lib.merge import plan_from_points
 from runtime.lib.ratekeeper import Ratekeeper
 
@@ -28,6 +31,31 @@ def plan(points, lead=(0.0, 0.0, 0.0), hard_brake=False):
 
 
 STRAIGHT = np.stack([20 * T_IDXS, 0 * T_IDXS, 0 * T_IDXS], 1)
+
+
+def path_plan(points) -> Plan:
+  """A plan with its path, as controlsd parses modelV2 (device frame: y right)."""
+  p = plan_from_points(points)
+  return Plan(yaw=p[:, 11], yaw_rate=p[:, 14], vel_x=p[:, 3], acc_x=p[:, 6], dist=np.linalg.norm(p[:, 0:3], axis=1),
+              y=p[:, 1])
+
+
+def arc(radius: float, v: float) -> np.ndarray:
+  """The points of an arc driven at `v`: a left turn for a positive radius (y < 0 ahead)."""
+  a = v * T_IDXS / abs(radius)
+  return np.stack([abs(radius) * np.sin(a), -np.sign(radius) * abs(radius) * (1 - np.cos(a)), 0 * a], 1)
+
+
+def steer(plan: Plan, v: float, delay: float = 0.32, steps: int = 300, c: float = 0.0) -> float:
+  """controlsd's lateral control on one plan: the lateral MPC once per plan (every 5th step of
+  10 ms, as plans come at 20 Hz) and the lag-adjusted curvature at every step."""
+  planner = LateralPlanner()
+  solution = None
+  for i in range(steps):
+    if i % 5 == 0:
+      solution = planner.update(*lateral_references(plan, v), v)
+    c = desired_curvature(solution, v, delay, c)
+  return c
 
 
 def test_fcw_on_a_closing_lead_or_a_predicted_hard_brake():
@@ -44,13 +72,9 @@ def test_lead_caps_acceleration():
 
 
 def test_curvature_is_limited_in_lateral_acceleration():
-  radius, v = 30.0, 25.0  # a tight left turn at speed
-  w = v / radius
-  pts = np.stack([radius * np.sin(w * T_IDXS), -radius * (1 - np.cos(w * T_IDXS)), 0 * T_IDXS], 1)
-  c = 0.0
-  for _ in range(500):
-    c = desired_curvature(plan(pts), v, 0.3, c)
-  assert c > 0 and abs(c * v**2 - MAX_LAT_ACCEL) < 1e-6
+  c = steer(path_plan(arc(30.0, 25.0)), 25.0, 0.3, steps=500)  # a tight left turn at speed
+  assert c > 0 and abs(c * 25.0**2 - MAX_LAT_ACCEL) < 1e-6
+  assert steer(path_plan(arc(-30.0, 25.0)), 25.0, 0.3, steps=500) == pytest.approx(-c)
 
 
 def test_lane_change_needs_blinker_speed_and_engagement():
@@ -146,49 +170,43 @@ def test_the_warp_ignores_calibration_roll_as_0_8_10():
   assert warp_rpy((0.05, 0.02, -0.03)) == (0.0, 0.02, -0.03)
 
 
-def _turn(c0: float, growth: float, v: float) -> Plan:
-  """A left turn whose curvature grows: kappa(t) = c0 + growth t (openpilot's sign, positive left);
-  in the device frame (y right) yaw = -v (c0 t + growth t^2 / 2)."""
-  t = T_IDXS
-  return Plan(yaw=-v * (c0 * t + growth * t**2 / 2), yaw_rate=-v * (c0 + growth * t), vel_x=np.full(33, v),
-              acc_x=np.zeros(33))
-
-
-def test_lag_adjusted_curvature_is_the_plans_curvature_at_the_actuator_delay_plus_0_2_s():
-  """openpilot 0.8.10: delay = steerActuatorDelay + 0.2; the average curvature over the delay,
-  extrapolated from the current one, equals kappa(delay) on a linearly growing turn."""
+def test_a_steady_turn_is_steered_at_its_curvature_and_a_right_turn_is_negative():
   from runtime.lib.controls import lateral_delay, longitudinal_delay
   assert lateral_delay(0.12) == pytest.approx(0.32) and longitudinal_delay(0.1) == 0.15 and longitudinal_delay(0.4) == 0.4
-  plan, c = _turn(0.001, 0.002, 20.0), 0.0
-  for _ in range(100):  # the jerk limit lets it reach the target over a few steps
-    c = desired_curvature(plan, 20.0, 0.32, c)
-  assert c == pytest.approx(0.001 + 0.002 * 0.32, rel=0.01)  # 1%: the yaw is interpolated between plan points
-  c = 0.0
-  for _ in range(100):
-    c = desired_curvature(_turn(-0.001, 0.0, 20.0), 20.0, 0.32, c)
-  assert c == pytest.approx(-0.001, rel=1e-3)  # a right turn is negative
+  assert steer(path_plan(arc(400.0, 20.0)), 20.0) == pytest.approx(1 / 400, rel=0.03)
+  assert steer(path_plan(arc(-600.0, 20.0)), 20.0) == pytest.approx(-1 / 600, rel=0.03)
+  assert steer(path_plan(STRAIGHT), 20.0) == 0.0
+
+
+def test_a_path_that_lies_to_the_side_is_steered_for_though_its_heading_is_straight():
+  """openpilot's lateral MPC follows the path's offsets, not only its heading: a path parallel to
+  the car, 0.5 m to its left, has heading 0 everywhere and still turns the car left."""
+  left = STRAIGHT + np.array([0.0, -0.5, 0.0])
+  left[0, 1] = 0.0  # the path starts at the car
+  c = steer(path_plan(left), 20.0, steps=20)
+  assert c > 1e-4
+  assert steer(path_plan(left * np.array([1.0, -1.0, 1.0])), 20.0, steps=20) == pytest.approx(-c)
 
 
 def test_curvature_steps_at_most_the_jerk_limit_and_is_judged_at_1_m_s_below_it():
-  plan = _turn(0.002, 0.0, 20.0)
-  assert desired_curvature(plan, 20.0, 0.32, 0.0) == pytest.approx(5.0 / 400 * 0.01)  # 5 m/s^3 / v^2 x 10 ms
-  assert desired_curvature(plan, 20.0, 0.32, 0.01) == pytest.approx(0.0075)  # 3 m/s^2 / v^2
-  standing = _turn(0.5, 0.0, 0.0)  # yaw is zero at v 0: current and heading both 0
-  assert desired_curvature(standing, 0.0, 0.32, 0.0) == 0.0
-  creeping = Plan(yaw=-0.5 * T_IDXS, yaw_rate=np.full(33, -0.5), vel_x=np.full(33, 0.5), acc_x=np.zeros(33))
+  turn = Solution(psi=0.002 * 20.0 * MPC_T, curvature=np.full(len(MPC_T), 0.002))  # held at 0.002 /m
+  assert desired_curvature(turn, 20.0, 0.32, 0.0) == pytest.approx(5.0 / 400 * 0.01)  # 5 m/s^3 / v^2 x 10 ms
+  assert desired_curvature(turn, 20.0, 0.32, 0.01) == pytest.approx(0.0075)  # 3 m/s^2 / v^2
+  still = Solution(psi=np.zeros(len(MPC_T)), curvature=np.zeros(len(MPC_T)))
+  assert desired_curvature(still, 0.0, 0.32, 0.0) == 0.0
+  creeping = Solution(psi=0.5 * MPC_T, curvature=np.full(len(MPC_T), 0.5))  # 0.5 /m at 1 m/s
   assert desired_curvature(creeping, 0.5, 0.32, 0.5) == pytest.approx(0.5, rel=1e-3)  # at 1 m/s, not 0.5
 
 
-def test_the_current_curvature_is_the_plans_first_yaw_rate_and_a_right_turn_is_limited_too():
-  rate = np.zeros(33)
-  rate[0] = -0.02  # only now: current curvature 0.02 / 20 = 0.001 left, no heading change to come
-  c = 0.0
-  for _ in range(100):
-    c = desired_curvature(Plan(yaw=np.zeros(33), yaw_rate=rate, vel_x=np.full(33, 20.0), acc_x=np.zeros(33)), 20.0, 0.32, c)
-  assert c == pytest.approx(-0.001, rel=1e-6)  # 2 x 0 / (v d) - current
-  for _ in range(500):
-    c = desired_curvature(_turn(-0.05, 0.0, 20.0), 20.0, 0.32, c)
-  assert c == pytest.approx(-0.0075)  # -3 m/s^2 / v^2
+def test_each_solve_starts_where_the_last_one_planned_50_ms_on_and_a_bad_one_starts_again():
+  planner = LateralPlanner()
+  y_ref, psi_ref = lateral_references(path_plan(arc(300.0, 20.0)), 20.0)
+  first = planner.update(y_ref, psi_ref, 20.0)
+  assert first.curvature[0] == 0.0 and planner.curvature0 == pytest.approx(np.interp(DT_MDL, MPC_T, first.curvature))
+  second = planner.update(y_ref, psi_ref, 20.0)
+  assert second.curvature[0] == pytest.approx(np.interp(DT_MDL, MPC_T, first.curvature))
+  bad = planner.update(np.full(len(MPC_T), np.nan), psi_ref, 20.0)
+  assert planner.curvature0 == 0.0 and not bad.psi.any() and not bad.curvature.any()
 
 
 def test_torque_is_feedforward_plus_pi_over_the_lat_accel_factor():
@@ -371,22 +389,6 @@ def test_ratekeeper_restarts_its_schedule_from_an_input_that_came_early(monkeypa
 def test_a_plan_wrong_about_the_speed_still_steers_along_its_path():
   """openpilot's lateral planner reads the path by distance at the car's own speed. A left turn of
   400 m radius planned at 12.5 m/s while the car drives 25 m/s asks the path's curvature, not half
-  of it (as reading the plan's own time axis would); a plan at the car's speed asks the same."""
-  radius, delay = 400.0, 0.32
-
-  def arc(v_plan: float) -> Plan:
-    a = v_plan * T_IDXS / radius  # device frame: a left turn has y < 0
-    p = plan_from_points(np.stack([radius * np.sin(a), -radius * (1 - np.cos(a)), 0 * a], 1))
-    return Plan(yaw=p[:, 11], yaw_rate=p[:, 14], vel_x=p[:, 3], acc_x=p[:, 6], dist=np.linalg.norm(p[:, 0:3], axis=1))
-
+  of it; a plan at the car's speed asks the same."""
   for v_plan in (12.5, 25.0):
-    c = 0.0
-    for _ in range(200):
-      c = desired_curvature(arc(v_plan), 25.0, delay, c)
-    assert c == pytest.approx(1 / radius, rel=0.03), v_plan
-  slow = arc(12.5)
-  slow.dist = None  # the plan's own time axis: half the turn
-  c = 0.0
-  for _ in range(200):
-    c = desired_curvature(slow, 25.0, delay, c)
-  assert c == pytest.approx(0.5 / radius, rel=0.05)
+    assert steer(path_plan(arc(400.0, v_plan)), 25.0) == pytest.approx(1 / 400, rel=0.03), v_plan

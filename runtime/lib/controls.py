@@ -13,6 +13,8 @@ import numpy as np
 
 from common.constants import T_IDXS
 from msgs.schema import log, names
+from runtime.lib.lateral_mpc import Solution, references
+from runtime.lib.lateral_mpc import T as MPC_T
 
 # the schema owns the states: these are its spellings, checked at import
 DISABLED, ENABLED, SOFT_DISABLING = names(log.SelfdriveState.OpenpilotState, "disabled", "enabled", "softDisabling")
@@ -60,6 +62,7 @@ class Plan:
   hard_brake: bool = False
   lane_change_prob: float = 0.0
   dist: np.ndarray | None = None  # m from the car of each point (|position|): the path by distance
+  y: np.ndarray | None = None     # m, each point's offset (device frame: right)
 
   @cached_property
   def vel_slope(self) -> np.ndarray:
@@ -86,6 +89,7 @@ class Plan:
     dist = np.linalg.norm(np.stack([np.asarray(md.position.x), np.asarray(md.position.y), np.asarray(md.position.z)]), axis=0)
     return cls(yaw=np.asarray(md.orientation.z), yaw_rate=np.asarray(md.orientationRate.z),
                vel_x=np.asarray(md.velocity.x), acc_x=np.asarray(md.acceleration.x), dist=dist,
+               y=np.asarray(md.position.y),
                lead_prob=lead.prob if lead is not None else 0.0,
                lead_x=lead.x[0] if lead is not None and len(lead.x) else 0.0,
                lead_v=lead.v[0] if lead is not None and len(lead.v) else 0.0,
@@ -93,23 +97,25 @@ class Plan:
                lane_change_prob=max(desire[3:5]) if len(desire) >= 5 else 0.0)
 
 
-def desired_curvature(plan: Plan, v_ego: float, delay: float, prev: float) -> float:
-  """openpilot's lag-adjusted curvature: the heading the plan reaches after the actuator delay,
-  as an average curvature, extrapolated from the current one; then limited in lateral
-  acceleration and jerk. Returned with openpilot's sign: positive turns left."""
+def lateral_references(plan: Plan, v_ego: float) -> tuple[np.ndarray, np.ndarray]:
+  """What the lateral MPC follows: the path's offset and heading where the car will be at its
+  own speed. A plan with no path gives its headings on its own time axis, and no offset."""
+  if plan.dist is None or plan.y is None:
+    return np.zeros(len(MPC_T)), -np.interp(MPC_T, T_IDXS, plan.yaw)
+  return references(plan.dist_along, plan.y, plan.yaw, v_ego)
+
+
+def desired_curvature(solution: Solution, v_ego: float, delay: float, prev: float) -> float:
+  """openpilot's lag-adjusted curvature: the heading the lateral MPC reaches after the actuator
+  delay, as an average curvature, extrapolated from its current one; then limited in lateral
+  acceleration and jerk. Positive turns left."""
   v = max(v_ego, MIN_SPEED)
-  if plan.dist is None:  # no path: the plan's own time axis
-    current = -plan.yaw_rate[0] / v
-    psi = -np.interp(delay, T_IDXS, plan.yaw)
-  else:  # openpilot's lateral planner follows the path by distance at the car's own speed
-    # (heading_pts = interp(v_ego * t, |path_xyz|, plan_yaw)), so a plan that is wrong about the
-    # speed still steers along its path; the curvature now is the path's, its yaw rate per metre
-    psi = -np.interp(v * delay, plan.dist_along, plan.yaw)
-    current = -plan.yaw_rate[0] / max(float(plan.vel_x[0]), MIN_SPEED)
+  psi = float(np.interp(delay, MPC_T, solution.psi))
+  current = float(solution.curvature[0])
   desired = 2.0 * psi / (v * delay) - current
   max_curvature = MAX_LAT_ACCEL / v**2
   max_step = MAX_LAT_JERK / v**2 * DT_CTRL
-  return clip(clip(float(desired), prev - max_step, prev + max_step), -max_curvature, max_curvature)
+  return clip(clip(desired, prev - max_step, prev + max_step), -max_curvature, max_curvature)
 
 
 @dataclass
