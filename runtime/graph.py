@@ -38,6 +38,16 @@ def simulator(lockstep: bool = True, answers: tuple[str, ...] = ()) -> Ports:
                ("roadCameraBuffer", "roadCameraState", "cameraReplayState", "simState", *(("can",) if lockstep else ())))
 
 
+@dataclass(frozen=True)
+class ModelServices:
+  output: str  # its plan
+  record: str  # the service whose messages carry its weights' text and standIn flag
+
+
+MODEL_SERVICES = {"supercombo": ModelServices("modelV2Supercombo", "supercomboRun"),
+                  "deepdive": ModelServices("deepdivePlan", "deepdivePlan")}
+
+
 def modeld_supercombo(oracle: bool = False) -> Ports:
   return Ports(("roadCameraBuffer", "liveCalibration", "controlsTrace", *(("simState",) if oracle else ())),
                ("modelV2Supercombo", "supercomboRun", "cameraOdometry"))

@@ -13,6 +13,7 @@ import numpy as np
 
 from common.comma2k19 import DriveError, Segment, paper_future_trajectory
 from msgs.logreader import read_log
+from runtime.graph import MODEL_SERVICES
 from tools.lib.argtypes import run_folder
 from tools.lib.metrics import (
   AP_THRESHOLDS,
@@ -26,9 +27,8 @@ from tools.lib.metrics import (
   straight_ahead,
 )
 
-SOURCES = {"supercombo": "modelV2Supercombo", "deepdive": "deepdivePlan", "merged": "modelV2"}
-# the service each model says its weights on (its standIn flag)
-WEIGHTS_SAID_ON = {"supercomboRun": "supercombo", "deepdivePlan": "deepdive"}
+SOURCES = {**{name: m.output for name, m in MODEL_SERVICES.items()}, "merged": "modelV2"}
+WEIGHTS_SAID_ON = {m.record: name for name, m in MODEL_SERVICES.items()}  # the service with each one's standIn flag
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

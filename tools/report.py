@@ -19,6 +19,7 @@ import numpy as np
 
 from msgs.logreader import read_log
 from msgs.services import SERVICES
+from runtime.graph import MODEL_SERVICES
 from runtime.process_config import MODEL_PROCS, MODELS
 from tools.lib.argtypes import run_folder
 from tools.lib.latency import HOPS, STAGES, frame_latencies, pct
@@ -57,8 +58,8 @@ def model_stats(events: dict[str, list], eof: dict[int, int]) -> tuple[dict[str,
   ran stand-in weights."""
   models = {}
   stand_in = False
-  # (outputs, their run records): Supercombo's cost and weights travel in supercomboRun
-  for name, field, run_field in (("supercombo", "modelV2Supercombo", "supercomboRun"), ("deepdive", "deepdivePlan", "deepdivePlan")):
+  for name, services in MODEL_SERVICES.items():  # Supercombo's cost and weights travel in supercomboRun
+    field, run_field = services.output, services.record
     outs, runs = [getattr(e, field) for e in events[field]], [getattr(e, run_field) for e in events[run_field]]
     if not outs:
       continue
