@@ -198,6 +198,19 @@ def test_curvature_steps_at_most_the_jerk_limit_and_is_judged_at_1_m_s_below_it(
   assert desired_curvature(creeping, 0.5, 0.32, 0.5) == pytest.approx(0.5, rel=1e-3)  # at 1 m/s, not 0.5
 
 
+def test_the_mpc_follows_a_path_it_can_drive_exactly_and_eases_into_one_it_cannot():
+  """An arc begun at its own curvature costs nothing to follow, so the solution is the arc (small
+  angles, openpilot's sign). Begun straight, the curvature rate costs: it reaches the arc's
+  curvature later, not at once."""
+  from runtime.lib.lateral_mpc import solve
+  v, k = 20.0, 1 / 300
+  y_ref, psi_ref = k * (v * MPC_T) ** 2 / 2, k * v * MPC_T
+  exact = solve(y_ref, psi_ref, v, k)
+  assert np.allclose(exact.psi, psi_ref, atol=1e-9) and np.allclose(exact.curvature, k, atol=1e-9)
+  eased = solve(y_ref, psi_ref, v, 0.0)
+  assert eased.curvature[0] == 0.0 and 0.0 < eased.curvature[1] < k and np.all(eased.psi[1:] > 0)
+
+
 def test_each_solve_starts_where_the_last_one_planned_50_ms_on_and_a_bad_one_starts_again():
   planner = LateralPlanner()
   y_ref, psi_ref = lateral_references(path_plan(arc(300.0, 20.0)), 20.0)

@@ -22,9 +22,10 @@ and its errors of a few decimetres then go unlearnt.
 The weights start at 1 for t = 0, halve at t = S and fall to about 0.1 at 10 s for S = 1.
 
 `steer_weight=W` adds W times the SmoothL1 of the path's lateral acceleration at STEER_AT_S to the
-lateral axis' loss, in m/s^2. That is what controlsd steers by: planmerger fits a cubic to the
-plan's first 2 s, and openpilot's lag-adjusted curvature of a cubic path is its lateral
-acceleration at the actuator delay over v^2. It is one fixed linear sum of the plan's y, the
+lateral axis' loss, in m/s^2. That is the bend the steering acts on: planmerger fits a cubic to
+the plan's first 2 s, and openpilot's lag-adjusted curvature of a cubic path is its lateral
+acceleration at the actuator delay over v^2. controlsd runs the lateral MPC over that path, and
+the near bend weighs most in it. It is one fixed linear sum of the plan's y, the
 same for the plan and its label. A plan can be close point by point and still ask for too little
 there: one that turns hard at first and eases by then (BENCHMARKS.md)."""
 from __future__ import annotations
