@@ -220,6 +220,55 @@ def test_each_solve_starts_where_the_last_one_planned_50_ms_on_and_a_bad_one_sta
   assert second.curvature[0] == pytest.approx(np.interp(DT_MDL, MPC_T, first.curvature))
   bad = planner.update(np.full(len(MPC_T), np.nan), psi_ref, 20.0)
   assert planner.curvature0 == 0.0 and not bad.psi.any() and not bad.curvature.any()
+  assert bad.psi.shape == bad.curvature.shape == MPC_T.shape
+
+
+def lateral_cost(curvature_rates: np.ndarray, y_ref: np.ndarray, psi_ref: np.ndarray, v: float, curvature0: float,
+                 steer_rate_cost: float) -> float:
+  """0.8.10's lateral MPC cost, written out from its model (y' = v psi, psi' = v curvature,
+  curvature' = u) by fine Euler steps, for a check of the solve's optimum that shares none of its
+  algebra: each point's squared offset error, (v + 5) x its heading error and (v + 5) x 4 x the
+  rate after it, weighed by the interval after it, the last point's by 3/20."""
+  y = psi = 0.0
+  c, states = curvature0, [(0.0, 0.0)]
+  for u, dt in zip(curvature_rates, np.diff(MPC_T), strict=True):
+    for _ in range(2000):
+      y, psi, c = y + v * psi * dt / 2000 + v * v * c * (dt / 2000) ** 2 / 2, psi + v * c * dt / 2000, c + u * dt / 2000
+    states.append((y, psi))
+  ys, psis = np.array(states).T
+  w = np.append(np.diff(MPC_T), 3 / 20)
+  speed = v + 5.0
+  rate = steer_rate_cost * np.diff(MPC_T) * (speed * 4.0 * curvature_rates) ** 2
+  return float(np.sum(w * ((ys - y_ref) ** 2 + (speed * (psis - psi_ref)) ** 2)) + np.sum(rate))
+
+
+@pytest.mark.parametrize(("v", "steer_rate_cost"), [(3.0, 1.0), (20.0, 1.0), (30.0, 0.5)])
+def test_the_solve_is_the_minimum_of_0_8_10s_cost(v, steer_rate_cost):
+  """A path it cannot follow exactly (an offset that comes and goes, a heading that swings): every
+  small change of the solution's curvature rates costs more. Below 5 m/s the MPC plans at 5."""
+  from runtime.lib.lateral_mpc import MIN_SPEED, solve
+  y_ref = 0.6 * np.sin(MPC_T * 2.0)
+  psi_ref = 0.02 * np.cos(MPC_T * 3.0)
+  sol = solve(y_ref, psi_ref, v, 0.001, steer_rate_cost)
+  rates = np.diff(sol.curvature) / np.diff(MPC_T)
+  v_mpc = max(v, MIN_SPEED)
+  best = lateral_cost(rates, y_ref, psi_ref, v_mpc, 0.001, steer_rate_cost)
+  step = 1e-3 * np.abs(rates).max()
+  for j in range(len(rates)):
+    for sign in (-1.0, 1.0):
+      nudged = rates.copy()
+      nudged[j] += sign * step
+      assert lateral_cost(nudged, y_ref, psi_ref, v_mpc, 0.001, steer_rate_cost) > best, (j, sign)
+
+
+def test_the_references_are_read_by_distance_at_the_cars_speed_and_at_the_path_start_when_standing():
+  from runtime.lib.lateral_mpc import references
+  dist = np.array([0.0, 10.0, 20.0, 40.0])
+  y, yaw = np.array([0.0, 1.0, 2.0, 4.0]), np.array([0.0, 0.1, 0.2, 0.3])
+  y_ref, psi_ref = references(dist, y, yaw, 8.0)
+  assert y_ref == pytest.approx(-np.interp(8.0 * MPC_T, dist, y)) and psi_ref == pytest.approx(-np.interp(8.0 * MPC_T, dist, yaw))
+  standing = references(dist, y, yaw, 0.0)
+  assert not standing[0].any() and not standing[1].any()
 
 
 def test_torque_is_feedforward_plus_pi_over_the_lat_accel_factor():

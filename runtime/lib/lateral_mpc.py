@@ -11,6 +11,7 @@ solves it exactly. Offsets, headings and curvatures are openpilot's: positive tu
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
@@ -26,10 +27,12 @@ MIN_SPEED = 5.0  # m/s: the MPC's speed floor (0.8.10's v_ego_mpc)
 DT_MDL = 0.05    # s between two plans: the next solve starts this far on
 
 
-def _responses() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@cache
+def responses() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Each input's effect on the offset, heading and curvature at T, per unit speed: the input
   u_j is held over interval j, so at a point after it the curvature has risen by u_j h_j, the
-  heading by v times its integral and the offset by v squared times the heading's. Exact."""
+  heading by v times its integral and the offset by v squared times the heading's. Exact, and
+  computed once: the gains of the offset, heading and curvature, times v**2, v and 1."""
   h = np.diff(T)
   after = T[:, None] >= T[None, 1:]   # point k lies after interval j
   s = np.where(after, T[:, None] - T[None, 1:], 0.0)  # time since interval j ended
@@ -37,7 +40,6 @@ def _responses() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   return hj**3 / 6 + hj**2 / 2 * s + hj * s**2 / 2, hj**2 / 2 + hj * s, hj
 
 
-Y_GAIN, PSI_GAIN, CURVATURE_GAIN = _responses()  # times v**2, v and 1
 WEIGHT = np.append(np.diff(T), TERMINAL_SCALE)   # each point's share of the cost
 
 
@@ -59,7 +61,8 @@ def solve(y_ref: np.ndarray, psi_ref: np.ndarray, v_ego: float, curvature0: floa
   """The curvature rates that follow the references best, from offset 0, heading 0 and
   `curvature0`; the headings and curvatures they give."""
   v = max(v_ego, MIN_SPEED)
-  y_gain, psi_gain = v * v * Y_GAIN, v * PSI_GAIN
+  y_unit, psi_unit, curvature_gain = responses()
+  y_gain, psi_gain = v * v * y_unit, v * psi_unit
   y_free, psi_free = curvature0 * v * v * T * T / 2, curvature0 * v * T  # with no input
   w_y = np.sqrt(PATH_COST * WEIGHT)
   w_psi = np.sqrt(HEADING_COST * WEIGHT) * (v + 5.0)
@@ -67,22 +70,21 @@ def solve(y_ref: np.ndarray, psi_ref: np.ndarray, v_ego: float, curvature0: floa
   rows = np.vstack([w_y[:, None] * y_gain, w_psi[:, None] * psi_gain, np.diag(w_rate)])
   rhs = np.concatenate([w_y * (y_ref - y_free), w_psi * (psi_ref - psi_free), np.zeros(N)])
   u = np.linalg.solve(rows.T @ rows, rows.T @ rhs)  # the curvature-rate cost keeps this well posed
-  return Solution(psi=psi_free + psi_gain @ u, curvature=curvature0 + CURVATURE_GAIN @ u)
+  return Solution(psi=psi_free + psi_gain @ u, curvature=curvature0 + curvature_gain @ u)
 
 
 class LateralPlanner:
   """The MPC run once per plan. Each solve starts at the curvature the last one planned 50 ms
   on, as 0.8.10's does; a solution that is not finite starts it again from zero."""
 
-  def __init__(self, steer_rate_cost: float = STEER_RATE_COST):
-    self.steer_rate_cost = steer_rate_cost
+  def __init__(self):
     self.curvature0 = 0.0
 
   def reset(self) -> None:
     self.curvature0 = 0.0
 
   def update(self, y_ref: np.ndarray, psi_ref: np.ndarray, v_ego: float) -> Solution:
-    sol = solve(y_ref, psi_ref, v_ego, self.curvature0, self.steer_rate_cost)
+    sol = solve(y_ref, psi_ref, v_ego, self.curvature0)
     if not (np.isfinite(sol.psi).all() and np.isfinite(sol.curvature).all()):
       self.reset()
       zero = np.zeros(N + 1)
