@@ -268,8 +268,8 @@ class Controlsd:
         self.lateral_key, self.lateral = self.plan_key, self.lateral_planner.update(*lateral_references(plan, v_ego), v_ego)
       self.curvature = desired_curvature(self.lateral, v_ego, self.lat_delay, self.curvature)
       a.accel = desired_accel(plan, v_ego, self.long_delay, self.args.model_accel)
-    else:
-      self.curvature = 0.0
+    else:  # no plan: the planner and its last solution forget it
+      self.curvature, self.lateral = 0.0, None
       self.lateral_planner.reset()
     a.curvature, a.longControlState = self.curvature, "pid" if cc.longActive else "off"
     a.torque = self.lat.update(cc.latActive, v_ego, cs.steeringAngleDeg, self.curvature)

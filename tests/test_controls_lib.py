@@ -24,20 +24,21 @@ from runtime.lib.merge import plan_from_points
 from runtime.lib.ratekeeper import Ratekeeper
 
 
-def plan(points, lead=(0.0, 0.0, 0.0), hard_brake=False):
+def plan(points, lead=(0.0, 0.0, 0.0), hard_brake=False) -> Plan:
+  """A plan through the points, with its path, as controlsd parses modelV2 (device frame: y right)."""
   p = plan_from_points(points)
-  return Plan(yaw=p[:, 11], yaw_rate=p[:, 14], vel_x=p[:, 3], acc_x=p[:, 6], lead_prob=lead[0], lead_x=lead[1],
-              lead_v=lead[2], hard_brake=hard_brake)
+  return Plan(yaw=p[:, 11], vel_x=p[:, 3], acc_x=p[:, 6], dist=np.linalg.norm(p[:, 0:3], axis=1), y=p[:, 1],
+              lead_prob=lead[0], lead_x=lead[1], lead_v=lead[2], hard_brake=hard_brake)
+
+
+def ahead(vel_x: np.ndarray, acc_x: np.ndarray, **lead) -> Plan:
+  """A straight plan with the speeds and accelerations given as they are, consistent or not; its
+  path is where those speeds take the car."""
+  x = np.concatenate([[0.0], np.cumsum(np.diff(T_IDXS) * (vel_x[1:] + vel_x[:-1]) / 2)])
+  return Plan(yaw=np.zeros(33), vel_x=vel_x, acc_x=acc_x, dist=x, y=np.zeros(33), **lead)
 
 
 STRAIGHT = np.stack([20 * T_IDXS, 0 * T_IDXS, 0 * T_IDXS], 1)
-
-
-def path_plan(points) -> Plan:
-  """A plan with its path, as controlsd parses modelV2 (device frame: y right)."""
-  p = plan_from_points(points)
-  return Plan(yaw=p[:, 11], yaw_rate=p[:, 14], vel_x=p[:, 3], acc_x=p[:, 6], dist=np.linalg.norm(p[:, 0:3], axis=1),
-              y=p[:, 1])
 
 
 def arc(radius: float, v: float) -> np.ndarray:
@@ -72,9 +73,9 @@ def test_lead_caps_acceleration():
 
 
 def test_curvature_is_limited_in_lateral_acceleration():
-  c = steer(path_plan(arc(30.0, 25.0)), 25.0, 0.3, steps=500)  # a tight left turn at speed
+  c = steer(plan(arc(30.0, 25.0)), 25.0, 0.3, steps=500)  # a tight left turn at speed
   assert c > 0 and abs(c * 25.0**2 - MAX_LAT_ACCEL) < 1e-6
-  assert steer(path_plan(arc(-30.0, 25.0)), 25.0, 0.3, steps=500) == pytest.approx(-c)
+  assert steer(plan(arc(-30.0, 25.0)), 25.0, 0.3, steps=500) == pytest.approx(-c)
 
 
 def test_lane_change_needs_blinker_speed_and_engagement():
@@ -160,7 +161,7 @@ def test_controlsd_raises_modeld_lagging_above_20_percent_frame_drop(bus_namespa
 def test_acceleration_follows_the_plans_velocity_not_the_models_acceleration_output():
   t = T_IDXS
   vel = 20.0 - 2.0 * t  # slowing at 2 m/s^2
-  plan = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=vel, acc_x=np.full(33, 1.5))  # an inconsistent output
+  plan = ahead(vel, np.full(33, 1.5))  # an inconsistent output
   assert desired_accel(plan, 20.0, 0.5) == pytest.approx(-2.0 + 0.3 * (19.0 - 20.0), abs=0.02)
   assert desired_accel(plan, 20.0, 0.5, model_accel=True) == pytest.approx(1.5 + 0.3 * (19.0 - 20.0), abs=0.02)
 
@@ -173,9 +174,9 @@ def test_the_warp_ignores_calibration_roll_as_0_8_10():
 def test_a_steady_turn_is_steered_at_its_curvature_and_a_right_turn_is_negative():
   from runtime.lib.controls import lateral_delay, longitudinal_delay
   assert lateral_delay(0.12) == pytest.approx(0.32) and longitudinal_delay(0.1) == 0.15 and longitudinal_delay(0.4) == 0.4
-  assert steer(path_plan(arc(400.0, 20.0)), 20.0) == pytest.approx(1 / 400, rel=0.03)
-  assert steer(path_plan(arc(-600.0, 20.0)), 20.0) == pytest.approx(-1 / 600, rel=0.03)
-  assert steer(path_plan(STRAIGHT), 20.0) == 0.0
+  assert steer(plan(arc(400.0, 20.0)), 20.0) == pytest.approx(1 / 400, rel=0.03)
+  assert steer(plan(arc(-600.0, 20.0)), 20.0) == pytest.approx(-1 / 600, rel=0.03)
+  assert steer(plan(STRAIGHT), 20.0) == 0.0
 
 
 def test_a_path_that_lies_to_the_side_is_steered_for_though_its_heading_is_straight():
@@ -183,9 +184,9 @@ def test_a_path_that_lies_to_the_side_is_steered_for_though_its_heading_is_strai
   the car, 0.5 m to its left, has heading 0 everywhere and still turns the car left."""
   left = STRAIGHT + np.array([0.0, -0.5, 0.0])
   left[0, 1] = 0.0  # the path starts at the car
-  c = steer(path_plan(left), 20.0, steps=20)
+  c = steer(plan(left), 20.0, steps=20)
   assert c > 1e-4
-  assert steer(path_plan(left * np.array([1.0, -1.0, 1.0])), 20.0, steps=20) == pytest.approx(-c)
+  assert steer(plan(left * np.array([1.0, -1.0, 1.0])), 20.0, steps=20) == pytest.approx(-c)
 
 
 def test_curvature_steps_at_most_the_jerk_limit_and_is_judged_at_1_m_s_below_it():
@@ -213,7 +214,7 @@ def test_the_mpc_follows_a_path_it_can_drive_exactly_and_eases_into_one_it_canno
 
 def test_each_solve_starts_where_the_last_one_planned_50_ms_on_and_a_bad_one_starts_again():
   planner = LateralPlanner()
-  y_ref, psi_ref = lateral_references(path_plan(arc(300.0, 20.0)), 20.0)
+  y_ref, psi_ref = lateral_references(plan(arc(300.0, 20.0)), 20.0)
   first = planner.update(y_ref, psi_ref, 20.0)
   assert first.curvature[0] == 0.0 and planner.curvature0 == pytest.approx(np.interp(DT_MDL, MPC_T, first.curvature))
   second = planner.update(y_ref, psi_ref, 20.0)
@@ -246,12 +247,12 @@ def lateral_cost(curvature_rates: np.ndarray, y_ref: np.ndarray, psi_ref: np.nda
 def test_the_solve_is_the_minimum_of_0_8_10s_cost(v, steer_rate_cost):
   """A path it cannot follow exactly (an offset that comes and goes, a heading that swings): every
   small change of the solution's curvature rates costs more. Below 5 m/s the MPC plans at 5."""
-  from runtime.lib.lateral_mpc import MIN_SPEED, solve
+  from runtime.lib.lateral_mpc import MPC_MIN_SPEED, solve
   y_ref = 0.6 * np.sin(MPC_T * 2.0)
   psi_ref = 0.02 * np.cos(MPC_T * 3.0)
   sol = solve(y_ref, psi_ref, v, 0.001, steer_rate_cost)
   rates = np.diff(sol.curvature) / np.diff(MPC_T)
-  v_mpc = max(v, MIN_SPEED)
+  v_mpc = max(v, MPC_MIN_SPEED)
   best = lateral_cost(rates, y_ref, psi_ref, v_mpc, 0.001, steer_rate_cost)
   step = 1e-3 * np.abs(rates).max()
   for j in range(len(rates)):
@@ -287,19 +288,19 @@ def test_torque_is_feedforward_plus_pi_over_the_lat_accel_factor():
 
 
 def test_accel_keeps_the_time_gap_to_a_believed_lead_and_its_limits():
-  steady = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=np.full(33, 20.0), acc_x=np.zeros(33))
+  steady = ahead(np.full(33, 20.0), np.zeros(33))
   assert desired_accel(steady, 20.0, 0.15) == pytest.approx(0.0, abs=1e-5)
   steady.lead_prob, steady.lead_x, steady.lead_v = 0.9, 30.0, 18.0
   # gap 30 - (4 + 1.45 x 20) = -3 m: 0.2 x -3 + 0.6 x (18 - 20) = -1.8
   assert desired_accel(steady, 20.0, 0.15) == pytest.approx(-1.8)
   steady.lead_prob = 0.5  # not believed: only above 0.5
   assert desired_accel(steady, 20.0, 0.15) == pytest.approx(0.0, abs=1e-5)
-  fast = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=20.0 + 5.0 * T_IDXS, acc_x=np.zeros(33))
+  fast = ahead(20.0 + 5.0 * T_IDXS, np.zeros(33))
   assert desired_accel(fast, 10.0, 0.15) == 2.0  # 5 + 0.3 x 10.75: clipped to openpilot's +2
 
 
 def test_fcw_thresholds_are_strict():
-  lead = Plan(yaw=np.zeros(33), yaw_rate=np.zeros(33), vel_x=np.full(33, 20.0), acc_x=np.zeros(33), lead_prob=0.9,
+  lead = ahead(np.full(33, 20.0), np.zeros(33), lead_prob=0.9,
               lead_x=25.0, lead_v=10.0)
   assert not forward_collision_warning(lead, 20.0)  # time to collision exactly 2.5 s
   lead.lead_x = 24.9
@@ -453,4 +454,4 @@ def test_a_plan_wrong_about_the_speed_still_steers_along_its_path():
   400 m radius planned at 12.5 m/s while the car drives 25 m/s asks the path's curvature, not half
   of it; a plan at the car's speed asks the same."""
   for v_plan in (12.5, 25.0):
-    assert steer(path_plan(arc(400.0, v_plan)), 25.0) == pytest.approx(1 / 400, rel=0.03), v_plan
+    assert steer(plan(arc(400.0, v_plan)), 25.0) == pytest.approx(1 / 400, rel=0.03), v_plan

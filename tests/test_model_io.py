@@ -126,14 +126,15 @@ def test_deepdive_plan_and_odometry_fills_carry_every_value():
 def test_controls_read_a_modelv2_as_the_parser_filled_it():
   md = new_message("modelV2").modelV2
   plan = np.zeros((33, 15), np.float32)
-  plan[:, 3], plan[:, 6], plan[:, 11], plan[:, 14] = 20.0, -1.0, 0.01 * T_IDXS, 0.01
+  plan[:, 0], plan[:, 1], plan[:, 3], plan[:, 6], plan[:, 11] = 20.0 * T_IDXS, 0.5, 20.0, -1.0, 0.01 * T_IDXS
   parse_supercombo.fill_plan(md, plan)
   lead = md.init("leadsV3", 3)[0]
   lead.prob, lead.x, lead.v = 0.7, [35.0, 36.0], [18.0, 18.5]
   md.init("meta").desireState = [0.1, 0, 0, 0.6, 0.3, 0.9, 0, 0]
   md.meta.hardBrakePredicted = True
   p = Plan.from_model(md)
-  assert p.vel_x[0] == 20.0 and p.acc_x[5] == -1.0 and p.yaw[32] == pytest.approx(0.1) and p.yaw_rate[3] == pytest.approx(0.01)
+  assert p.vel_x[0] == 20.0 and p.acc_x[5] == -1.0 and p.yaw[32] == pytest.approx(0.1)
+  assert p.y[7] == pytest.approx(0.5) and p.dist[32] == pytest.approx(np.hypot(200.0, 0.5))  # the path, by distance
   assert (p.lead_prob, p.lead_x, p.lead_v) == pytest.approx((0.7, 35.0, 18.0))
   assert p.hard_brake and p.lane_change_prob == pytest.approx(0.6)  # max of the two lane-change desires (3, 4)
   md.meta.desireState = [0, 0, 0, 0.2, 0.4]
@@ -141,6 +142,10 @@ def test_controls_read_a_modelv2_as_the_parser_filled_it():
   assert p.finite()
   p.lead_v = float("nan")
   assert not p.finite()
+  for field in ("y", "dist"):  # the lateral MPC reads the path: NaN there alone is no plan either
+    broken = Plan.from_model(md)
+    getattr(broken, field)[5] = np.nan
+    assert not broken.finite(), field
   empty = new_message("modelV2").modelV2
   assert Plan.from_model(empty) is None  # no plan: noPlan from the merger
   bare = new_message("modelV2").modelV2  # a plan, but no leads and no desire

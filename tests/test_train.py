@@ -268,7 +268,7 @@ def test_the_near_weight_makes_the_first_second_count_most():
 def test_the_steer_weight_scores_what_controlsd_steers_by():
   """The steer sum reads a path's lateral acceleration 0.32 s ahead, as planmerger's near fit and
   controlsd's lag-adjusted curvature do; the steer weight adds its SmoothL1 to the lateral axis only."""
-  from tests.test_controls_lib import path_plan, steer
+  from tests.test_controls_lib import plan, steer
   from tools.train.loss import STEER_AT_S, steer_sum
   t = T_IDXS_F64
   w = steer_sum().double().numpy()
@@ -276,7 +276,7 @@ def test_the_steer_weight_scores_what_controlsd_steers_by():
   v = 25.0  # an arc of curvature 2e-3 /m at 25 m/s, held: 1.25 m/s^2, as controlsd reads it
   xyz = np.stack([v * t, 2e-3 * (v * t) ** 2 / 2, 0 * t], 1)
   assert w @ xyz[:, 1] == pytest.approx(1.25, rel=1e-6)
-  assert -steer(path_plan(xyz), v, STEER_AT_S) * v**2 == pytest.approx(1.25, rel=0.02)
+  assert -steer(plan(xyz), v, STEER_AT_S) * v**2 == pytest.approx(1.25, rel=0.02)
   gt = torch.zeros(1, 33, 3)
   pred = torch.zeros(1, 1, 33, 3)
   pred[0, 0, :, 1] = torch.tensor(0.2 * t**2, dtype=torch.float32)  # 0.4 m/s^2 of lateral acceleration

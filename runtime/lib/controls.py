@@ -53,16 +53,15 @@ def longitudinal_delay(longitudinal_actuator_delay: float) -> float:
 class Plan:
   """The parts of a modelV2 controls use, as arrays."""
   yaw: np.ndarray
-  yaw_rate: np.ndarray
   vel_x: np.ndarray
   acc_x: np.ndarray
+  dist: np.ndarray  # m from the car of each point (|position|): the path by distance
+  y: np.ndarray     # m, each point's offset (device frame: right)
   lead_prob: float = 0.0
   lead_x: float = 0.0
   lead_v: float = 0.0
   hard_brake: bool = False
   lane_change_prob: float = 0.0
-  dist: np.ndarray | None = None  # m from the car of each point (|position|): the path by distance
-  y: np.ndarray | None = None     # m, each point's offset (device frame: right)
 
   @cached_property
   def vel_slope(self) -> np.ndarray:
@@ -76,7 +75,7 @@ class Plan:
 
   def finite(self) -> bool:
     """A model that produced NaN or inf gives no plan to act on (controlsd alerts, never crashes)."""
-    arrays = (self.yaw, self.yaw_rate, self.vel_x, self.acc_x)
+    arrays = (self.yaw, self.vel_x, self.acc_x, self.dist, self.y)
     return all(np.isfinite(a).all() for a in arrays) and np.isfinite([self.lead_prob, self.lead_x, self.lead_v,
                                                                       self.lane_change_prob]).all()
 
@@ -87,9 +86,8 @@ class Plan:
     lead = md.leadsV3[0] if len(md.leadsV3) else None
     desire = list(md.meta.desireState)
     dist = np.linalg.norm(np.stack([np.asarray(md.position.x), np.asarray(md.position.y), np.asarray(md.position.z)]), axis=0)
-    return cls(yaw=np.asarray(md.orientation.z), yaw_rate=np.asarray(md.orientationRate.z),
-               vel_x=np.asarray(md.velocity.x), acc_x=np.asarray(md.acceleration.x), dist=dist,
-               y=np.asarray(md.position.y),
+    return cls(yaw=np.asarray(md.orientation.z), vel_x=np.asarray(md.velocity.x), acc_x=np.asarray(md.acceleration.x),
+               dist=dist, y=np.asarray(md.position.y),
                lead_prob=lead.prob if lead is not None else 0.0,
                lead_x=lead.x[0] if lead is not None and len(lead.x) else 0.0,
                lead_v=lead.v[0] if lead is not None and len(lead.v) else 0.0,
@@ -99,9 +97,7 @@ class Plan:
 
 def lateral_references(plan: Plan, v_ego: float) -> tuple[np.ndarray, np.ndarray]:
   """What the lateral MPC follows: the path's offset and heading where the car will be at its
-  own speed. A plan with no path gives its headings on its own time axis, and no offset."""
-  if plan.dist is None or plan.y is None:
-    return np.zeros(len(MPC_T)), -np.interp(MPC_T, T_IDXS, plan.yaw)
+  own speed."""
   return references(plan.dist_along, plan.y, plan.yaw, v_ego)
 
 

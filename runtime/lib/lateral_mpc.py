@@ -23,7 +23,7 @@ PATH_COST = 1.0     # 0.8.10's MPC_COST_LAT.PATH
 HEADING_COST = 1.0  # ... MPC_COST_LAT.HEADING
 STEER_RATE_COST = 1.0  # 0.8.10's CP.steerRateCost for Toyota
 TERMINAL_SCALE = 3 / 20
-MIN_SPEED = 5.0  # m/s: the MPC's speed floor (0.8.10's v_ego_mpc)
+MPC_MIN_SPEED = 5.0  # m/s: the MPC's speed floor (0.8.10's v_ego_mpc)
 DT_MDL = 0.05    # s between two plans: the next solve starts this far on
 
 
@@ -60,7 +60,7 @@ def solve(y_ref: np.ndarray, psi_ref: np.ndarray, v_ego: float, curvature0: floa
           steer_rate_cost: float = STEER_RATE_COST) -> Solution:
   """The curvature rates that follow the references best, from offset 0, heading 0 and
   `curvature0`; the headings and curvatures they give."""
-  v = max(v_ego, MIN_SPEED)
+  v = max(v_ego, MPC_MIN_SPEED)
   y_unit, psi_unit, curvature_gain = responses()
   y_gain, psi_gain = v * v * y_unit, v * psi_unit
   y_free, psi_free = curvature0 * v * v * T * T / 2, curvature0 * v * T  # with no input
