@@ -11,7 +11,8 @@ import pytest
 from common.paths import route_segments
 from msgs.logreader import read_log
 from msgs.visionipc import SHM_DIR
-from tools.bench.soak import soak
+from runtime.process_config import MODEL_PROCS
+from tools.bench.soak import TOLERANCE, soak, trends
 from tools.lib.trend import fit, judge
 from tools.run import add_arguments, run
 
@@ -37,6 +38,26 @@ def test_a_figure_that_rose_and_stopped_is_told_from_one_still_rising():
   assert judge(high_water, tolerance=2)["status"] == "levelled"
   assert judge(50 + rng.normal(0, 0.3, 28), tolerance=2)["status"] == "flat"
   assert judge([1, 1, 2, 2, 3, 3], tolerance=0.5)["status"] == "rises"  # too short to halve: the whole line decides
+
+
+def test_a_slower_machine_is_not_a_process_taking_more_cpu():
+  """The CI run that failed: the host slowed by a tenth over the fitted windows, and controlsd,
+  the largest light process, rose past the fixed 2 points with every process beside it."""
+  rng = np.random.default_rng(2)
+  usual = {"controlsd": 21.0, "pandad": 13.0, "camerad": 3.0, "modeld_deepdive": 40.0, "modeld_supercombo": 38.0}
+  slowing = 1 + np.linspace(0, 0.12, 6)
+
+  def windows(leak: float) -> list[dict]:
+    return [{"cpu_pct": {n: v * k * (1 + rng.normal(0, 0.003)) + (leak * i if n == "pandad" else 0.0)
+                         for n, v in usual.items()}} for i, k in enumerate(slowing)]
+
+  assert fit([w["cpu_pct"]["controlsd"] for w in windows(0.0)], TOLERANCE["cpu_pct"]).rises  # as the raw figure did
+  assert not [n for n, t in trends(windows(0.0), 0).items() if t["status"] == "rises"]
+  rising = [n for n, t in trends(windows(1.0), 0).items() if t["status"] == "rises"]
+  assert rising == ["cpu_pct pandad"]  # 5 points of its own over the windows: found, and nothing else
+  # a saturated machine: the light processes slow alike, and the models, starved, take less
+  starved = [{"cpu_pct": {n: v * (k if n not in MODEL_PROCS else 2 - k) for n, v in usual.items()}} for k in slowing]
+  assert not [n for n, t in trends(starved, 0).items() if t["status"] == "rises"]
 
 
 def events_of(run_dir: Path) -> dict[str, list]:

@@ -8,8 +8,9 @@ segment each window (`--segment-seconds`): sealing a finished segment is a burst
 one seal in every window adds the same to each. Per window: frames,
 each model's drops, the stack overhead p50/p99 (from the log), each process's resident memory,
 open files and CPU (the manager's processStats), the frame-ring segments in shared memory, the
-log written, and the machine's CPU steal and load (sampled here: a slower machine raises every
-process's CPU for the same work). A least-squares line through each figure after the warm-up,
+log written, and the machine's CPU steal and load (sampled here). A slower machine raises every
+process's CPU for the same work, so each process's CPU is fitted against the other light
+processes' in the same window. A least-squares line through each figure after the warm-up,
 with its slope's 95% interval, says whether it rises, and its later half whether it still does;
 exit status 1 when one does.
 """
@@ -26,8 +27,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from msgs.visionipc import SHM_DIR
 from runtime.manager import proc_usage
+from runtime.process_config import MODEL_PROCS
 from tools.bench.common import machine
 from tools.bench.repeat import cpu_times, cpu_use
 from tools.lib.argtypes import non_negative_float, positive_float
@@ -89,6 +93,26 @@ def add_samples(windows: list[dict], samples: list[dict], width_ns: int) -> None
       w.update(cpu_use(mine[0]["cpu"], mine[-1]["cpu"]))
 
 
+def cpu_at_steady_speed(windows: list[dict]) -> dict[str, list[float | None]]:
+  """Each process's CPU per window, as it would be at the machine's usual speed. A slower host
+  raises every process's CPU for the same work, and the largest crosses a fixed tolerance first.
+  So each window's figure is scaled by how much the other light processes took in it against
+  their median over the windows. Their work is the same in every window; the models' is not
+  (a model starved of CPU drops frames and takes less). A process whose own work grows still
+  rises against the others."""
+  names = list(dict.fromkeys(n for w in windows for n in w.get("cpu_pct", {})))
+  out: dict[str, list[float | None]] = {}
+  for name in names:
+    own = [w.get("cpu_pct", {}).get(name) for w in windows]
+    others = [sum(v for n, v in w.get("cpu_pct", {}).items() if n != name and n not in MODEL_PROCS) for w in windows]
+    if any(v is None for v in own) or min(others, default=0.0) <= 0:
+      out[name] = [None] * len(windows)  # a process missing from a window is not fitted
+      continue
+    usual = float(np.median(others))
+    out[name] = [v * usual / o for v, o in zip(own, others, strict=True)]
+  return out
+
+
 def series(windows: list[dict]) -> dict[str, tuple[list[float], float]]:
   """Every figure as one value per window, with the growth that matters for it."""
   out: dict[str, tuple[list[float], float]] = {}
@@ -99,9 +123,11 @@ def series(windows: list[dict]) -> dict[str, tuple[list[float], float]]:
 
   for key in ("overhead_p50_ms", "overhead_p99_ms", "shm_segments", "steal_pct"):
     add(key, [w.get(key) for w in windows], TOLERANCE[key])
-  for key in ("dropped_pct", "rss_mb", "open_files", "cpu_pct"):
+  for key in ("dropped_pct", "rss_mb", "open_files"):
     for name in dict.fromkeys(n for w in windows for n in w.get(key, {})):
       add(f"{key} {name}", [w.get(key, {}).get(name) for w in windows], TOLERANCE[key])
+  for name, values in cpu_at_steady_speed(windows).items():
+    add(f"cpu_pct {name}", values, TOLERANCE["cpu_pct"])
   logs = [w.get("log_mb") for w in windows]
   if logs and all(v is not None for v in logs):
     add("log_mb", logs, LOG_TOLERANCE * sorted(logs)[len(logs) // 2])
