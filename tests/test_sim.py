@@ -166,9 +166,9 @@ def test_the_shipped_op_deepdive_keeps_the_contract_says_what_it_is_and_has_its_
 @pytest.mark.skipif(not SHIPPED_DEEPDIVE.is_file(), reason="no trained OP-Deepdive is shipped yet (issue 31)")
 def test_the_shipped_op_deepdive_drives_a_road_it_never_saw(tmp_path):
   """`dualpilot sim --oracle supercombo` without --deepdive: OP-Deepdive's plan is the shipped
-  model's (trained on road seeds 6000-6047 and 7000-7047), started 0.5 m off the centre of road
-  seed 11, one of the roads that chose its checkpoint (its card); lockstep, so the same on every
-  run."""
+  model's (trained on drives of road seeds 6000-6047, 7000-7047, 8000-8031 and 8200-8231),
+  started 0.5 m off the centre of road seed 11, one of the roads that chose it (its card);
+  lockstep, so the same on every run."""
   run = tmp_path / "run"
   p = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--curvy", "--seed", "11", "--seconds", "40", "--offset", "0.5",
                       "--oracle", "supercombo", "--out", str(run), "--quiet", "--json"], cwd=REPO, capture_output=True, text=True,

@@ -115,6 +115,11 @@ def test_a_run_from_an_exported_model_starts_where_the_model_is(trained: Path, d
   assert fine["config"]["init_from"] == str(onnx_path)
   assert fine["untrained_val"]["de_mean"] == pytest.approx(r["history"][-1]["val"]["de_mean"], rel=1e-4)
   assert fine["untrained_val"]["de_mean"] < 0.5 * r["untrained_val"]["de_mean"]  # not a fresh network's
+  # a network that gains the motion branch starts from the file too, compared with the branch off
+  from tools.lib.deepdive_torch import SequencePlanningNetwork
+  from tools.train.from_onnx import start_from
+  imgs = torch.from_numpy(np.random.default_rng(6).standard_normal((4, 6, 128, 256)).astype(np.float32))
+  assert start_from(SequencePlanningNetwork(backbone="convnet", tip_width=64, motion=True), onnx_path, imgs) < 1e-5
 
 
 @pytest.mark.parametrize("bad", ["other_width", "not_onnx", "with_resume"])
@@ -133,18 +138,19 @@ def test_a_model_train_cannot_start_from_gets_one_line(drives: Path, tmp_path, b
   assert expected in lines[0], lines[0]
 
 
-@pytest.mark.parametrize("motion", [False, True])
-def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does(motion: bool):
-  """With `motion` the network gains a motion branch the file does not have; the file is
-  compared with the branch off."""
+def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does():
+  """The shipped file has the motion branch (its card): a network with it computes what the file
+  does, and one without it refuses the file in one line."""
   from tools.lib.deepdive_torch import SequencePlanningNetwork
-  from tools.train.from_onnx import start_from
+  from tools.train.from_onnx import InitError, start_from
   model = Path(__file__).parent.parent / "tools" / "data" / "models" / "deepdive-synthetic.onnx"
-  net = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion=motion)
+  net = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion=True)
   imgs = torch.from_numpy(np.random.default_rng(5).standard_normal((8, 6, 128, 256)).astype(np.float32))
   assert start_from(net, model, imgs) < 1e-5
   bn = net.backbone.stages[0][1]
   assert torch.all(bn.running_var > 0) and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
+  with pytest.raises(InitError, match="give --motion"):
+    start_from(SequencePlanningNetwork(backbone="convnet", tip_width=512), model, imgs[:1])
 
 
 def test_the_motion_branch_matches_the_two_frames_where_the_road_moved_at_the_cars_speed(drives: Path):

@@ -5,8 +5,8 @@ departures, disengagements, lateral acceleration, wall time.
 
   python -m tools.bench.closed_loop [--seeds 1,2,3,4,5] [--seconds 60] [--deepdive F.onnx] [--oracle both]
 
-The shipped model was trained on road seeds 6000-6047 and 7000-7047
-(tools/data/models/deepdive-synthetic.md): the default seeds are roads it never saw.
+The shipped model was trained on drives of road seeds 6000-6047, 7000-7047, 8000-8031 and
+8200-8231 (tools/data/models/deepdive-synthetic.md): the default seeds are roads it never saw.
 """
 from __future__ import annotations
 
