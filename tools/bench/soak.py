@@ -93,23 +93,20 @@ def add_samples(windows: list[dict], samples: list[dict], width_ns: int) -> None
       w.update(cpu_use(mine[0]["cpu"], mine[-1]["cpu"]))
 
 
-def cpu_at_steady_speed(windows: list[dict]) -> dict[str, list[float | None]]:
+def cpu_at_steady_speed(windows: list[dict]) -> dict[str, list[float]]:
   """Each process's CPU per window, as it would be at the machine's usual speed. A slower host
   raises every process's CPU for the same work, and the largest crosses a fixed tolerance first.
   So each window's figure is scaled by how much the other light processes took in it against
   their median over the windows. Their work is the same in every window; the models' is not
   (a model starved of CPU drops frames and takes less). A process whose own work grows still
-  rises against the others."""
-  names = list(dict.fromkeys(n for w in windows for n in w.get("cpu_pct", {})))
-  out: dict[str, list[float | None]] = {}
-  for name in names:
-    own = [w.get("cpu_pct", {}).get(name) for w in windows]
-    others = [sum(v for n, v in w.get("cpu_pct", {}).items() if n != name and n not in MODEL_PROCS) for w in windows]
-    if any(v is None for v in own) or min(others, default=0.0) <= 0:
-      out[name] = [None] * len(windows)  # a process missing from a window is not fitted
-      continue
-    usual = float(np.median(others))
-    out[name] = [v * usual / o for v, o in zip(own, others, strict=True)]
+  rises against the others. A process missing from a window is not fitted."""
+  cpu = [w.get("cpu_pct", {}) for w in windows]
+  out: dict[str, list[float]] = {}
+  for name in dict.fromkeys(n for c in cpu for n in c):
+    others = [sum(v for n, v in c.items() if n != name and n not in MODEL_PROCS) for c in cpu]
+    if all(name in c for c in cpu) and min(others) > 0:
+      usual = float(np.median(others))
+      out[name] = [c[name] * usual / o for c, o in zip(cpu, others, strict=True)]
   return out
 
 
