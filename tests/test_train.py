@@ -119,7 +119,8 @@ def test_a_run_from_an_exported_model_starts_where_the_model_is(trained: Path, d
   from tools.lib.deepdive_torch import SequencePlanningNetwork
   from tools.train.from_onnx import start_from
   imgs = torch.from_numpy(np.random.default_rng(6).standard_normal((4, 6, 128, 256)).astype(np.float32))
-  assert start_from(SequencePlanningNetwork(backbone="convnet", tip_width=64, motion=True), onnx_path, imgs) < 1e-5
+  for kind in ("learned", "matched"):
+    assert start_from(SequencePlanningNetwork(backbone="convnet", tip_width=64, motion=kind), onnx_path, imgs) < 1e-5
 
 
 @pytest.mark.parametrize("bad", ["other_width", "not_onnx", "with_resume"])
@@ -139,18 +140,25 @@ def test_a_model_train_cannot_start_from_gets_one_line(drives: Path, tmp_path, b
 
 
 def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does():
-  """The shipped file has the motion branch (its card): a network with it computes what the file
-  does, and one without it refuses the file in one line."""
-  from tools.lib.deepdive_torch import SequencePlanningNetwork
-  from tools.train.from_onnx import InitError, start_from
+  """The shipped file has the learned motion branch (its card): a network with it computes what
+  the file does, and one without a branch refuses the file in one line."""
+  from tools.lib.deepdive_torch import MOTION_PREFIXES, SequencePlanningNetwork
+  from tools.train.from_onnx import InitError, file_motion, start_from
   model = Path(__file__).parent.parent / "tools" / "data" / "models" / "deepdive-synthetic.onnx"
-  net = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion=True)
+  assert file_motion(model) == "learned"
+  net = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion="learned")
   imgs = torch.from_numpy(np.random.default_rng(5).standard_normal((8, 6, 128, 256)).astype(np.float32))
   assert start_from(net, model, imgs) < 1e-5
   bn = net.backbone.stages[0][1]
   assert torch.all(bn.running_var > 0) and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
   with pytest.raises(InitError, match="give --motion"):
     start_from(SequencePlanningNetwork(backbone="convnet", tip_width=512), model, imgs[:1])
+  # a network with the other kind of branch starts from it through a twin of the file's kind
+  matched = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion="matched")
+  assert start_from(matched, model, imgs) < 1e-5
+  kept = {k: v for k, v in net.state_dict().items() if not k.startswith(MOTION_PREFIXES)}
+  assert all(torch.equal(matched.state_dict()[k], v) for k, v in kept.items())
+  assert float(matched.motion_calib.weight.abs().sum() + matched.motion_calib.bias.abs().sum()) == 0.0  # as it starts
 
 
 def test_the_motion_branch_matches_the_two_frames_where_the_road_moved_at_the_cars_speed(drives: Path):
@@ -199,9 +207,86 @@ def test_the_motion_branch_keeps_its_speed_in_the_states_last_unit_and_exports_a
   net = load_network(ckpt)  # as export-deepdive reads a checkpoint
   export_onnx(net, onnx_path, stand_in=False)
   assert_onnx_runs_as_torch(net, onnx_path, rng)
-  from tools.train.from_onnx import InitError, start_from
+  from tools.train.from_onnx import InitError, file_motion, start_from
   with pytest.raises(InitError, match="give --motion"):  # a network without the branch refuses the file
     start_from(SequencePlanningNetwork(backbone="convnet", tip_width=64), onnx_path, torch.zeros(1, 6, 128, 256))
+  assert file_motion(onnx_path) == "learned"
+
+
+def test_the_least_shift_lies_between_two_shifts_where_a_v_through_the_costs_is_least():
+  from tools.lib.deepdive_torch import least_shift
+  shifts = torch.arange(25, dtype=torch.float64)
+  costs = torch.stack([(shifts - m).abs() * 0.7 + 3.0 for m in (7.3, 12.5, 0.0, 24.0, 9.85)])
+  np.testing.assert_allclose(least_shift(costs).numpy(), [7.3, 12.5, 0.0, 24.0, 9.85], atol=1e-9)
+  assert float(least_shift(torch.zeros(1, 25))[0]) == 1.0  # flat costs say nothing: the middle of the first three
+
+
+def test_the_matched_branch_reads_the_cars_speed_off_real_frames_to_about_one_per_cent(drives: Path):
+  """Real rendered and HEVC-coded frames at 25 m/s: the road moves 1.25 m a frame. Each frame's
+  costs alone can match best unshifted between dashes; their average over frames cannot. The
+  match reads 0-3% short, by drive (1-3% on these two); training learns the mean offset
+  (`motion_calib`)."""
+  from tools.lib.deepdive_torch import MOTION_SHIFTS, MatchedMotion
+  branch = MatchedMotion()
+  for drive in load_drives([d for d in sorted(drives.iterdir()) if d.is_dir()], "exact"):
+    memory, speeds = torch.zeros(1, MOTION_SHIFTS), []
+    for i in range(drive.labelled):  # frame 0 is paired with itself, as a sequence's first
+      imgs, _ = step_inputs([drive], [Window(0, i, 1)], 0)
+      with torch.no_grad():
+        memory, moved, known = branch(torch.from_numpy(imgs), memory)
+      speeds.append(float(moved.exp()) / 0.05 if float(known) else None)
+    assert speeds[0] is None and all(v is not None for v in speeds[1:])  # no match at all until two frames differ
+    np.testing.assert_allclose(speeds[5:], 25.0, rtol=0.05)
+    assert abs(np.median(speeds[5:]) / 25.0 - 1) < 0.035, speeds
+
+
+def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_runs_it(tmp_path):
+  """The averaged costs ride in the state's backward half's last units, which the GRU never
+  reads. Each mode's length is the match's, the tip's its shape; before any match (a frame
+  paired with itself), the tip's own length. The ONNX file does the same."""
+  from tools.lib.deepdive_torch import (
+    MATCH_MEMORY,
+    MOTION_SHIFTS,
+    SequencePlanningNetwork,
+    architecture,
+    export_onnx,
+    load_network,
+  )
+  torch.manual_seed(0)
+  net = SequencePlanningNetwork(backbone="convnet", tip_width=64, motion="matched").eval()
+  plain = SequencePlanningNetwork(backbone="convnet", tip_width=64).eval()
+  plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("motion_calib.")})
+  rng = np.random.default_rng(4)
+  x = torch.from_numpy(rng.standard_normal((1, 6, 128, 256)).astype(np.float32))
+  same = torch.cat((x[:, 3:], x[:, 3:]), 1)
+  h = torch.zeros(2, 1, 512)
+  with torch.no_grad():
+    raw, h1 = net.raw(same, h)
+    np.testing.assert_allclose(raw.numpy(), plain.raw(same, h)[0].numpy(), atol=1e-6)  # no match yet: the tip's plan
+    assert torch.all(h1[1, :, -MOTION_SHIFTS:] == 0)
+    raw, h2 = net.raw(x, h1)
+    memory = h2[1, :, -MOTION_SHIFTS:].clone()
+    assert torch.equal(memory, net.motion(x, torch.zeros(1, MOTION_SHIFTS))[0])  # this frame's costs, a tenth of them
+    assert float(memory.std()) == pytest.approx(MATCH_MEMORY, rel=0.1)  # normalised over the shifts
+    poisoned = h2.clone()
+    poisoned[1, :, -MOTION_SHIFTS:] = 0
+    _, h3 = net.raw(same, h2)  # a frame paired with itself leaves the average as it was
+    assert torch.equal(h3[1, :, -MOTION_SHIFTS:], memory)
+    # the GRU never reads those units: its own state comes out the same without them
+    _, h4 = net.raw(same, poisoned)
+    np.testing.assert_allclose(h4[:, :, :-MOTION_SHIFTS].numpy(), h3[:, :, :-MOTION_SHIFTS].numpy(), atol=1e-6)
+  traj = raw[0, net.M:].reshape(net.M, net.num_pts, 3)
+  mean_log_x = (traj[:, :, 0] * net.shape_weights).sum(1)
+  assert torch.allclose(mean_log_x, mean_log_x[0].expand(net.M), atol=1e-5)  # every mode's length is the match's
+  state = {"net." + k: v for k, v in net.state_dict().items()}
+  assert architecture(state)["motion"] == "matched"
+  ckpt, onnx_path = tmp_path / "epoch_0.pth", tmp_path / "dd.onnx"
+  torch.save(state, ckpt)
+  net = load_network(ckpt)
+  export_onnx(net, onnx_path, stand_in=False)
+  assert_onnx_runs_as_torch(net, onnx_path, rng)
+  from tools.train.from_onnx import file_motion
+  assert file_motion(onnx_path) == "matched"
 
 
 def test_training_inputs_are_what_modeld_deepdive_feeds_the_network(drives: Path):

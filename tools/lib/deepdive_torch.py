@@ -8,11 +8,16 @@ enough to train on a CPU and ship, with the same I/O contract: (6, 128, 256) in,
 (2, 1, 512) carried, 500 raw floats out. A checkpoint says which it is by its own tensors
 (`architecture`).
 
-`motion=True` adds a motion branch (`MotionBranch`): how far the road moved between the two
-frames, read off a flat-road patch. Its features join the GRU's input and estimate the plan's
-scale along the road, so the plan can follow the car's speed. One frame's estimate is a few
-per cent off, so the scale is a moving average kept in the GRU state's last unit. The I/O
-contract stays the same."""
+`motion` adds a branch that reads how far the road moved between the two frames off a flat-road
+patch, so the plan can follow the car's speed. Two kinds, the I/O contract the same:
+
+- "learned" (`MotionBranch`): the match's costs go through an MLP into the GRU's input and a
+  learned scale along the road, a moving average kept in the GRU state's last unit. One
+  frame's estimate is a few per cent off; the tip also guesses the speed from the pictures.
+- "matched" (`MatchedMotion`): the costs themselves are averaged over frames in the GRU state's
+  last MOTION_SHIFTS units, and the speed is where their average is least, between two shifts.
+  Each mode's length along the road is that speed's; the tip gives only its shape (each mode's
+  log distances less their mean beyond 1 s), so no guess from the pictures reaches it."""
 from __future__ import annotations
 
 import warnings
@@ -23,6 +28,7 @@ import torch
 from efficientnet_pytorch import EfficientNet
 from torch import nn
 
+from common.constants import T_IDXS
 from runtime.lib.camera import CAMERA_HEIGHT, MODEL_H, MODEL_INTRINSICS, MODEL_W, project_device_points
 from runtime.lib.model_contract import CONTRACT_KEY, DEEPDIVE, WEIGHTS_KEY
 
@@ -61,7 +67,13 @@ MOTION_SHIFTS = 25       # 0-2.4 m between two frames: up to 48 m/s at 20 fps
 MOTION_STRIPS = 3        # left, middle and right thirds of the patch, each its own costs
 MOTION_WIDTH = 64
 MOTION_MEMORY = 0.1      # how much of the speed memory each frame renews: a time constant of 10 frames (0.5 s)
-MOTION_PREFIXES = ("motion.", "motion_in.", "motion_scale.")  # the branch's tensors in the network's state
+MOTION_PREFIXES = ("motion.", "motion_in.", "motion_scale.", "motion_calib.")  # the branch's tensors in the network's state
+MATCH_MEMORY = 0.1       # the matched kind: how much of the averaged costs each frame renews (0.5 s)
+MATCH_MIN_M = 0.05       # the least road moved a frame it reports (1 m/s): a car standing still has no log distance
+MATCH_SAME = 1e-3        # a patch point this close in both frames (normalised; one luma level is ~0.02) was copied
+MATCH_MIN_SHARE = 0.01   # a frame whose patch has fewer points that moved than this share tells nothing
+CAMERA_FPS = 20.0        # the road camera's frame rate: the two frames are 50 ms apart
+SHAPE_FROM_S = 1.0       # a mode's shape is its log distances less their mean over the points from here on
 
 
 def ground_grid(width: int = 256, height: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,6 +100,38 @@ def shift_weights(inside: torch.Tensor) -> torch.Tensor:
   return (w.reshape(MOTION_SHIFTS, n, MOTION_STRIPS, -1) / per_strip.clamp(min=1)).reshape(w.shape)
 
 
+def ground_patches(x: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+  """(B, rows, cols) each: the older and the newer frame's grey ground patch."""
+  grid = grid.expand(x.shape[0], -1, -1, -1)
+  older = nn.functional.grid_sample(x[:, 0:3].mean(1, keepdim=True), grid, align_corners=False)[:, 0]
+  newer = nn.functional.grid_sample(x[:, 3:6].mean(1, keepdim=True), grid, align_corners=False)[:, 0]
+  return older, newer
+
+
+def shifted_diffs(older: torch.Tensor, newer: torch.Tensor) -> torch.Tensor:
+  """(B, shifts, n, cols): the newer patch's first n rows against the older one's, shifted."""
+  n = older.shape[1] - MOTION_SHIFTS + 1
+  return torch.stack([(older[:, s:s + n] - newer[:, :n]).abs() for s in range(MOTION_SHIFTS)], 1)
+
+
+def row_resolution(grid: torch.Tensor, height: int = 128) -> torch.Tensor:
+  """(rows,) pixels of the network's frame per metre of road along each row of the patch."""
+  v = (grid[0, :, grid.shape[2] // 2, 1] + 1) * height / 2
+  return torch.from_numpy(np.abs(np.gradient(v.numpy().astype(np.float64))) / MOTION_STEP_M).float()
+
+
+def least_shift(costs: torch.Tensor) -> torch.Tensor:
+  """(B,) where each row of costs (B, shifts) is least, in shifts: the lowest one, and between
+  it and a neighbour where two lines of equal and opposite slope through the three meet (at
+  either end, those of the nearest three). A mean absolute difference is V-shaped about its
+  least, not parabolic: a parabola pulls the answer towards the whole shift, by up to 1% of
+  the speed here; the V fit leaves a third of that."""
+  k = costs.argmin(1, keepdim=True).clamp(1, costs.shape[1] - 2)
+  a, b, c = (costs.gather(1, k + d)[:, 0] for d in (-1, 0, 1))
+  slope = (torch.maximum(a, c) - b).clamp(min=1e-6)
+  return k[:, 0].to(costs.dtype) + (0.5 * (a - c) / slope).clamp(-1.0, 1.0)
+
+
 class MotionBranch(nn.Module):
   """How far the road moved between the two frames: the older frame's ground patch against the
   newer one's, shifted 0-2.4 m along the road; the mean absolute difference at each shift, per
@@ -104,17 +148,48 @@ class MotionBranch(nn.Module):
 
   def costs(self, x: torch.Tensor) -> torch.Tensor:
     """(B, strips * shifts): each strip's costs, normalised over its shifts."""
-    grid = self.grid.expand(x.shape[0], -1, -1, -1)
-    older = nn.functional.grid_sample(x[:, 0:3].mean(1, keepdim=True), grid, align_corners=False)[:, 0]
-    newer = nn.functional.grid_sample(x[:, 3:6].mean(1, keepdim=True), grid, align_corners=False)[:, 0]
-    n = self.weights.shape[1]
-    diffs = torch.stack([(older[:, s:s + n] - newer[:, :n]).abs() for s in range(MOTION_SHIFTS)], 1)  # (B, S, n, cols)
-    c = (diffs * self.weights).reshape(x.shape[0], MOTION_SHIFTS, n, MOTION_STRIPS, -1).sum(dim=(2, 4))  # (B, S, strips)
+    diffs = shifted_diffs(*ground_patches(x, self.grid))
+    c = (diffs * self.weights).reshape(x.shape[0], MOTION_SHIFTS, diffs.shape[2], MOTION_STRIPS, -1).sum(dim=(2, 4))
     c = (c - c.mean(1, keepdim=True)) / (c.std(1, keepdim=True) + 1e-3)
     return c.transpose(1, 2).flatten(1)
 
   def forward(self, x: torch.Tensor) -> torch.Tensor:
     return self.mlp(self.costs(x))
+
+
+class MatchedMotion(nn.Module):
+  """The matched kind: at each shift, the mean absolute difference of the two ground patches,
+  each row weighed by the square of its pixels per metre (the far rows see the road too
+  coarsely to place it), over the points inside both frames that the two frames do not share.
+  A point the same in both is one the video coder copied from the older frame: it has not
+  moved with the road, and would match best unshifted. The costs (normalised) are averaged
+  over frames, and the log of how far the road moved a frame is where their average is least.
+  Averaging the costs, not each frame's answer, outvotes a frame whose match failed."""
+
+  def __init__(self):
+    super().__init__()
+    grid, inside = ground_grid()
+    self.register_buffer("grid", grid, persistent=False)
+    n = inside.shape[0] - MOTION_SHIFTS + 1
+    both = torch.stack([inside[s:s + n] * inside[:n] for s in range(MOTION_SHIFTS)])  # (shifts, n, cols)
+    self.register_buffer("weights", both * row_resolution(grid)[:n, None] ** 2, persistent=False)
+
+  def forward(self, x: torch.Tensor, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(the averaged costs to keep (B, shifts), the log metres moved (B, 1), 1 where they say
+    something (B, 1)) from the two frames and the averaged costs kept (zeros at a drive's start).
+    A frame paired with itself (a sequence's first), or one the coder copied nearly whole, tells
+    nothing of the speed, and leaves the average as it was."""
+    older, newer = ground_patches(x, self.grid)
+    diffs = shifted_diffs(older, newer)
+    moved_points = (diffs[:, 0] > MATCH_SAME).to(x.dtype)  # (B, n, cols)
+    w = self.weights[None] * moved_points[:, None]
+    c = (diffs * w).sum(dim=(2, 3)) / w.sum(dim=(2, 3)).clamp(min=1e-6)
+    c = (c - c.mean(1, keepdim=True)) / (c.std(1, keepdim=True) + 1e-3)
+    two_frames = (moved_points.mean(dim=(1, 2))[:, None] > MATCH_MIN_SHARE).to(x.dtype)
+    memory = memory + MATCH_MEMORY * two_frames * (c - memory)
+    known = (memory.amax(1, keepdim=True) - memory.amin(1, keepdim=True) > 1e-6).to(x.dtype)
+    moved = (least_shift(memory) * MOTION_STEP_M).clamp(min=MATCH_MIN_M)
+    return memory, moved.log()[:, None], known
 
 
 def zero_linear(n_in: int, n_out: int) -> nn.Linear:
@@ -136,13 +211,28 @@ def make_backbone(name: str, widths: tuple[int, ...] = CONVNET_WIDTHS) -> tuple[
   raise ValueError(f"unknown backbone {name!r}: efficientnet-b2 or convnet")
 
 
+def motion_kind(motion: bool | str) -> str:
+  """"" (none), "learned" or "matched"; True is "learned", the kind that came first."""
+  kind = "learned" if motion is True else (motion or "")
+  if kind not in ("", "learned", "matched"):
+    raise ValueError(f"unknown motion branch {motion!r}: learned or matched")
+  return kind
+
+
+def shape_weights(num_pts: int = NUM_PTS) -> torch.Tensor:
+  """(num_pts,) the weights of a mode's mean log distance: the points from SHAPE_FROM_S on alike."""
+  w = torch.tensor((T_IDXS >= SHAPE_FROM_S).astype(np.float32))[:num_pts]
+  return w / w.sum()
+
+
 class SequencePlanningNetwork(nn.Module):
   def __init__(self, m: int = M, num_pts: int = NUM_PTS, backbone: str = "efficientnet-b2", tip_width: int = TIP_WIDTH,
-               widths: tuple[int, ...] = CONVNET_WIDTHS, motion: bool = False):
+               widths: tuple[int, ...] = CONVNET_WIDTHS, motion: bool | str = False):
     super().__init__()
     self.M, self.num_pts = m, num_pts
+    self.motion_kind = motion_kind(motion)
     self.arch = {"backbone": backbone, "tip_width": tip_width, **({"widths": list(widths)} if backbone == "convnet" else {}),
-                 **({"motion": True} if motion else {})}
+                 **({"motion": self.motion_kind} if self.motion_kind else {})}
     self.backbone, channels = make_backbone(backbone, widths)
     self.plan_head = nn.Sequential(
       nn.BatchNorm2d(channels),
@@ -151,15 +241,21 @@ class SequencePlanningNetwork(nn.Module):
       nn.Flatten(),
       nn.ELU(),
     )
-    if motion:  # the motion branch's features join the GRU's input, and set the plan's scale along the road
+    self.motion: nn.Module | None = None
+    if self.motion_kind == "learned":  # the branch's features join the GRU's input, and set the plan's scale along the road
       self.motion = MotionBranch()
       self.motion_in = zero_linear(MOTION_WIDTH, 1024)
       self.motion_scale = zero_linear(1024 + MOTION_WIDTH, 1)
       along = torch.zeros(m * (num_pts * 3 + 1))
       along[m::3] = 1.0  # every mode's x: the raw output's log distance ahead
       self.register_buffer("along", along, persistent=False)
-    else:
-      self.motion = None
+    elif self.motion_kind == "matched":  # the plan's length along the road from the match, its shape from the tip
+      self.motion = MatchedMotion()
+      self.motion_calib = zero_linear(1, 1)  # what the match's log distance is off by, as a function of it
+      self.register_buffer("shape_weights", shape_weights(num_pts), persistent=False)
+      # a mode at a steady speed of 1 m a frame: its log distances' mean beyond SHAPE_FROM_S
+      t = T_IDXS[:num_pts].astype(np.float64)
+      self.log_reach = float(np.log(CAMERA_FPS * t[t >= SHAPE_FROM_S]).mean())
     self.gru = nn.GRU(input_size=1024, hidden_size=512, bidirectional=True, batch_first=True)
     self.plan_head_tip = nn.Sequential(
       nn.Flatten(),
@@ -175,6 +271,8 @@ class SequencePlanningNetwork(nn.Module):
     if self.motion is None:
       raw, hidden = self.gru(raw[:, None, :], hidden)
       return self.plan_head_tip(raw), hidden
+    if self.motion_kind == "matched":
+      return self.raw_matched(x, raw, hidden)
     moved = self.motion(x)
     remembered = hidden[1, :, -1:]  # the speed memory: the state's last unit (its backward half's)
     raw, hidden = self.gru((raw + self.motion_in(moved))[:, None, :], hidden)
@@ -184,6 +282,24 @@ class SequencePlanningNetwork(nn.Module):
     raw = torch.cat((raw[:, :-1], scale), 1)
     hidden = torch.cat((hidden[:, :, :-1], torch.stack((hidden[0, :, -1:], scale))), 2)
     return self.plan_head_tip(raw) + scale * self.along, hidden
+
+  def raw_matched(self, x: torch.Tensor, raw: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The matched kind. The state's backward half's last MOTION_SHIFTS units hold the averaged
+    costs: the GRU is given zeros there, and its own values there are replaced."""
+    s = MOTION_SHIFTS
+    memory = hidden[1, :, -s:]
+    gru_state = torch.cat((hidden[:, :, :-s], torch.zeros_like(hidden[:, :, -s:])), 2)
+    out, hidden = self.gru(raw[:, None, :], gru_state)
+    memory, moved, known = self.motion(x, memory)
+    hidden = torch.cat((hidden[:, :, :-s], torch.stack((hidden[0, :, -s:], memory))), 2)
+    tip = self.plan_head_tip(out)
+    cls, traj = tip[:, :self.M], tip[:, self.M:].reshape(-1, self.M, self.num_pts, 3)
+    log_x = traj[..., 0]
+    length = self.log_reach + moved + self.motion_calib(moved)  # (B, 1): each mode's mean log distance
+    matched = log_x - (log_x * self.shape_weights).sum(2, keepdim=True) + length[:, :, None]
+    log_x = known[:, :, None] * matched + (1 - known[:, :, None]) * log_x  # before any match: the tip's own length
+    traj = torch.cat((log_x[..., None], traj[..., 1:]), 3)
+    return torch.cat((cls, traj.flatten(1)), 1), hidden
 
   def forward(self, x: torch.Tensor, hidden: torch.Tensor):
     raw, hidden = self.raw(x, hidden)
@@ -238,7 +354,9 @@ def architecture(state: object) -> dict:
     if k.endswith("plan_head_tip.2.weight") and hasattr(v, "shape"):
       arch["tip_width"] = int(v.shape[0])
     if "motion_scale." in k:
-      arch["motion"] = True
+      arch["motion"] = "learned"
+    if "motion_calib." in k:
+      arch["motion"] = "matched"
   if widths:
     arch["backbone"], arch["widths"] = "convnet", [widths[i] for i in sorted(widths)]
   return arch
@@ -246,7 +364,7 @@ def architecture(state: object) -> dict:
 
 def build_network(arch: dict) -> SequencePlanningNetwork:
   return SequencePlanningNetwork(backbone=arch["backbone"], tip_width=arch["tip_width"],
-                                 widths=tuple(arch.get("widths", CONVNET_WIDTHS)), motion=bool(arch.get("motion")))
+                                 widths=tuple(arch.get("widths", CONVNET_WIDTHS)), motion=arch.get("motion") or "")
 
 
 def network_state(state: object, arch: dict | None = None) -> dict:

@@ -16,7 +16,17 @@ from pathlib import Path
 
 from common.frames import DriveError
 from tools.lib.argtypes import non_negative_float, positive_float, unit_fraction
-from tools.train.config import BACKBONES, INIT_BIAS, LABELS, LOSS_SPACES, MODE_LOSSES, OPTIMIZERS, SAMPLING, Config
+from tools.train.config import (
+  BACKBONES,
+  INIT_BIAS,
+  LABELS,
+  LOSS_SPACES,
+  MODE_LOSSES,
+  MOTION_KINDS,
+  OPTIMIZERS,
+  SAMPLING,
+  Config,
+)
 
 DEFAULTS = {f.name: f.default for f in fields(Config)}
 
@@ -54,8 +64,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--labels", choices=LABELS, default=DEFAULTS["labels"],
                  help="repo: its time axis (200 frames taken as linspace(0, 10)); exact: the drive's timestamps")
   p.add_argument("--backbone", choices=BACKBONES, default=DEFAULTS["backbone"])
-  p.add_argument("--motion", action="store_true", help="add a motion branch: how far the road moved between the two "
-                 "frames, so the plan follows the car's speed (same I/O contract; a run from a file without it starts it fresh)")
+  p.add_argument("--motion", nargs="?", const="learned", default="", choices=MOTION_KINDS,
+                 help="add a motion branch: how far the road moved between the two frames, so the plan follows the car's "
+                      "speed (same I/O contract; a run from a file without it starts it fresh). learned (the default): an "
+                      "MLP on the match's costs sets a scale; matched: the speed where the costs averaged over frames are "
+                      "least sets each mode's length (tools/lib/deepdive_torch.py)")
   p.add_argument("--motion-lr", type=non_negative_float, default=DEFAULTS["motion_lr"], metavar="LR",
                  help="the motion branch's learning rate (default: --lr); a fine-tune's new branch learns faster than the rest")
   p.add_argument("--tip-width", type=int, default=DEFAULTS["tip_width"], help="the MLP's hidden width (the repo's 4096)")

@@ -8,6 +8,7 @@ OPTIMIZERS = ("sgd", "adam", "adamw")
 LABELS = ("repo", "exact")
 SAMPLING = ("random", "all")
 BACKBONES = ("efficientnet-b2", "convnet")
+MOTION_KINDS = ("learned", "matched")  # tools/lib/deepdive_torch.py
 INIT_BIAS = ("labels", "torch")
 LOSS_SPACES = ("metres", "raw")  # as tools/train/loss.py
 MODE_LOSSES = ("best", "all")  # ditto
@@ -33,7 +34,7 @@ class Config:
   labels: str = "repo"
   backbone: str = "efficientnet-b2"
   tip_width: int = 4096
-  motion: bool = False        # add the motion branch (tools/lib/deepdive_torch.py): the plan's speed read off the frames' motion
+  motion: str = ""            # the motion branch (tools/lib/deepdive_torch.py): "", "learned" or "matched"
   motion_lr: float = 0.0      # the motion branch's learning rate (0: lr)
   init_bias: str = "labels"   # the plan's output bias: the training labels' mean (fanned out per mode), or torch's
   init_from: str = ""         # an exported OP-Deepdive ONNX file whose weights the run starts from ("": fresh weights)

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tools.lib.deepdive_torch import MOTION_PREFIXES, SequencePlanningNetwork
+from tools.lib.deepdive_torch import CONVNET_WIDTHS, MOTION_PREFIXES, SequencePlanningNetwork
 
 NAMED_PREFIX = "net."  # the export's own names for the tensors it did not fold (its wrapper holds the network as `.net`)
 MIN_VARIANCE = 1e-6  # a channel that hardly varies on the frames measured keeps a usable scale
@@ -177,10 +177,31 @@ def check_matches(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) 
   return worst
 
 
+def file_motion(path: Path) -> str:
+  """The motion branch a file holds, by its tensors' names ("": none)."""
+  import onnx
+  try:
+    names = {t.name.removeprefix(NAMED_PREFIX) for t in onnx.load(str(path)).graph.initializer}
+  except Exception as e:  # onnx raises DecodeError, OSError and others for a file that is not a model
+    raise InitError(f"not an ONNX file ({e})") from None
+  if any(n.startswith("motion_calib.") for n in names):
+    return "matched"
+  return "learned" if any(n.startswith(MOTION_PREFIXES) for n in names) else ""
+
+
 def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> float:
   """`net` set to the file's weights, its folded BatchNorms measured on `imgs` (N, 6, 128, 256);
   returns how closely it computes what the file does. A network that gains the motion branch
-  is compared with the branch off: the file has none."""
+  is compared with the branch off: the file has none. One whose kind of branch is not the
+  file's is loaded through a twin with the file's kind, which is compared; then all but the
+  branch is copied, and the new branch starts as it would."""
+  kind = file_motion(path)
+  if kind and net.motion_kind and kind != net.motion_kind:
+    twin = SequencePlanningNetwork(backbone=net.arch["backbone"], tip_width=net.arch["tip_width"],
+                                   widths=tuple(net.arch.get("widths", CONVNET_WIDTHS)), motion=kind)
+    worst = start_from(twin, path, imgs)
+    net.load_state_dict({k: v for k, v in twin.state_dict().items() if not k.startswith(MOTION_PREFIXES)}, strict=False)
+    return worst
   folded, gained = load_weights(net, path)
   measure_folded(net, folded, imgs)
   motion, net.motion = net.motion, (None if gained else net.motion)
