@@ -224,8 +224,8 @@ def test_the_least_shift_lies_between_two_shifts_where_a_v_through_the_costs_is_
 def test_the_matched_branch_reads_the_cars_speed_off_real_frames_to_about_one_per_cent(drives: Path):
   """Real rendered and HEVC-coded frames at 25 m/s: the road moves 1.25 m a frame. Each frame's
   costs alone can match best unshifted between dashes; their average over frames cannot. The
-  match reads 0-3% short, by drive (1-3% on these two); training learns the mean offset
-  (`motion_calib`)."""
+  median frame's match is checked to within 3.5% of the speed here, each frame's after the
+  first five to within 5%; training learns the mean offset (`motion_calib`)."""
   from tools.lib.deepdive_torch import MOTION_SHIFTS, MatchedMotion
   branch = MatchedMotion()
   for drive in load_drives([d for d in sorted(drives.iterdir()) if d.is_dir()], "exact"):

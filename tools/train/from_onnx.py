@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tools.lib.deepdive_torch import CONVNET_WIDTHS, MOTION_PREFIXES, SequencePlanningNetwork
+from tools.lib.deepdive_torch import MOTION_PREFIXES, SequencePlanningNetwork, architecture, build_network
 
 NAMED_PREFIX = "net."  # the export's own names for the tensors it did not fold (its wrapper holds the network as `.net`)
 MIN_VARIANCE = 1e-6  # a channel that hardly varies on the frames measured keeps a usable scale
@@ -184,9 +184,7 @@ def file_motion(path: Path) -> str:
     names = {t.name.removeprefix(NAMED_PREFIX) for t in onnx.load(str(path)).graph.initializer}
   except Exception as e:  # onnx raises DecodeError, OSError and others for a file that is not a model
     raise InitError(f"not an ONNX file ({e})") from None
-  if any(n.startswith("motion_calib.") for n in names):
-    return "matched"
-  return "learned" if any(n.startswith(MOTION_PREFIXES) for n in names) else ""
+  return architecture(dict.fromkeys(names)).get("motion", "")
 
 
 def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> float:
@@ -197,8 +195,7 @@ def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> 
   branch is copied, and the new branch starts as it would."""
   kind = file_motion(path)
   if kind and net.motion_kind and kind != net.motion_kind:
-    twin = SequencePlanningNetwork(backbone=net.arch["backbone"], tip_width=net.arch["tip_width"],
-                                   widths=tuple(net.arch.get("widths", CONVNET_WIDTHS)), motion=kind)
+    twin = build_network({**net.arch, "motion": kind})
     worst = start_from(twin, path, imgs)
     net.load_state_dict({k: v for k, v in twin.state_dict().items() if not k.startswith(MOTION_PREFIXES)}, strict=False)
     return worst
