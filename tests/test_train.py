@@ -211,6 +211,12 @@ def test_the_motion_branch_keeps_its_speed_in_the_states_last_unit_and_exports_a
   with pytest.raises(InitError, match="give --motion"):  # a network without the branch refuses the file
     start_from(SequencePlanningNetwork(backbone="convnet", tip_width=64), onnx_path, torch.zeros(1, 6, 128, 256))
   assert file_motion(onnx_path) == "learned"
+  # a fresh network's equal biases are written once, the copies as Identities of it: they load too
+  import onnx
+  assert any(n.op_type == "Identity" for n in onnx.load(str(onnx_path)).graph.node)
+  again = SequencePlanningNetwork(backbone="convnet", tip_width=64, motion="learned")
+  imgs = torch.from_numpy(rng.standard_normal((2, 6, 128, 256)).astype(np.float32))
+  assert start_from(again, onnx_path, imgs) < 1e-5
 
 
 def test_the_least_shift_lies_between_two_shifts_where_a_v_through_the_costs_is_least():

@@ -49,17 +49,32 @@ def _put(tensor: torch.Tensor, value: np.ndarray, what: str) -> None:
     tensor.copy_(torch.from_numpy(np.array(value, np.float32)))  # a copy: the file's arrays are read-only
 
 
+def initializers(graph) -> dict[str, np.ndarray]:
+  """The graph's constant tensors by name. The export writes a tensor equal to one before it
+  (a fresh network's biases, say) once, and names the copy an Identity of it: the copy's name
+  maps to the same array."""
+  from onnx import numpy_helper
+  tensors = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+  aliases = {n.output[0]: n.input[0] for n in graph.node if n.op_type == "Identity"}
+  for name in aliases:
+    source = name
+    while source in aliases and source not in tensors:
+      source = aliases[source]
+    if source in tensors:
+      tensors[name] = tensors[source]
+  return tensors
+
+
 def load_weights(net: SequencePlanningNetwork, path: Path) -> tuple[list[tuple[nn.Conv2d, nn.BatchNorm2d]], bool]:
   """Copy the file's weights into `net`. A BatchNorm the export folded becomes the identity with the
   folded bias; the folded pairs are returned for `measure_folded`, and whether `net` gained a
   motion branch the file does not have (it stays at its start, which adds nothing)."""
   import onnx
-  from onnx import numpy_helper
   try:
     graph = onnx.load(str(path)).graph
   except Exception as e:  # onnx raises DecodeError, OSError and others for a file that is not a model
     raise InitError(f"not an ONNX file ({e})") from None
-  tensors = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+  tensors = initializers(graph)
   done: set[str] = set()
   state = dict(net.named_parameters()) | dict(net.named_buffers())
   for name, value in tensors.items():
