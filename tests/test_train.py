@@ -219,6 +219,39 @@ def test_the_motion_branch_keeps_its_speed_in_the_states_last_unit_and_exports_a
   assert start_from(again, onnx_path, imgs) < 1e-5
 
 
+def test_a_path_read_along_its_distances_is_np_interp_inside_and_its_end_chord_beyond():
+  from tools.lib.deepdive_torch import END_CHORD, along_path, asinh, sinh
+  rng = np.random.default_rng(3)
+  x_old = np.cumsum(rng.uniform(0.1, 5.0, (2, 4, 33)), axis=-1)
+  values = rng.standard_normal((2, 4, 33))
+  x_new = x_old * rng.uniform(0.8, 1.2, (2, 4, 1))
+  got = along_path(*(torch.from_numpy(a) for a in (x_new, x_old, values))).numpy()
+  for b, m in np.ndindex(2, 4):
+    xo, v, xn = x_old[b, m], values[b, m], x_new[b, m]
+    inside = (xn >= xo[0]) & (xn <= xo[-1])
+    np.testing.assert_allclose(got[b, m, inside], np.interp(xn[inside], xo, v), atol=1e-9)
+    before, beyond, c = xn < xo[0], xn > xo[-1], -1 - END_CHORD
+    np.testing.assert_allclose(got[b, m, before], v[0] + (xn[before] - xo[0]) / (xo[1] - xo[0]) * (v[1] - v[0]), atol=1e-9)
+    np.testing.assert_allclose(got[b, m, beyond], v[-1] + (xn[beyond] - xo[-1]) / (xo[-1] - xo[c]) * (v[-1] - v[c]), atol=1e-9)
+  same = along_path(*(torch.from_numpy(a) for a in (x_old, x_old, values)))
+  np.testing.assert_allclose(same.numpy(), values, atol=1e-12)  # read at its own points: unchanged
+  # a plan that steps back, at its end too: each distance counts as the furthest up to it, and
+  # every reading stays between the values it lies between (none runs off to infinity)
+  back = x_old[0, 0].copy()
+  back[[2, 20, 32]] = back[[1, 19, 31]] - 0.5
+  xn = back[-1] + np.linspace(-50, 30, 33)
+  got = along_path(*(torch.from_numpy(a) for a in (xn, back, values[0, 0]))).numpy()
+  furthest, v = np.maximum.accumulate(back), values[0, 0]
+  for x, y in zip(xn, got, strict=True):
+    if x < furthest[-1]:  # between the values of the points at the distances either side
+      near = np.isin(furthest, (furthest[furthest <= x].max(), furthest[furthest > x].min()))
+      assert v[near].min() - 1e-9 <= y <= v[near].max() + 1e-9
+  assert np.all(np.abs(got) < 10 * np.abs(v).max())
+  v = torch.linspace(-6, 6, 49, dtype=torch.float64)
+  np.testing.assert_allclose(sinh(v).numpy(), torch.sinh(v).numpy(), rtol=1e-12)
+  np.testing.assert_allclose(asinh(torch.sinh(v)).numpy(), v.numpy(), atol=1e-12)
+
+
 def test_the_least_shift_lies_between_two_shifts_where_a_v_through_the_costs_is_least():
   from tools.lib.deepdive_torch import least_shift
   shifts = torch.arange(25, dtype=torch.float64)
@@ -248,8 +281,9 @@ def test_the_matched_branch_reads_the_cars_speed_off_real_frames_to_about_one_pe
 
 def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_runs_it(tmp_path):
   """The averaged costs ride in the state's backward half's last units, which the GRU never
-  reads. Each mode's length is the match's, the tip's its shape; before any match (a frame
-  paired with itself), the tip's own length. The ONNX file does the same."""
+  reads. Each mode's length is the match's, the tip's its shape: its points lie on the tip's
+  path. Before any match (a frame paired with itself), the tip's own plan. The ONNX file does
+  the same."""
   from tools.lib.deepdive_torch import (
     MATCH_MEMORY,
     MOTION_SHIFTS,
@@ -260,6 +294,13 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
   )
   torch.manual_seed(0)
   net = SequencePlanningNetwork(backbone="convnet", tip_width=64, motion="matched").eval()
+  with torch.no_grad():  # a tip whose plans run ahead and bend, as a trained one's do
+    last = net.plan_head_tip[-1]
+    last.weight.mul_(0.01)
+    modes = last.bias[net.M:].view(net.M, net.num_pts, 3)
+    ahead = torch.from_numpy(20.0 * T_IDXS_F64 + 0.5).float()
+    modes[..., 0] = ahead.log()
+    modes[..., 1] = torch.asinh(ahead ** 2 / 800.0 * torch.linspace(-1, 1, net.M)[:, None])
   plain = SequencePlanningNetwork(backbone="convnet", tip_width=64).eval()
   plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("motion_calib.")})
   rng = np.random.default_rng(4)
@@ -270,7 +311,10 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
     raw, h1 = net.raw(same, h)
     np.testing.assert_allclose(raw.numpy(), plain.raw(same, h)[0].numpy(), atol=1e-6)  # no match yet: the tip's plan
     assert torch.all(h1[1, :, -MOTION_SHIFTS:] == 0)
+    tip_out = []
+    hook = net.plan_head_tip.register_forward_hook(lambda _m, _i, out: tip_out.append(out))
     raw, h2 = net.raw(x, h1)
+    hook.remove()
     memory = h2[1, :, -MOTION_SHIFTS:].clone()
     assert torch.equal(memory, net.motion(x, torch.zeros(1, MOTION_SHIFTS))[0])  # this frame's costs, a tenth of them
     assert float(memory.std()) == pytest.approx(MATCH_MEMORY, rel=0.1)  # normalised over the shifts
@@ -284,6 +328,18 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
   traj = raw[0, net.M:].reshape(net.M, net.num_pts, 3)
   mean_log_x = (traj[:, :, 0] * net.shape_weights).sum(1)
   assert torch.allclose(mean_log_x, mean_log_x[0].expand(net.M), atol=1e-5)  # every mode's length is the match's
+  # each point lies on the tip's own path, read at the point's distance (the controller reads a path by distance)
+  tip = tip_out[0][0, net.M:].reshape(net.M, net.num_pts, 3).double()
+  x_tip, x = tip[:, :, 0].exp().numpy(), traj[:, :, 0].double().exp().numpy()
+  checked = 0
+  for m in range(net.M):
+    if np.all(np.diff(x_tip[m]) > 0):
+      inside = (x[m] >= x_tip[m, 0]) & (x[m] <= x_tip[m, -1])
+      for k, to_metres in ((1, np.sinh), (2, lambda v: v)):
+        want = np.interp(x[m, inside], x_tip[m], to_metres(tip[m, :, k].numpy()))
+        np.testing.assert_allclose(to_metres(traj[m, inside, k].double().numpy()), want, rtol=1e-4, atol=1e-5)
+      checked += int(inside.sum())
+  assert checked > net.num_pts
   state = {"net." + k: v for k, v in net.state_dict().items()}
   assert architecture(state)["motion"] == "matched"
   ckpt, onnx_path = tmp_path / "epoch_0.pth", tmp_path / "dd.onnx"

@@ -73,6 +73,8 @@ MATCH_MIN_M = 0.05       # the least road moved a frame it reports (1 m/s): a ca
 MATCH_SAME = 1e-3        # a patch point this close in both frames (normalised; one luma level is ~0.02) was copied
 MATCH_MIN_SHARE = 0.01   # a frame whose patch has fewer points that moved than this share tells nothing
 CAMERA_FPS = 20.0        # the road camera's frame rate: the two frames are 50 ms apart
+MIN_STEP_M = 0.01        # the least a plan's segment counts as, read along its distances
+END_CHORD = 4            # beyond a plan's last point, it goes on along the chord of its last 4 segments
 SHAPE_FROM_S = 1.0       # a mode's shape is its log distances less their mean over the points from here on
 
 
@@ -130,6 +132,37 @@ def least_shift(costs: torch.Tensor) -> torch.Tensor:
   a, b, c = (costs.gather(1, k + d)[:, 0] for d in (-1, 0, 1))
   slope = (torch.maximum(a, c) - b).clamp(min=1e-6)
   return k[:, 0].to(costs.dtype) + (0.5 * (a - c) / slope).clamp(-1.0, 1.0)
+
+
+def sinh(v: torch.Tensor) -> torch.Tensor:
+  """torch.sinh in operators the ONNX export has (it has no Sinh)."""
+  return 0.5 * (v.exp() - (-v).exp())
+
+
+def asinh(v: torch.Tensor) -> torch.Tensor:
+  """torch.asinh in operators the ONNX export has, exact for either sign."""
+  a = v.abs()
+  return v.sign() * (a + (a * a + 1).sqrt()).log()
+
+
+def along_path(x_new: torch.Tensor, x_old: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+  """values (..., n) given at distances x_old (..., n), read at x_new (..., n): linear between
+  the two points either side, before the first along the first segment, and beyond the last
+  along the chord of the last END_CHORD segments. A tip's plan can step back (near the car,
+  and between far points): each distance counts as the furthest up to it, and a segment as
+  at least MIN_STEP_M long, so no reading runs off to infinity."""
+  n = x_old.shape[-1]
+  up_to = torch.ones(n, n, dtype=x_old.dtype, device=x_old.device).tril()  # [i, j]: 1 where j <= i
+  x_old = (x_old[..., None, :] * up_to).amax(-1)  # the running furthest (distances are positive)
+  below = (x_old[..., None, :] <= x_new[..., :, None]).sum(-1) - 1  # (..., n): the point at or below each
+  lo = below.clamp(0, n - 2)
+  x0, x1 = x_old.gather(-1, lo), x_old.gather(-1, lo + 1)
+  v0, v1 = values.gather(-1, lo), values.gather(-1, lo + 1)
+  inside = v0 + (x_new - x0) / (x1 - x0).clamp(min=MIN_STEP_M) * (v1 - v0)
+  end_slope = (values[..., -1:] - values[..., -1 - END_CHORD:-END_CHORD]) / \
+    (x_old[..., -1:] - x_old[..., -1 - END_CHORD:-END_CHORD]).clamp(min=MIN_STEP_M)
+  beyond = values[..., -1:] + (x_new - x_old[..., -1:]) * end_slope
+  return torch.where(x_new > x_old[..., -1:], beyond, inside)
 
 
 class MotionBranch(nn.Module):
@@ -297,8 +330,13 @@ class SequencePlanningNetwork(nn.Module):
     log_x = traj[..., 0]
     length = self.log_reach + moved + self.motion_calib(moved)  # (B, 1): each mode's mean log distance
     matched = log_x - (log_x * self.shape_weights).sum(2, keepdim=True) + length[:, :, None]
-    log_x = known[:, :, None] * matched + (1 - known[:, :, None]) * log_x  # before any match: the tip's own length
-    traj = torch.cat((log_x[..., None], traj[..., 1:]), 3)
+    # the path's shape is the tip's, in space: each point's offset and height are the tip's
+    # path's where the point now lies along it (the controller reads the path by distance)
+    x_tip, x_new = log_x.exp(), matched.exp()
+    y = asinh(along_path(x_new, x_tip, sinh(traj[..., 1])))
+    z = along_path(x_new, x_tip, traj[..., 2])
+    known = known[:, :, None, None]
+    traj = known * torch.stack((matched, y, z), 3) + (1 - known) * traj  # before any match: the tip's own plan
     return torch.cat((cls, traj.flatten(1)), 1), hidden
 
   def forward(self, x: torch.Tensor, hidden: torch.Tensor):
