@@ -140,25 +140,27 @@ def test_a_model_train_cannot_start_from_gets_one_line(drives: Path, tmp_path, b
 
 
 def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does():
-  """The shipped file has the learned motion branch (its card): a network with it computes what
+  """The shipped file has the matched motion branch (its card): a network with it computes what
   the file does, and one without a branch refuses the file in one line."""
   from tools.lib.deepdive_torch import MOTION_PREFIXES, SequencePlanningNetwork
   from tools.train.from_onnx import InitError, file_motion, start_from
   model = Path(__file__).parent.parent / "tools" / "data" / "models" / "deepdive-synthetic.onnx"
-  assert file_motion(model) == "learned"
-  net = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion="learned")
+  assert file_motion(model) == "matched"
+  net = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion="matched")
   imgs = torch.from_numpy(np.random.default_rng(5).standard_normal((8, 6, 128, 256)).astype(np.float32))
   assert start_from(net, model, imgs) < 1e-5
   bn = net.backbone.stages[0][1]
   assert torch.all(bn.running_var > 0) and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
+  assert float(net.motion_calib.weight.abs().sum() + net.motion_calib.bias.abs().sum()) > 0.0  # trained, not as it starts
   with pytest.raises(InitError, match="give --motion"):
     start_from(SequencePlanningNetwork(backbone="convnet", tip_width=512), model, imgs[:1])
   # a network with the other kind of branch starts from it through a twin of the file's kind
-  matched = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion="matched")
-  assert start_from(matched, model, imgs) < 1e-5
+  learned = SequencePlanningNetwork(backbone="convnet", tip_width=512, motion="learned")
+  assert start_from(learned, model, imgs) < 1e-5
   kept = {k: v for k, v in net.state_dict().items() if not k.startswith(MOTION_PREFIXES)}
-  assert all(torch.equal(matched.state_dict()[k], v) for k, v in kept.items())
-  assert float(matched.motion_calib.weight.abs().sum() + matched.motion_calib.bias.abs().sum()) == 0.0  # as it starts
+  assert all(torch.equal(learned.state_dict()[k], v) for k, v in kept.items())
+  assert all(float(layer.weight.abs().sum() + layer.bias.abs().sum()) == 0.0  # as they start
+             for layer in (learned.motion_in, learned.motion_scale))
 
 
 def test_the_motion_branch_matches_the_two_frames_where_the_road_moved_at_the_cars_speed(drives: Path):
