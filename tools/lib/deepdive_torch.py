@@ -17,7 +17,9 @@ patch, so the plan can follow the car's speed. Two kinds, the I/O contract the s
 - "matched" (`MatchedMotion`): the costs themselves are averaged over frames in the GRU state's
   last MOTION_SHIFTS units, and the speed is where their average is least, between two shifts.
   Each mode's length along the road is that speed's; the tip gives only its shape (each mode's
-  log distances less their mean beyond 1 s), so no guess from the pictures reaches it."""
+  log distances less their mean beyond 1 s), so no guess from the pictures reaches it. Each
+  point's offset and height are read off the tip's own path at the point's new distance
+  (`along_path`): the path bends as the tip saw the road, whatever speed the tip assumed."""
 from __future__ import annotations
 
 import warnings
@@ -93,11 +95,17 @@ def ground_grid(width: int = 256, height: int = 128) -> tuple[torch.Tensor, torc
           torch.tensor(inside.reshape(len(ahead), MOTION_COLS), dtype=torch.float32))
 
 
+def compared_points(inside: torch.Tensor) -> torch.Tensor:
+  """(shifts, n, cols): 1 where the points compared at each shift are both inside the frame."""
+  n = inside.shape[0] - MOTION_SHIFTS + 1
+  return torch.stack([inside[s:s + n] * inside[:n] for s in range(MOTION_SHIFTS)])
+
+
 def shift_weights(inside: torch.Tensor) -> torch.Tensor:
   """(shifts, n, cols): at each shift, the points compared, both inside the frame, weighed to a
   sum of 1 per strip."""
-  n = inside.shape[0] - MOTION_SHIFTS + 1
-  w = torch.stack([inside[s:s + n] * inside[:n] for s in range(MOTION_SHIFTS)])
+  w = compared_points(inside)
+  n = w.shape[1]
   per_strip = w.reshape(MOTION_SHIFTS, n, MOTION_STRIPS, -1).sum(dim=(1, 3), keepdim=True)
   return (w.reshape(MOTION_SHIFTS, n, MOTION_STRIPS, -1) / per_strip.clamp(min=1)).reshape(w.shape)
 
@@ -203,9 +211,8 @@ class MatchedMotion(nn.Module):
     super().__init__()
     grid, inside = ground_grid()
     self.register_buffer("grid", grid, persistent=False)
-    n = inside.shape[0] - MOTION_SHIFTS + 1
-    both = torch.stack([inside[s:s + n] * inside[:n] for s in range(MOTION_SHIFTS)])  # (shifts, n, cols)
-    self.register_buffer("weights", both * row_resolution(grid)[:n, None] ** 2, persistent=False)
+    both = compared_points(inside)  # (shifts, n, cols)
+    self.register_buffer("weights", both * row_resolution(grid)[:both.shape[1], None] ** 2, persistent=False)
 
   def forward(self, x: torch.Tensor, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(the averaged costs to keep (B, shifts), the log metres moved (B, 1), 1 where they say

@@ -68,7 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                  help="add a motion branch: how far the road moved between the two frames, so the plan follows the car's "
                       "speed (same I/O contract; a run from a file without it starts it fresh). learned (the default): an "
                       "MLP on the match's costs sets a scale; matched: the speed where the costs averaged over frames are "
-                      "least sets each mode's length (tools/lib/deepdive_torch.py)")
+                      "least sets each mode's length, its offsets read along the tip's path (tools/lib/deepdive_torch.py)")
   p.add_argument("--motion-lr", type=non_negative_float, default=DEFAULTS["motion_lr"], metavar="LR",
                  help="the motion branch's learning rate (default: --lr); a fine-tune's new branch learns faster than the rest")
   p.add_argument("--tip-width", type=int, default=DEFAULTS["tip_width"], help="the MLP's hidden width (the repo's 4096)")

@@ -196,7 +196,7 @@ def file_motion(path: Path) -> str:
   """The motion branch a file holds, by its tensors' names ("": none)."""
   import onnx
   try:
-    names = {t.name.removeprefix(NAMED_PREFIX) for t in onnx.load(str(path)).graph.initializer}
+    names = {name.removeprefix(NAMED_PREFIX) for name in initializers(onnx.load(str(path)).graph)}
   except Exception as e:  # onnx raises DecodeError, OSError and others for a file that is not a model
     raise InitError(f"not an ONNX file ({e})") from None
   return architecture(dict.fromkeys(names)).get("motion", "")
