@@ -128,6 +128,20 @@ def test_synth_drive_reads_back_with_lane_markings_where_the_camera_puts_them(sy
       assert sum(v > 160 for v in vals) >= 5 and sum(v < 130 for v in vals) >= 5
 
 
+def test_synth_drive_labels_the_flat_road_its_level_camera_shows(synth_drive_10s):
+  """The video is a flat road seen by a level camera, so the labels are too: the source's hills
+  and the device's pitch are laid flat, and each frame's step along the road is kept."""
+  from tools.synth_drive import DEFAULT_DRIVE
+  src, seg = Segment(DEFAULT_DRIVE), Segment(synth_drive_10s)
+  assert abs(src.ground_truth(0)[0][-1, 2]) > 1.0  # the real drive climbs, seen from a pitched device
+  for i in (0, 100, 200):
+    np.testing.assert_allclose(seg.path_in_frame(i)[:, 2], 0.0, atol=1e-6)
+  n = seg.num_pose_frames
+  steps = np.linalg.norm(np.diff(seg.positions, axis=0), axis=1)
+  np.testing.assert_allclose(steps, np.linalg.norm(np.diff(src.positions[:n], axis=0), axis=1), rtol=3e-3)
+  np.testing.assert_allclose(np.linalg.norm(seg.velocities, axis=1), np.linalg.norm(src.velocities[:n], axis=1), rtol=3e-3)
+
+
 def test_truncated_video_decodes_what_is_there(tmp_path, synth_drive_10s):
   seg = tmp_path / "trunc"
   shutil.copytree(synth_drive_10s, seg)

@@ -16,9 +16,10 @@ torch = pytest.importorskip("torch")
 
 from common.comma2k19 import Segment, paper_future_trajectory, rot_from_quat  # noqa: E402
 from common.constants import T_IDXS_F64  # noqa: E402
+from common.poses import quat_from_rot  # noqa: E402
 from runtime.lib.camera import camera_frame_from_model_frame  # noqa: E402
 from runtime.lib.preprocess import DeepdiveInput  # noqa: E402
-from tools.sim.drives import DriveSpec, drive_poses, quat_from_rot  # noqa: E402
+from tools.sim.drives import DriveSpec, drive_poses  # noqa: E402
 from tools.sim.road import straight  # noqa: E402
 from tools.train.data import Window, batches, labels_of, load_drives, step_inputs, windows  # noqa: E402
 from tools.train.loss import MTPLoss  # noqa: E402

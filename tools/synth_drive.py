@@ -14,12 +14,14 @@ import cv2
 import numpy as np
 
 from common.comma2k19 import DriveError, Segment
+from common.poses import levelled
 from common.video import HevcWriter
 from runtime.lib.camera import FULL_H, FULL_W
 from tools.lib.synth import RoadRenderer, path_ahead
 
 DEFAULT_DRIVE = Path(__file__).resolve().parent / "data" / "default_drive"
-POSE_FILES = ("frame_times", "frame_positions", "frame_orientations", "frame_velocities", "frame_gps_times")
+KEPT_POSE_FILES = ("frame_times", "frame_gps_times")
+FLAT_POSE_FILES = ("frame_positions", "frame_orientations", "frame_velocities")  # written laid flat
 CAN_DIRS = ("raw_can", "speed", "steering_angle", "wheel_speed", "radar")
 
 
@@ -47,16 +49,23 @@ def _save(path: Path, arr: np.ndarray) -> None:
 
 
 def trim_segment(src: Path, out: Path, seconds: float | None) -> Segment:
-  """Copy poses and CAN of `src` into `out`, keeping the first `seconds` of frames."""
+  """Copy poses and CAN of `src` into `out`, keeping the first `seconds` of frames. The poses
+  are laid flat (`levelled`): the video shows a flat road from a level camera, so its labels
+  have no hills and no pitch either."""
   seg = Segment(src)
   t0 = seg.frame_times[0]
   n = seg.num_pose_frames if seconds is None else int(np.searchsorted(seg.frame_times, t0 + seconds - 1e-6))
   if n < 2:
     raise DriveError(f"{src}: fewer than 2 frames in the first {seconds} s")
-  for name in POSE_FILES:
+  for name in KEPT_POSE_FILES:
     p = src / "global_pose" / name
     if p.exists():
       _save(out / "global_pose" / name, np.load(p)[:n])
+  logged = (src / "global_pose/frame_velocities").exists()
+  velocities = seg.velocities[:n] if logged else np.gradient(seg.positions[:n], seg.frame_times[:n], axis=0)
+  flat = levelled(seg.positions[:n], seg.orientations[:n], velocities)
+  for name, arr in zip(FLAT_POSE_FILES, flat, strict=True):
+    _save(out / "global_pose" / name, arr)
   copy_can(src, out, seg.frame_times[n - 1] + 0.05)
   return Segment(out)
 

@@ -14,8 +14,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from runtime import graph
 from runtime.graph import Ports
 from runtime.lib.frame_schedule import SCHEDULES
@@ -65,20 +63,11 @@ def make_road(args: argparse.Namespace) -> Road:
     return from_file(args.road)
   if args.from_segment is not None:
     from common.comma2k19 import Segment
+    from common.poses import local_plane
     pos = Segment(args.from_segment).positions
     east, north = local_plane(pos)
     return from_points(east, north)
   return curvy(length, args.min_radius, args.seed) if args.curvy else straight(length)
-
-
-def local_plane(ecef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """ECEF positions (N, 3) as east / north metres from the first (a flat road)."""
-  x, y, z = ecef[0]
-  lon, lat = np.arctan2(y, x), np.arctan2(z, np.hypot(x, y))
-  d = ecef - ecef[0]
-  east = -np.sin(lon) * d[:, 0] + np.cos(lon) * d[:, 1]
-  north = -np.sin(lat) * np.cos(lon) * d[:, 0] - np.sin(lat) * np.sin(lon) * d[:, 1] + np.cos(lat) * d[:, 2]
-  return east, north
 
 
 def simulator(config: Path, realtime: bool) -> ProcessConfig:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from common.comma2k19 import Segment
+from common.poses import flat_poses
 from common.video import HevcWriter
 from runtime.lib.camera import FULL_H, FULL_W
 from tools.lib.synth import Look
@@ -84,29 +85,6 @@ class DriveSpec:
     road = curvy(length, self.min_radius, self.seed) if self.min_radius > 0 else straight(length)
     road.lane_width = look.lane_width
     return road
-
-
-def quat_from_rot(r: np.ndarray) -> np.ndarray:
-  """(N, 4) w, x, y, z of rotation matrices (N, 3, 3): the inverse of comma2k19.rot_from_quat."""
-  r = np.asarray(r, np.float64)
-  w = np.sqrt(np.maximum(0.0, 1.0 + r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2])) / 2
-  x = np.sqrt(np.maximum(0.0, 1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2])) / 2
-  y = np.sqrt(np.maximum(0.0, 1.0 - r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2])) / 2
-  z = np.sqrt(np.maximum(0.0, 1.0 - r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2])) / 2
-  x = np.copysign(x, r[:, 2, 1] - r[:, 1, 2])
-  y = np.copysign(y, r[:, 0, 2] - r[:, 2, 0])
-  z = np.copysign(z, r[:, 1, 0] - r[:, 0, 1])
-  return np.stack([w, x, y, z], axis=1)
-
-
-def enu_basis(ecef0: np.ndarray) -> np.ndarray:
-  """Columns east, north, up at an ECEF point (geocentric latitude, as tools/sim/cli's local plane)."""
-  x, y, z = ecef0
-  lon, lat = np.arctan2(y, x), np.arctan2(z, np.hypot(x, y))
-  east = [-np.sin(lon), np.cos(lon), 0.0]
-  north = [-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)]
-  up = [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)]
-  return np.array([east, north, up]).T
 
 
 @dataclass
@@ -244,18 +222,11 @@ def drive_poses(spec: DriveSpec, road: Road, n: int) -> Poses:
 
 
 def write_poses(out: Path, poses: Poses, times: np.ndarray, ecef0: np.ndarray) -> None:
-  basis = enu_basis(ecef0)
-  local = np.stack([poses.x, poses.y, np.zeros_like(poses.x)], axis=1)
-  positions = ecef0 + local @ basis.T
-  c, s = np.cos(poses.yaw), np.sin(poses.yaw)
-  zero = np.zeros_like(c)
-  # device axes in east/north/up: forward along the yaw, right, down
-  device = np.stack([np.stack([c, s, zero], 1), np.stack([s, -c, zero], 1), np.stack([zero, zero, zero - 1], 1)], axis=2)
-  ecef_from_device = np.einsum("ij,njk->nik", basis, device)
+  positions, orientations = flat_poses(poses.x, poses.y, poses.yaw, ecef0)
   velocities = np.gradient(positions, times, axis=0)
   pose_dir = out / "global_pose"
   pose_dir.mkdir(parents=True, exist_ok=True)
-  for name, arr in (("frame_times", times), ("frame_positions", positions), ("frame_orientations", quat_from_rot(ecef_from_device)),
+  for name, arr in (("frame_times", times), ("frame_positions", positions), ("frame_orientations", orientations),
                     ("frame_velocities", velocities)):
     with open(pose_dir / name, "wb") as f:
       np.save(f, arr)
