@@ -282,11 +282,41 @@ def test_the_matched_branch_reads_the_cars_speed_off_real_frames_to_about_one_pe
     assert abs(np.median(speeds[5:]) / 25.0 - 1) < 0.035, speeds
 
 
+def test_the_match_calibration_is_a_least_absolute_line_that_failed_frames_do_not_pull():
+  from tools.train.calibrate import least_absolute_line
+  rng = np.random.default_rng(3)
+  x = rng.uniform(-0.7, 0.5, 400)
+  y = 0.01 - 0.006 * x + rng.normal(0.0, 0.002, 400)
+  y[:60] -= 0.2  # frames whose match failed, far short
+  slope, intercept = least_absolute_line(x, y)
+  assert intercept == pytest.approx(0.01, abs=1e-3) and slope == pytest.approx(-0.006, abs=3e-3)
+  assert abs(np.polyfit(x, y, 1)[1] - 0.01) > 0.02  # least squares is pulled by them
+
+
+def test_training_the_matched_kind_fits_its_calibration_to_the_poses_and_holds_it(drives: Path, tmp_path):
+  """Real frames at 25 m/s: the fitted line leaves the match's median error against the poses
+  at nothing, and the optimiser steps leave the line as fitted."""
+  from tools.lib.deepdive_torch import load_network
+  from tools.train.calibrate import match_errors
+  names = [str(d) for d in sorted(d for d in drives.iterdir() if d.is_dir())]
+  out = tmp_path / "matched"
+  p = dualpilot("train", *names, "--val", *names, "--out", str(out), "--epochs", "1", "--max-steps", "3", "--motion", "matched",
+                *SMALL)
+  assert p.returncode == 0, p.stderr
+  fitted = json.loads((out / "train.json").read_text())["match_calibration"]
+  assert fitted["frames"] == 2 * 120  # 1.5-7.5 s of each drive
+  net = load_network(out / "epoch_0.pth")
+  assert float(net.motion_calib.weight) == pytest.approx(fitted["slope"], abs=1e-7)
+  assert float(net.motion_calib.bias) == pytest.approx(fitted["intercept"], abs=1e-7)
+  said, off = match_errors(net, load_drives([Path(n) for n in names], "exact"))
+  calibrated = said + net.motion_calib(torch.from_numpy(said[:, None]).float()).detach().numpy()[:, 0]
+  assert abs(np.median(said + off - calibrated)) < 1e-3 < abs(np.median(off))
+
+
 def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_runs_it(tmp_path):
   """The averaged costs ride in the state's backward half's last units, which the GRU never
-  reads. Each mode's length is the match's, the tip's its shape: its points lie on the tip's
-  path. Before any match (a frame paired with itself), the tip's own plan. The ONNX file does
-  the same."""
+  reads. Every mode goes on at the matched speed, and its points lie on the tip's path. Before
+  any match (a frame paired with itself), the tip's own plan. The ONNX file does the same."""
   from tools.lib.deepdive_torch import (
     MATCH_MEMORY,
     MOTION_SHIFTS,
@@ -329,8 +359,9 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
     _, h4 = net.raw(same, poisoned)
     np.testing.assert_allclose(h4[:, :, :-MOTION_SHIFTS].numpy(), h3[:, :, :-MOTION_SHIFTS].numpy(), atol=1e-6)
   traj = raw[0, net.M:].reshape(net.M, net.num_pts, 3)
-  mean_log_x = (traj[:, :, 0] * net.shape_weights).sum(1)
-  assert torch.allclose(mean_log_x, mean_log_x[0].expand(net.M), atol=1e-5)  # every mode's length is the match's
+  # every mode goes on at one speed: each point's distance over its time is the same
+  speeds = traj[:, 1:, 0].double().exp().numpy() / T_IDXS_F64[1:net.num_pts]
+  np.testing.assert_allclose(speeds, speeds[0, 0], rtol=1e-4)
   # each point lies on the tip's own path, read at the point's distance (the controller reads a path by distance)
   tip = tip_out[0][0, net.M:].reshape(net.M, net.num_pts, 3).double()
   x_tip, x = tip[:, :, 0].exp().numpy(), traj[:, :, 0].double().exp().numpy()

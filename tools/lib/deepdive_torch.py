@@ -16,10 +16,11 @@ patch, so the plan can follow the car's speed. Two kinds, the I/O contract the s
   frame's estimate is a few per cent off; the tip also guesses the speed from the pictures.
 - "matched" (`MatchedMotion`): the costs themselves are averaged over frames in the GRU state's
   last MOTION_SHIFTS units, and the speed is where their average is least, between two shifts.
-  Each mode's length along the road is that speed's; the tip gives only its shape (each mode's
-  log distances less their mean beyond 1 s), so no guess from the pictures reaches it. Each
-  point's offset and height are read off the tip's own path at the point's new distance
-  (`along_path`): the path bends as the tip saw the road, whatever speed the tip assumed."""
+  Every mode goes on at that speed for the whole 10 s: a point t seconds ahead lies speed * t
+  along the road. No guess from the pictures reaches the distances: a picture shows where the
+  road goes, not how the driver will speed up or slow down. Each point's offset and height are
+  read off the tip's own path at the point's distance (`along_path`): the path bends as the tip
+  saw the road, whatever speed the tip assumed."""
 from __future__ import annotations
 
 import warnings
@@ -77,7 +78,7 @@ MATCH_MIN_SHARE = 0.01   # a frame whose patch has fewer points that moved than 
 CAMERA_FPS = 20.0        # the road camera's frame rate: the two frames are 50 ms apart
 MIN_STEP_M = 0.01        # the least a plan's segment counts as, read along its distances
 END_CHORD = 4            # beyond a plan's last point, it goes on along the chord of its last 4 segments
-SHAPE_FROM_S = 1.0       # a mode's shape is its log distances less their mean over the points from here on
+FIRST_T_S = 1e-3         # the plan's first point is at t = 0: its distance is read 1 ms on, so its log is finite
 
 
 def ground_grid(width: int = 256, height: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
@@ -259,12 +260,6 @@ def motion_kind(motion: bool | str) -> str:
   return kind
 
 
-def shape_weights(num_pts: int = NUM_PTS) -> torch.Tensor:
-  """(num_pts,) the weights of a mode's mean log distance: the points from SHAPE_FROM_S on alike."""
-  w = torch.tensor((T_IDXS >= SHAPE_FROM_S).astype(np.float32))[:num_pts]
-  return w / w.sum()
-
-
 class SequencePlanningNetwork(nn.Module):
   def __init__(self, m: int = M, num_pts: int = NUM_PTS, backbone: str = "efficientnet-b2", tip_width: int = TIP_WIDTH,
                widths: tuple[int, ...] = CONVNET_WIDTHS, motion: bool | str = False):
@@ -289,13 +284,13 @@ class SequencePlanningNetwork(nn.Module):
       along = torch.zeros(m * (num_pts * 3 + 1))
       along[m::3] = 1.0  # every mode's x: the raw output's log distance ahead
       self.register_buffer("along", along, persistent=False)
-    elif self.motion_kind == "matched":  # the plan's length along the road from the match, its shape from the tip
+    elif self.motion_kind == "matched":  # the plan goes on at the matched speed, along the tip's path
       self.motion = MatchedMotion()
-      self.motion_calib = zero_linear(1, 1)  # what the match's log distance is off by, as a function of it
-      self.register_buffer("shape_weights", shape_weights(num_pts), persistent=False)
-      # a mode at a steady speed of 1 m a frame: its log distances' mean beyond SHAPE_FROM_S
-      t = T_IDXS[:num_pts].astype(np.float64)
-      self.log_reach = float(np.log(CAMERA_FPS * t[t >= SHAPE_FROM_S]).mean())
+      # what the match's log distance is off by, as a line in it: fitted by train (tools/train/calibrate.py)
+      self.motion_calib = zero_linear(1, 1)
+      # log of how many frames' travel each point lies ahead at a steady speed
+      frames = CAMERA_FPS * np.maximum(T_IDXS[:num_pts].astype(np.float64), FIRST_T_S)
+      self.register_buffer("log_frames", torch.tensor(np.log(frames), dtype=torch.float32), persistent=False)
     self.gru = nn.GRU(input_size=1024, hidden_size=512, bidirectional=True, batch_first=True)
     self.plan_head_tip = nn.Sequential(
       nn.Flatten(),
@@ -335,8 +330,8 @@ class SequencePlanningNetwork(nn.Module):
     tip = self.plan_head_tip(out)
     cls, traj = tip[:, :self.M], tip[:, self.M:].reshape(-1, self.M, self.num_pts, 3)
     log_x = traj[..., 0]
-    length = self.log_reach + moved + self.motion_calib(moved)  # (B, 1): each mode's mean log distance
-    matched = log_x - (log_x * self.shape_weights).sum(2, keepdim=True) + length[:, :, None]
+    per_frame = moved + self.motion_calib(moved)  # (B, 1): log metres a frame
+    matched = (self.log_frames + per_frame)[:, None, :].expand_as(log_x)  # every mode at that speed
     # the path's shape is the tip's, in space: each point's offset and height are the tip's
     # path's where the point now lies along it (the controller reads the path by distance)
     x_tip, x_new = log_x.exp(), matched.exp()

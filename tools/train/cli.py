@@ -67,10 +67,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--motion", nargs="?", const="learned", default="", choices=MOTION_KINDS,
                  help="add a motion branch: how far the road moved between the two frames, so the plan follows the car's "
                       "speed (same I/O contract; a run from a file without it starts it fresh). learned (the default): an "
-                      "MLP on the match's costs sets a scale; matched: the speed where the costs averaged over frames are "
-                      "least sets each mode's length, its offsets read along the tip's path (tools/lib/deepdive_torch.py)")
+                      "MLP on the match's costs sets a scale; matched: every mode goes on at the speed where the costs averaged over "
+                      "frames are least, its offsets read along the tip's path (tools/lib/deepdive_torch.py)")
   p.add_argument("--motion-lr", type=non_negative_float, default=DEFAULTS["motion_lr"], metavar="LR",
-                 help="the motion branch's learning rate (default: --lr); a fine-tune's new branch learns faster than the rest")
+                 help="the learned motion branch's learning rate (default: --lr); a fine-tune's new branch learns faster "
+                      "than the rest. The matched kind's calibration is fitted to the drives' poses, not learned")
   p.add_argument("--tip-width", type=int, default=DEFAULTS["tip_width"], help="the MLP's hidden width (the repo's 4096)")
   p.add_argument("--init-bias", choices=INIT_BIAS, default=DEFAULTS["init_bias"],
                  help="labels: the plan's output bias starts at the training labels' mean, one fan of headings over the "

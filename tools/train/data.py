@@ -179,14 +179,21 @@ def batches(wins: list[Window], batch_size: int, rng: np.random.Generator) -> li
   return [out[i] for i in rng.permutation(len(out))]
 
 
+def frame_pair(drive: Drive, i: int, out: np.ndarray | None = None) -> np.ndarray:
+  """The network's input (6, 128, 256) at frame i: the frame before (frame 0 twice), then frame i."""
+  out = np.empty((6, 128, 256), np.float32) if out is None else out
+  out[:3] = deepdive_normalize(drive.pixels[max(i - 1, 0)])
+  out[3:] = deepdive_normalize(drive.pixels[i])
+  return out
+
+
 def step_inputs(drives: list[Drive], batch: list[Window], t: int) -> tuple[np.ndarray, np.ndarray]:
   """The batch's inputs (B, 6, 128, 256) and labels (B, 33, 3) at step t of its windows."""
   imgs = np.empty((len(batch), 6, 128, 256), np.float32)
   labels = np.empty((len(batch), 33, 3), np.float32)
   for b, w in enumerate(batch):
     drive, i = drives[w.drive], w.start + t
-    imgs[b, :3] = deepdive_normalize(drive.pixels[max(i - 1, 0)])
-    imgs[b, 3:] = deepdive_normalize(drive.pixels[i])
+    frame_pair(drive, i, imgs[b])
     labels[b] = drive.labels[i]
     if w.flip:  # the model frame is symmetric about its centre column (cx 256 of 512), as the road
       imgs[b] = imgs[b, :, :, ::-1]

@@ -21,6 +21,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from common.constants import T_IDXS_F64
 from tools.lib.deepdive_torch import MOTION_PREFIXES, SequencePlanningNetwork
 from tools.lib.metrics import imitation, imitation_paper, straight_ahead
+from tools.train.calibrate import calibrate_match
 from tools.train.config import Config
 from tools.train.data import Drive, Window, batches, step_inputs, windows
 from tools.train.from_onnx import start_from
@@ -157,6 +158,8 @@ class Trainer:
       start_from(self.net, Path(cfg.init_from), torch.from_numpy(spread_frames(train, CALIBRATION_FRAMES)))
     elif cfg.init_bias == "labels":
       init_plan_bias(self.net, train)  # every rank the same: the labels are
+    # the matched kind's calibration is fitted to the drives' poses, not learned (every rank the same)
+    self.calibration = calibrate_match(self.net, train) if self.net.motion_kind == "matched" else None
     self.net.to(self.device)
     self.model: nn.Module = Chunk(self.net, cfg)
     if ddp:  # as main.py: gradients all-reduced, BatchNorm buffers each rank's own (SyncBatchNorm needs CUDA)

@@ -31,7 +31,7 @@ def summary(job: dict, trainer: Trainer) -> dict:
           "device": str(trainer.device), "torch": torch.__version__, "epochs_done": trainer.epoch, "steps": trainer.steps,
           "wall_s": trainer.wall_s, "best_epoch": best["epoch"] if best else None,
           "best_checkpoint": f"epoch_{best['epoch'] - 1}.pth" if best else None, "untrained_val": trainer.untrained,
-          "history": trainer.history}
+          "match_calibration": trainer.calibration, "history": trainer.history}
 
 
 def train(rank: int, job: dict) -> None:
@@ -47,6 +47,10 @@ def train(rank: int, job: dict) -> None:
   trainer = Trainer(cfg, train_drives, val_drives, out, rank=rank, world=world, ddp=world > 1, quiet=job["quiet"])
   if job["resume"]:
     trainer.restore(out / RESUME_FILE)
+  c = trainer.calibration
+  if rank == 0 and not job["quiet"] and c and c["frames"]:
+    print(f"train: the matched branch's calibration, fitted over {c['frames']} frames of the training drives and held: "
+          f"log distance {c['intercept']:+.4f} {c['slope']:+.4f} x log distance", file=sys.stderr)
   t0 = time.monotonic()
   plotted = {"epoch": None, "at": -PLOT_EVERY_S}
 
