@@ -152,7 +152,7 @@ def test_the_shipped_model_loads_into_torch_and_computes_what_its_file_does():
   assert start_from(net, model, imgs) < 1e-5
   bn = net.backbone.stages[0][1]
   assert torch.all(bn.running_var > 0) and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
-  assert float(net.motion_calib.weight.abs().sum() + net.motion_calib.bias.abs().sum()) > 0.0  # trained, not as it starts
+  assert float(net.motion_calib.weight.abs().sum() + net.motion_calib.bias.abs().sum()) > 0.0  # fitted, not as it starts
   with pytest.raises(InitError, match="give --motion"):
     start_from(SequencePlanningNetwork(backbone="convnet", tip_width=512), model, imgs[:1])
   # a network with the other kind of branch starts from it through a twin of the file's kind
