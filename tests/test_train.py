@@ -295,7 +295,7 @@ def test_the_match_calibration_is_a_least_absolute_line_that_failed_frames_do_no
 
 def test_training_the_matched_kind_fits_its_calibration_to_the_poses_and_holds_it(drives: Path, tmp_path):
   """Real frames at 25 m/s: the fitted line leaves the match's median error against the poses
-  at nothing, and the optimiser steps leave the line as fitted."""
+  at nothing, and the optimiser steps leave the line as fitted, a resume's too."""
   from tools.lib.deepdive_torch import load_network
   from tools.train.calibrate import match_errors
   names = [str(d) for d in sorted(d for d in drives.iterdir() if d.is_dir())]
@@ -311,6 +311,14 @@ def test_training_the_matched_kind_fits_its_calibration_to_the_poses_and_holds_i
   said, off = match_errors(net, load_drives([Path(n) for n in names], "exact"))
   calibrated = said + net.motion_calib(torch.from_numpy(said[:, None]).float()).detach().numpy()[:, 0]
   assert abs(np.median(said + off - calibrated)) < 1e-3 < abs(np.median(off))
+  # a resume goes on with the line it has: it fits none (here it would fit the one drive given)
+  p = dualpilot("train", names[0], "--val", *names, "--out", str(out), "--epochs", "2", "--max-steps", "6", "--motion", "matched",
+                "--resume", *SMALL)
+  assert p.returncode == 0, p.stderr
+  assert json.loads((out / "train.json").read_text())["match_calibration"] == fitted
+  net = load_network(out / "epoch_1.pth")
+  assert float(net.motion_calib.weight) == pytest.approx(fitted["slope"], abs=1e-7)
+  assert float(net.motion_calib.bias) == pytest.approx(fitted["intercept"], abs=1e-7)
 
 
 def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_runs_it(tmp_path):

@@ -149,17 +149,22 @@ class Chunk(nn.Module):
 
 class Trainer:
   def __init__(self, cfg: Config, train: list[Drive], val: list[Drive], out: Path, rank: int = 0, world: int = 1,
-               ddp: bool = False, quiet: bool = False):
+               ddp: bool = False, quiet: bool = False, resume_from: Path | None = None):
     self.cfg, self.train, self.val, self.out, self.rank, self.world = cfg, train, val, out, rank, world
     self.device = torch.device("cuda", rank % max(torch.cuda.device_count(), 1)) if torch.cuda.is_available() else torch.device("cpu")
     torch.manual_seed(cfg.seed)
     self.net = SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width, motion=cfg.motion)
-    if cfg.init_from:  # every rank the same: the frames measured are
+    self.calibration: dict | None = None
+    if resume_from is not None:  # the weights, the calibration among them, come from the resumed state (below)
+      if self.net.motion_kind == "matched":
+        self.net.motion_calib.requires_grad_(False)
+    elif cfg.init_from:  # every rank the same: the frames measured are
       start_from(self.net, Path(cfg.init_from), torch.from_numpy(spread_frames(train, CALIBRATION_FRAMES)))
     elif cfg.init_bias == "labels":
       init_plan_bias(self.net, train)  # every rank the same: the labels are
-    # the matched kind's calibration is fitted to the drives' poses, not learned (every rank the same)
-    self.calibration = calibrate_match(self.net, train) if self.net.motion_kind == "matched" else None
+    if resume_from is None and self.net.motion_kind == "matched":
+      # the calibration is fitted to the drives' poses, not learned (every rank the same)
+      self.calibration = calibrate_match(self.net, train)
     self.net.to(self.device)
     self.model: nn.Module = Chunk(self.net, cfg)
     if ddp:  # as main.py: gradients all-reduced, BatchNorm buffers each rank's own (SyncBatchNorm needs CUDA)
@@ -173,6 +178,8 @@ class Trainer:
     self.wall_s = 0.0
     self.quiet = quiet or rank != 0
     self.untrained: dict | None = None  # the validation before the first step
+    if resume_from is not None:
+      self.restore(resume_from)
 
   def new_ema(self) -> AveragedModel | None:
     """The weights' moving average, started at the network's weights; None without `ema`."""
@@ -190,7 +197,8 @@ class Trainer:
   def state(self) -> dict:
     return {"net": self.net.state_dict(), "opt": self.opt.state_dict(), "sched": self.sched.state_dict(), "epoch": self.epoch,
             "steps": self.steps, "history": self.history, "wall_s": self.wall_s, "config": asdict(self.cfg),
-            "untrained": self.untrained, "ema": self.ema.state_dict() if self.ema is not None else None}
+            "untrained": self.untrained, "calibration": self.calibration,
+            "ema": self.ema.state_dict() if self.ema is not None else None}
 
   def restore(self, path: Path) -> None:
     st = torch.load(str(path), map_location=self.device, weights_only=False)
@@ -205,7 +213,7 @@ class Trainer:
     if self.ema is not None and st.get("ema") is not None:
       self.ema.load_state_dict(st["ema"])
     self.epoch, self.steps, self.history, self.wall_s = st["epoch"], st["steps"], st["history"], st["wall_s"]
-    self.untrained = st.get("untrained")
+    self.untrained, self.calibration = st.get("untrained"), st.get("calibration")
 
   # --- one epoch ---
 

@@ -44,9 +44,8 @@ def train(rank: int, job: dict) -> None:
   out = Path(job["out"])
   train_drives = load_drives([Path(p) for p in job["train"]], cfg.labels)
   val_drives = load_drives([Path(p) for p in job["val"]], cfg.labels) if rank == 0 else []
-  trainer = Trainer(cfg, train_drives, val_drives, out, rank=rank, world=world, ddp=world > 1, quiet=job["quiet"])
-  if job["resume"]:
-    trainer.restore(out / RESUME_FILE)
+  trainer = Trainer(cfg, train_drives, val_drives, out, rank=rank, world=world, ddp=world > 1, quiet=job["quiet"],
+                    resume_from=out / RESUME_FILE if job["resume"] else None)
   c = trainer.calibration
   if rank == 0 and not job["quiet"] and c and c["frames"]:
     print(f"train: the matched branch's calibration, fitted over {c['frames']} frames of the training drives and held: "
