@@ -222,6 +222,34 @@ def test_the_motion_branch_keeps_its_speed_in_the_states_last_unit_and_exports_a
   assert start_from(again, onnx_path, imgs) < 1e-5
 
 
+def test_a_matched_file_starts_a_network_whose_match_is_set_otherwise(tmp_path, monkeypatch):
+  """The match has no weights: a file exported with another patch (rows twice as far apart, each
+  weighed by the square of its resolution) starts a network with today's patch. The two are
+  compared where no match reaches the plan, and then compute the same there."""
+  import onnxruntime as ort
+
+  import tools.lib.deepdive_torch as dt
+  from tools.train.from_onnx import start_from, still
+  torch.manual_seed(1)
+  with monkeypatch.context() as m:
+    m.setattr(dt, "MATCH_STEP_M", 0.1)
+    m.setattr(dt, "MATCH_SHIFTS", 25)
+    m.setattr(dt, "MATCH_ROW_POWER", 2)
+    old = dt.SequencePlanningNetwork(backbone="convnet", tip_width=64, motion="matched").eval()
+    assert old.motion.grid.shape[1] == 121
+    dt.export_onnx(old, tmp_path / "old.onnx", stand_in=False)
+  imgs = torch.from_numpy(np.random.default_rng(2).standard_normal((4, 6, 128, 256)).astype(np.float32))
+  new = dt.SequencePlanningNetwork(backbone="convnet", tip_width=64, motion="matched")
+  assert new.motion.grid.shape[1] == 241
+  assert start_from(new, tmp_path / "old.onnx", imgs) < 1e-5
+  assert all(torch.equal(new.state_dict()[k], v) for k, v in old.state_dict().items() if k.startswith(("gru.", "plan_head_tip.")))
+  sess = ort.InferenceSession(str(tmp_path / "old.onnx"), providers=["CPUExecutionProvider"])
+  x, h = still(imgs[:1]), torch.zeros((2, 1, 512))
+  theirs = sess.run(None, {sess.get_inputs()[0].name: x.numpy(), sess.get_inputs()[1].name: h.numpy()})[0]
+  with torch.no_grad():
+    np.testing.assert_allclose(new.eval().raw(x, h)[0].numpy(), theirs, atol=1e-4)
+
+
 def test_a_path_read_along_its_distances_is_np_interp_inside_and_its_end_chord_beyond():
   from tools.lib.deepdive_torch import END_CHORD, along_path, asinh, sinh
   rng = np.random.default_rng(3)
@@ -267,11 +295,11 @@ def test_the_matched_branch_reads_the_cars_speed_off_real_frames_to_about_one_pe
   """Real rendered and HEVC-coded frames at 25 m/s: the road moves 1.25 m a frame. Each frame's
   costs alone can match best unshifted between dashes; their average over frames cannot. The
   median frame's match is checked to within 3.5% of the speed here, each frame's after the
-  first five to within 5%; training learns the mean offset (`motion_calib`)."""
-  from tools.lib.deepdive_torch import MOTION_SHIFTS, MatchedMotion
+  first five to within 5%; `train` fits the mean offset (`motion_calib`)."""
+  from tools.lib.deepdive_torch import MATCH_SHIFTS, MatchedMotion
   branch = MatchedMotion()
   for drive in load_drives([d for d in sorted(drives.iterdir()) if d.is_dir()], "exact"):
-    memory, speeds = torch.zeros(1, MOTION_SHIFTS), []
+    memory, speeds = torch.zeros(1, MATCH_SHIFTS), []
     for i in range(drive.labelled):  # frame 0 is paired with itself, as a sequence's first
       imgs, _ = step_inputs([drive], [Window(0, i, 1)], 0)
       with torch.no_grad():
@@ -327,7 +355,7 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
   any match (a frame paired with itself), the tip's own plan. The ONNX file does the same."""
   from tools.lib.deepdive_torch import (
     MATCH_MEMORY,
-    MOTION_SHIFTS,
+    MATCH_SHIFTS,
     SequencePlanningNetwork,
     architecture,
     export_onnx,
@@ -351,21 +379,21 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
   with torch.no_grad():
     raw, h1 = net.raw(same, h)
     np.testing.assert_allclose(raw.numpy(), plain.raw(same, h)[0].numpy(), atol=1e-6)  # no match yet: the tip's plan
-    assert torch.all(h1[1, :, -MOTION_SHIFTS:] == 0)
+    assert torch.all(h1[1, :, -MATCH_SHIFTS:] == 0)
     tip_out = []
     hook = net.plan_head_tip.register_forward_hook(lambda _m, _i, out: tip_out.append(out))
     raw, h2 = net.raw(x, h1)
     hook.remove()
-    memory = h2[1, :, -MOTION_SHIFTS:].clone()
-    assert torch.equal(memory, net.motion(x, torch.zeros(1, MOTION_SHIFTS))[0])  # this frame's costs, a tenth of them
+    memory = h2[1, :, -MATCH_SHIFTS:].clone()
+    assert torch.equal(memory, net.motion(x, torch.zeros(1, MATCH_SHIFTS))[0])  # this frame's costs, a tenth of them
     assert float(memory.std()) == pytest.approx(MATCH_MEMORY, rel=0.1)  # normalised over the shifts
     poisoned = h2.clone()
-    poisoned[1, :, -MOTION_SHIFTS:] = 0
+    poisoned[1, :, -MATCH_SHIFTS:] = 0
     _, h3 = net.raw(same, h2)  # a frame paired with itself leaves the average as it was
-    assert torch.equal(h3[1, :, -MOTION_SHIFTS:], memory)
+    assert torch.equal(h3[1, :, -MATCH_SHIFTS:], memory)
     # the GRU never reads those units: its own state comes out the same without them
     _, h4 = net.raw(same, poisoned)
-    np.testing.assert_allclose(h4[:, :, :-MOTION_SHIFTS].numpy(), h3[:, :, :-MOTION_SHIFTS].numpy(), atol=1e-6)
+    np.testing.assert_allclose(h4[:, :, :-MATCH_SHIFTS].numpy(), h3[:, :, :-MATCH_SHIFTS].numpy(), atol=1e-6)
   traj = raw[0, net.M:].reshape(net.M, net.num_pts, 3)
   # every mode goes on at one speed: each point's distance over its time is the same
   speeds = traj[:, 1:, 0].double().exp().numpy() / T_IDXS_F64[1:net.num_pts]

@@ -15,7 +15,7 @@ patch, so the plan can follow the car's speed. Two kinds, the I/O contract the s
   learned scale along the road, a moving average kept in the GRU state's last unit. One
   frame's estimate is a few per cent off; the tip also guesses the speed from the pictures.
 - "matched" (`MatchedMotion`): the costs themselves are averaged over frames in the GRU state's
-  last MOTION_SHIFTS units, and the speed is where their average is least, between two shifts.
+  last MATCH_SHIFTS units, and the speed is where their average is least, between two shifts.
   Every mode goes on at that speed for the whole 10 s: a point t seconds ahead lies speed * t
   along the road. No guess from the pictures reaches the distances: a picture shows where the
   road goes, not how the driver will speed up or slow down. Each point's offset and height are
@@ -71,6 +71,9 @@ MOTION_STRIPS = 3        # left, middle and right thirds of the patch, each its 
 MOTION_WIDTH = 64
 MOTION_MEMORY = 0.1      # how much of the speed memory each frame renews: a time constant of 10 frames (0.5 s)
 MOTION_PREFIXES = ("motion.", "motion_in.", "motion_scale.", "motion_calib.")  # the branch's tensors in the network's state
+MATCH_STEP_M = 0.05      # the matched kind's patch row spacing: half the learned kind's, a finer match
+MATCH_SHIFTS = 49        # 0-2.4 m between two frames, as the learned kind's
+MATCH_ROW_POWER = 3      # each row weighed by its pixels per metre to this power (BENCHMARKS.md, run W)
 MATCH_MEMORY = 0.1       # the matched kind: how much of the averaged costs each frame renews (0.5 s)
 MATCH_MIN_M = 0.05       # the least road moved a frame it reports (1 m/s): a car standing still has no log distance
 MATCH_SAME = 1e-3        # a patch point this close in both frames (normalised; one luma level is ~0.02) was copied
@@ -81,11 +84,11 @@ END_CHORD = 4            # beyond a plan's last point, it goes on along the chor
 FIRST_T_S = 1e-3         # the plan's first point is at t = 0: its distance is read 1 ms on, so its log is finite
 
 
-def ground_grid(width: int = 256, height: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
+def ground_grid(step_m: float, width: int = 256, height: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
   """grid_sample coordinates (1, rows, cols, 2) of a flat-road patch ahead of the car in the
-  network's input frame, row k MOTION_AHEAD_M[0] + k * MOTION_STEP_M ahead; and (rows, cols),
-  1 where the point is inside the frame."""
-  ahead = np.arange(MOTION_AHEAD_M[0], MOTION_AHEAD_M[1] + 1e-9, MOTION_STEP_M)
+  network's input frame, row k MOTION_AHEAD_M[0] + k * step_m ahead; and (rows, cols), 1 where
+  the point is inside the frame."""
+  ahead = np.arange(MOTION_AHEAD_M[0], MOTION_AHEAD_M[1] + 1e-9, step_m)
   side = np.linspace(-MOTION_SIDE_M, MOTION_SIDE_M, MOTION_COLS)
   x, y = np.meshgrid(ahead, side, indexing="ij")
   pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, CAMERA_HEIGHT)], axis=1)
@@ -96,16 +99,16 @@ def ground_grid(width: int = 256, height: int = 128) -> tuple[torch.Tensor, torc
           torch.tensor(inside.reshape(len(ahead), MOTION_COLS), dtype=torch.float32))
 
 
-def compared_points(inside: torch.Tensor) -> torch.Tensor:
+def compared_points(inside: torch.Tensor, shifts: int) -> torch.Tensor:
   """(shifts, n, cols): 1 where the points compared at each shift are both inside the frame."""
-  n = inside.shape[0] - MOTION_SHIFTS + 1
-  return torch.stack([inside[s:s + n] * inside[:n] for s in range(MOTION_SHIFTS)])
+  n = inside.shape[0] - shifts + 1
+  return torch.stack([inside[s:s + n] * inside[:n] for s in range(shifts)])
 
 
 def shift_weights(inside: torch.Tensor) -> torch.Tensor:
   """(shifts, n, cols): at each shift, the points compared, both inside the frame, weighed to a
   sum of 1 per strip."""
-  w = compared_points(inside)
+  w = compared_points(inside, MOTION_SHIFTS)
   n = w.shape[1]
   per_strip = w.reshape(MOTION_SHIFTS, n, MOTION_STRIPS, -1).sum(dim=(1, 3), keepdim=True)
   return (w.reshape(MOTION_SHIFTS, n, MOTION_STRIPS, -1) / per_strip.clamp(min=1)).reshape(w.shape)
@@ -119,16 +122,17 @@ def ground_patches(x: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, t
   return older, newer
 
 
-def shifted_diffs(older: torch.Tensor, newer: torch.Tensor) -> torch.Tensor:
+def shifted_diffs(older: torch.Tensor, newer: torch.Tensor, shifts: int) -> torch.Tensor:
   """(B, shifts, n, cols): the newer patch's first n rows against the older one's, shifted."""
-  n = older.shape[1] - MOTION_SHIFTS + 1
-  return torch.stack([(older[:, s:s + n] - newer[:, :n]).abs() for s in range(MOTION_SHIFTS)], 1)
+  n = older.shape[1] - shifts + 1
+  return torch.stack([(older[:, s:s + n] - newer[:, :n]).abs() for s in range(shifts)], 1)
 
 
-def row_resolution(grid: torch.Tensor, height: int = 128) -> torch.Tensor:
-  """(rows,) pixels of the network's frame per metre of road along each row of the patch."""
+def row_resolution(grid: torch.Tensor, step_m: float, height: int = 128) -> torch.Tensor:
+  """(rows,) pixels of the network's frame per metre of road along each row of the patch, its
+  rows step_m apart."""
   v = (grid[0, :, grid.shape[2] // 2, 1] + 1) * height / 2
-  return torch.from_numpy(np.abs(np.gradient(v.numpy().astype(np.float64))) / MOTION_STEP_M).float()
+  return torch.from_numpy(np.abs(np.gradient(v.numpy().astype(np.float64))) / step_m).float()
 
 
 def least_shift(costs: torch.Tensor) -> torch.Tensor:
@@ -182,7 +186,7 @@ class MotionBranch(nn.Module):
 
   def __init__(self):
     super().__init__()
-    grid, inside = ground_grid()
+    grid, inside = ground_grid(MOTION_STEP_M)
     self.register_buffer("grid", grid, persistent=False)
     self.register_buffer("weights", shift_weights(inside), persistent=False)
     self.mlp = nn.Sequential(nn.Linear(MOTION_SHIFTS * MOTION_STRIPS, MOTION_WIDTH), nn.ELU(),
@@ -190,7 +194,7 @@ class MotionBranch(nn.Module):
 
   def costs(self, x: torch.Tensor) -> torch.Tensor:
     """(B, strips * shifts): each strip's costs, normalised over its shifts."""
-    diffs = shifted_diffs(*ground_patches(x, self.grid))
+    diffs = shifted_diffs(*ground_patches(x, self.grid), MOTION_SHIFTS)
     c = (diffs * self.weights).reshape(x.shape[0], MOTION_SHIFTS, diffs.shape[2], MOTION_STRIPS, -1).sum(dim=(2, 4))
     c = (c - c.mean(1, keepdim=True)) / (c.std(1, keepdim=True) + 1e-3)
     return c.transpose(1, 2).flatten(1)
@@ -201,8 +205,9 @@ class MotionBranch(nn.Module):
 
 class MatchedMotion(nn.Module):
   """The matched kind: at each shift, the mean absolute difference of the two ground patches,
-  each row weighed by the square of its pixels per metre (the far rows see the road too
-  coarsely to place it), over the points inside both frames that the two frames do not share.
+  their rows MATCH_STEP_M apart, each row weighed by the cube of its pixels per metre (the far
+  rows see the road too coarsely to place it), over the points inside both frames that the two
+  frames do not share.
   A point the same in both is one the video coder copied from the older frame: it has not
   moved with the road, and would match best unshifted. The costs (normalised) are averaged
   over frames, and the log of how far the road moved a frame is where their average is least.
@@ -210,10 +215,11 @@ class MatchedMotion(nn.Module):
 
   def __init__(self):
     super().__init__()
-    grid, inside = ground_grid()
+    grid, inside = ground_grid(MATCH_STEP_M)
     self.register_buffer("grid", grid, persistent=False)
-    both = compared_points(inside)  # (shifts, n, cols)
-    self.register_buffer("weights", both * row_resolution(grid)[:both.shape[1], None] ** 2, persistent=False)
+    both = compared_points(inside, MATCH_SHIFTS)  # (shifts, n, cols)
+    resolution = row_resolution(grid, MATCH_STEP_M)[:both.shape[1], None]
+    self.register_buffer("weights", both * resolution ** MATCH_ROW_POWER, persistent=False)
 
   def forward(self, x: torch.Tensor, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(the averaged costs to keep (B, shifts), the log metres moved (B, 1), 1 where they say
@@ -221,7 +227,7 @@ class MatchedMotion(nn.Module):
     A frame paired with itself (a sequence's first), or one the coder copied nearly whole, tells
     nothing of the speed, and leaves the average as it was."""
     older, newer = ground_patches(x, self.grid)
-    diffs = shifted_diffs(older, newer)
+    diffs = shifted_diffs(older, newer, MATCH_SHIFTS)
     moved_points = (diffs[:, 0] > MATCH_SAME).to(x.dtype)  # (B, n, cols)
     w = self.weights[None] * moved_points[:, None]
     c = (diffs * w).sum(dim=(2, 3)) / w.sum(dim=(2, 3)).clamp(min=1e-6)
@@ -229,7 +235,7 @@ class MatchedMotion(nn.Module):
     two_frames = (moved_points.mean(dim=(1, 2))[:, None] > MATCH_MIN_SHARE).to(x.dtype)
     memory = memory + MATCH_MEMORY * two_frames * (c - memory)
     known = (memory.amax(1, keepdim=True) - memory.amin(1, keepdim=True) > 1e-6).to(x.dtype)
-    moved = (least_shift(memory) * MOTION_STEP_M).clamp(min=MATCH_MIN_M)
+    moved = (least_shift(memory) * MATCH_STEP_M).clamp(min=MATCH_MIN_M)
     return memory, moved.log()[:, None], known
 
 
@@ -319,9 +325,9 @@ class SequencePlanningNetwork(nn.Module):
     return self.plan_head_tip(raw) + scale * self.along, hidden
 
   def raw_matched(self, x: torch.Tensor, raw: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The matched kind. The state's backward half's last MOTION_SHIFTS units hold the averaged
+    """The matched kind. The state's backward half's last MATCH_SHIFTS units hold the averaged
     costs: the GRU is given zeros there, and its own values there are replaced."""
-    s = MOTION_SHIFTS
+    s = MATCH_SHIFTS
     memory = hidden[1, :, -s:]
     gru_state = torch.cat((hidden[:, :, :-s], torch.zeros_like(hidden[:, :, -s:])), 2)
     out, hidden = self.gru(raw[:, None, :], gru_state)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from common.comma2k19 import Segment
-from tools.lib.deepdive_torch import CAMERA_FPS, MOTION_SHIFTS, SequencePlanningNetwork
+from tools.lib.deepdive_torch import CAMERA_FPS, MATCH_SHIFTS, SequencePlanningNetwork
 from tools.train.data import Drive, frame_pair
 
 CALIBRATION_S = (1.5, 7.5)  # each drive's frames from when the average has settled, for 6 s
@@ -24,7 +24,7 @@ def match_errors(net: SequencePlanningNetwork, drives: list[Drive]) -> tuple[np.
   with torch.no_grad():
     for drive in drives:
       steps = np.linalg.norm(np.diff(Segment(drive.path).positions, axis=0), axis=1)
-      memory = torch.zeros(1, MOTION_SHIFTS)
+      memory = torch.zeros(1, MATCH_SHIFTS)
       for i in range(min(last, len(drive.pixels), len(steps) + 1)):
         memory, moved, _ = net.motion(torch.from_numpy(frame_pair(drive, i)[None]), memory)
         if i >= max(first, 1):

@@ -202,12 +202,20 @@ def file_motion(path: Path) -> str:
   return architecture(dict.fromkeys(names)).get("motion", "")
 
 
+def still(imgs: torch.Tensor) -> torch.Tensor:
+  """Each pair (N, 6, 128, 256) made of its newer frame twice: there is no motion to match."""
+  return torch.cat((imgs[:, 3:6], imgs[:, 3:6]), 1)
+
+
 def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> float:
   """`net` set to the file's weights, its folded BatchNorms measured on `imgs` (N, 6, 128, 256);
   returns how closely it computes what the file does. A network that gains the motion branch
   is compared with the branch off: the file has none. One whose kind of branch is not the
   file's is loaded through a twin with the file's kind, which is compared; then all but the
-  branch is copied, and the new branch starts as it would."""
+  branch is copied, and the new branch starts as it would. A matched network is compared on
+  `still` frames from a drive's start: its plan is then the tip's alone, so a file whose match
+  was set otherwise (its patch, its weights) still loads. The match has no weights to load;
+  its calibration is fitted again by `train`."""
   kind = file_motion(path)
   if kind and net.motion_kind and kind != net.motion_kind:
     twin = build_network({**net.arch, "motion": kind})
@@ -218,6 +226,6 @@ def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> 
   measure_folded(net, folded, imgs)
   motion, net.motion = net.motion, (None if gained else net.motion)
   try:
-    return check_matches(net, path, imgs)
+    return check_matches(net, path, still(imgs) if net.motion_kind == "matched" else imgs)
   finally:
     net.motion = motion
