@@ -214,8 +214,8 @@ def start_from(net: SequencePlanningNetwork, path: Path, imgs: torch.Tensor) -> 
   file's is loaded through a twin with the file's kind, which is compared; then all but the
   branch is copied, and the new branch starts as it would. A matched network is compared on
   `still` frames from a drive's start: its plan is then the tip's alone, so a file whose match
-  was set otherwise (its patch, its weights) still loads. The match has no weights to load;
-  its calibration is fitted again by `train`."""
+  was set otherwise (its patch, how its rows are weighed) still loads. The match has no learned
+  weights to load; its calibration is fitted again by `train`."""
   kind = file_motion(path)
   if kind and net.motion_kind and kind != net.motion_kind:
     twin = build_network({**net.arch, "motion": kind})

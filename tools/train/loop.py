@@ -155,16 +155,17 @@ class Trainer:
     torch.manual_seed(cfg.seed)
     self.net = SequencePlanningNetwork(backbone=cfg.backbone, tip_width=cfg.tip_width, motion=cfg.motion)
     self.calibration: dict | None = None
+    matched = self.net.motion_kind == "matched"
     if resume_from is not None:  # the weights, the calibration among them, come from the resumed state (below)
-      if self.net.motion_kind == "matched":
+      if matched:
         self.net.motion_calib.requires_grad_(False)
-    elif cfg.init_from:  # every rank the same: the frames measured are
-      start_from(self.net, Path(cfg.init_from), torch.from_numpy(spread_frames(train, CALIBRATION_FRAMES)))
-    elif cfg.init_bias == "labels":
-      init_plan_bias(self.net, train)  # every rank the same: the labels are
-    if resume_from is None and self.net.motion_kind == "matched":
-      # the calibration is fitted to the drives' poses, not learned (every rank the same)
-      self.calibration = calibrate_match(self.net, train)
+    else:
+      if cfg.init_from:  # every rank the same: the frames measured are
+        start_from(self.net, Path(cfg.init_from), torch.from_numpy(spread_frames(train, CALIBRATION_FRAMES)))
+      elif cfg.init_bias == "labels":
+        init_plan_bias(self.net, train)  # every rank the same: the labels are
+      if matched:  # the calibration is fitted to the drives' poses, not learned (every rank the same)
+        self.calibration = calibrate_match(self.net, train)
     self.net.to(self.device)
     self.model: nn.Module = Chunk(self.net, cfg)
     if ddp:  # as main.py: gradients all-reduced, BatchNorm buffers each rank's own (SyncBatchNorm needs CUDA)
