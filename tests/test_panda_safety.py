@@ -294,3 +294,22 @@ def test_a_batch_of_frames_gets_the_verdicts_and_state_of_one_frame_at_a_time(tm
     p.heartbeat(True)
     p.tick_1hz()
   assert not one.rx_checks_invalid and not batched.rx_checks_invalid
+
+
+def test_a_tick_timed_before_the_last_frame_it_read_keeps_the_rx_checks_and_controls():
+  """pandad (runtime/lib/panda.py) stamps each frame as it is drained, a moment after its step
+  read the clock. A 1 Hz tick at the step's time must not set the firmware's timer back behind
+  those frames: their age would read as nearly 2^32 us, lagging, and controls would drop."""
+  from common.can import CanFrame
+  from runtime.lib.panda import Panda as PandaLogic
+  cfg = RAV4.CP.safetyConfigs[0]
+  panda = PandaLogic(PandaSafety(cfg.safetyModel.raw, cfg.safetyParam), "test")
+  frames, read_ns, start = real_can(14.0), 10_000_000, 0
+  for k in range(1, 1400):  # reads every 10 ms, the step's clock read 1 ms before its drain
+    t_ns = k * read_ns
+    end = next((i for i in range(start, len(frames)) if frames[i][0] * 1e9 >= t_ns), len(frames))
+    panda.receive([CanFrame(a, d, b, int(t * 1e9)) for t, a, d, b in frames[start:end]])
+    start = end
+    panda.heartbeat(True, t_ns - 1_000_000)
+    panda.tick(t_ns - 1_000_000)
+  assert not panda.safety.rx_checks_invalid and panda.safety.controls_allowed  # the driver's cruise is on from 9.02 s

@@ -20,6 +20,15 @@ class Panda:
     self.safety, self.spec = safety, spec
     self.rx_count = self.tx_count = self.send_errors = self.rx_errors = self.stale = self.malformed = 0
     self.next_tick_ns: int | None = None
+    self.latest_ns = 0  # the latest time the firmware's timer was given
+
+  def clock(self, now_ns: int) -> int:
+    """The firmware's timer at `now_ns`, never behind a time it was given. pandad stamps a frame
+    as it is drained, a moment after its step's own time was read. The 1 Hz tick would otherwise
+    see the newest frame's age as 2^32 us less a little: lagging, and controls dropped."""
+    self.latest_ns = max(self.latest_ns, now_ns)
+    self.safety.set_timer(self.latest_ns / 1e9)
+    return self.latest_ns
 
   def receive(self, frames: list[CanFrame]) -> None:
     """Frames read off the bus: the safety's RX hook, as the panda, on each frame's arrival
@@ -27,16 +36,17 @@ class Panda:
     car = [(f.address, f.dat, f.bus, f.t_ns / 1e9) for f in frames if not is_echo(f.bus)]
     self.safety.rx_batch(car)
     self.rx_count += len(car)
+    self.latest_ns = max([self.latest_ns, *(f.t_ns for f in frames if not is_echo(f.bus))])
 
   def heartbeat(self, enabled: bool, now_ns: int) -> None:
-    self.safety.set_timer(now_ns / 1e9)
+    self.clock(now_ns)
     self.safety.heartbeat(enabled)
     self.safety.restore_mode()  # the host sets the car's mode again after a lost heartbeat
 
   def commands(self, sendcan: Any, now_ns: int) -> tuple[list[CanFrame], list[CanFrame]]:
     """The frames of one sendcan event that may go out now (fresh, and allowed by the TX hook),
     and those the TX hook refused."""
-    self.safety.set_timer(now_ns / 1e9)
+    self.clock(now_ns)
     if not sendcan_fresh(sendcan.logMonoTime, now_ns):
       self.stale += 1
       return [], []
@@ -47,10 +57,10 @@ class Panda:
 
   def tick(self, now_ns: int) -> None:
     """The firmware's 1 Hz safety work, on a fixed schedule from the first call."""
+    now_ns = self.clock(now_ns)  # never behind a frame: the RX checks measure from their last one
     if self.next_tick_ns is None:
       self.next_tick_ns = now_ns + SAFETY_TICK_NS
     while now_ns >= self.next_tick_ns:
-      self.safety.set_timer(now_ns / 1e9)  # never backwards: the RX checks measure from their last frame
       self.safety.tick_1hz()
       self.next_tick_ns += SAFETY_TICK_NS
 
