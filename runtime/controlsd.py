@@ -133,8 +133,8 @@ class Controlsd:
   pulls = frozenset({"modelV2"})  # live: a new plan runs the tick at once
 
   def step(self, events: list[Any], now_ns: int) -> list[Message]:
-    """Take the inputs that came: the car's CAN parsed at once (a tick then has none left to
-    parse), the plans kept, the frames' announcements noted as plans due."""
+    """Take the inputs that came: the car's CAN parsed (live, at the tick: see main), the plans
+    kept, the frames' announcements noted as plans due."""
     for ev in events:  # every batch, in order: the parsers judge counters and timing per message
       which = ev.which()
       if which == "can":
@@ -315,7 +315,9 @@ def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON, realtime=True)
   args = parse_args(argv)
   controls = Controlsd(args)
-  inputs, pm = Inputs(controls.ports), PubMaster(controls.ports.outputs)
+  # live, only a plan ends a wait: the CAN waits in its socket and is parsed at the tick
+  inputs = Inputs(controls.ports, wakes=None if args.lockstep else controls.pulls)
+  pm = PubMaster(controls.ports.outputs)
   mark_ready(DAEMON, pm, args.lockstep)  # lockstep: every output has a reader first
   drive_ticked(DAEMON, controls, inputs, pm, args.lockstep, args.lockstep_timeout, PLAN_LEAD_S)
   return 0

@@ -57,3 +57,28 @@ def test_a_frames_output_that_comes_after_the_next_frames_is_merged_at_its_own_t
                  for e in as_read([m for ev in events for m in merger.step([ev], ev.logMonoTime)])])
   assert outs[0] == outs[1]
   assert outs[0][::2] == [("modelV2", t[1], 1), ("modelV2", t[2], 2)]
+
+
+def test_an_input_that_wakes_nothing_waits_in_its_socket_for_the_next_wake_up():
+  """Live controlsd wakes for a plan, not for the CAN (runtime/controlsd.py): the CAN is taken at
+  the next wake-up. Real ZeroMQ sockets: a `can` ends no wait, and comes with the modelV2 that does."""
+  import time
+
+  from msgs.messaging import PubMaster, new_message
+  from runtime.graph import Ports
+  from runtime.lib.step import Inputs
+
+  inputs = Inputs(Ports(("can", "modelV2")), wakes=("modelV2",))
+  pm = PubMaster(["can", "modelV2"])
+  assert pm.wait_for_subscriber("can", 10) and pm.wait_for_subscriber("modelV2", 10)
+  pm.send("can", new_message("can", 0))
+  t0 = time.monotonic()
+  got = inputs.receive(300)
+  assert time.monotonic() - t0 >= 0.25  # the wait ran to its end: the CAN did not end it
+  assert [e.which() for e in got] == ["can"]  # and was taken when it ended
+  pm.send("can", new_message("can", 0))
+  assert inputs.queued.poll(5000)  # it is there, unread, before the plan is sent
+  pm.send("modelV2", new_message("modelV2"))
+  got = inputs.receive(5000)
+  assert sorted(e.which() for e in got) == ["can", "modelV2"]
+  assert Inputs(Ports(("can", "modelV2"))).queued is None  # by default every input wakes

@@ -55,18 +55,26 @@ class Step(Protocol):
 class Inputs:
   """A step's inputs on one SUB socket: one poll and one drain a wake-up, the order of arrival
   kept across services. A malformed message, or one of a service not declared, is counted and
-  dropped."""
+  dropped.
 
-  def __init__(self, ports: Ports):
+  `wakes`, when given, names the inputs a wait ends for. The others come on a second socket that
+  is never polled: what came there is drained at every wake-up, after the first socket's. A live
+  daemon then wakes once for a burst it acts on together (controlsd's CAN at its tick), and the
+  work runs in one wake-up while the caches are warm."""
+
+  def __init__(self, ports: Ports, wakes: Iterable[str] | None = None):
     self.services = frozenset(ports.inputs)
-    self.sock = sub_sock_of(ports.inputs)
+    waking = self.services if wakes is None else self.services & frozenset(wakes)
+    self.sock = sub_sock_of(s for s in ports.inputs if s in waking)
+    self.queued = sub_sock_of(rest) if (rest := [s for s in ports.inputs if s not in waking]) else None
     self.malformed = 0
 
   def receive(self, timeout_ms: int) -> list[Any]:
-    if not self.sock.poll(timeout_ms):
-      return []
+    frames = drain_sock_raw(self.sock) if self.sock.poll(timeout_ms) else []
+    if self.queued is not None:
+      frames += drain_sock_raw(self.queued)
     events = []
-    for dat in drain_sock_raw(self.sock):
+    for dat in frames:
       try:
         ev = decode_event(dat)
       except MalformedMessage:
