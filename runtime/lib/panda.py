@@ -33,10 +33,10 @@ class Panda:
   def receive(self, frames: list[CanFrame]) -> None:
     """Frames read off the bus: the safety's RX hook, as the panda, on each frame's arrival
     (`t_ns`); the panda's own echoes (bus 128 + n) are not the car's."""
-    car = [(f.address, f.dat, f.bus, f.t_ns / 1e9) for f in frames if not is_echo(f.bus)]
-    self.safety.rx_batch(car)
+    car = [f for f in frames if not is_echo(f.bus)]
+    self.safety.rx_batch([(f.address, f.dat, f.bus, f.t_ns / 1e9) for f in car])
     self.rx_count += len(car)
-    self.latest_ns = max([self.latest_ns, *(f.t_ns for f in frames if not is_echo(f.bus))])
+    self.latest_ns = max([self.latest_ns, *(f.t_ns for f in car)])
 
   def heartbeat(self, enabled: bool, now_ns: int) -> None:
     self.clock(now_ns)
