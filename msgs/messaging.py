@@ -376,6 +376,13 @@ class PubMaster:
       s.close()
 
 
+def close_with_drain(deadline_s: float) -> None:
+  """A process's last act on the bus: close every socket, giving what they still queue up to
+  deadline_s to reach its subscribers. Sockets linger 0, so a plain exit drops it. Nothing waits
+  for a subscriber that is gone: ZeroMQ drops its pipe when it disconnects."""
+  context().destroy(linger=int(deadline_s * 1000))
+
+
 def poller(socks: Iterable[zmq.Socket]) -> zmq.Poller:
   """One poller over several sockets' input: a daemon's wait for whichever comes first."""
   p = zmq.Poller()

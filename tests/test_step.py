@@ -6,6 +6,8 @@ from __future__ import annotations
 from itertools import groupby
 from pathlib import Path
 
+import pytest
+
 from msgs.logreader import read_log
 from msgs.messaging import decode_event
 from runtime.planmerger import PlanMerger
@@ -82,3 +84,55 @@ def test_an_input_that_wakes_nothing_waits_in_its_socket_for_the_next_wake_up():
   got = inputs.receive(5000)
   assert sorted(e.which() for e in got) == ["can", "modelV2"]
   assert Inputs(Ports(("can", "modelV2"))).queued is None  # by default every input wakes
+
+
+LAST_BURST = """
+import sys
+from msgs.messaging import PubMaster, new_message
+from runtime.graph import Ports
+from runtime.lib.step import Inputs, drive_source
+
+class LastBurst:  # a source whose one step sends a burst and ends the drive, as camerad's last does
+  ports, malformed, finished = Ports((), ("can",)), 0, False
+  def waiting_for(self): return []
+  def give_up(self): pass
+  def deadline_ns(self): return 1
+  def step(self, events, now_ns):
+    self.finished = True
+    return [("can", new_message("can", 20_000)) for _ in range(40)]
+
+pm = PubMaster(["can"])
+assert pm.wait_for_subscriber("can", 10)
+drive_source("test", LastBurst(), Inputs(LastBurst.ports), pm, sys.argv[1] == "lockstep", 5.0)
+"""
+
+
+@pytest.mark.parametrize("driver", ["lockstep", "live"])
+def test_a_source_that_ends_delivers_what_it_sent_last(spawn, driver):
+  """A source's last messages reach a slow reader though it exits at once: its sockets are closed
+  with a drain (ZeroMQ drops what is queued at a close without one). The reader here takes one
+  message at a time and the 40 of ~0.8 MB cannot fit in the sockets' buffers, so most of them
+  are still queued in the source when it ends."""
+  import time
+
+  import zmq
+
+  from msgs.messaging import context, endpoint
+
+  sub = context().socket(zmq.SUB)
+  sub.setsockopt(zmq.RCVHWM, 1)
+  sub.setsockopt(zmq.RCVBUF, 4096)
+  sub.setsockopt(zmq.SUBSCRIBE, b"")
+  sub.connect(endpoint("can"))
+  p = spawn(LAST_BURST.replace("sys.argv[1]", repr(driver)))
+  try:
+    assert sub.poll(30_000), "the source never sent"
+    time.sleep(0.5)  # it has sent the burst by now: without the drain it would be gone with it
+    got = 0
+    while got < 40 and sub.poll(2000):
+      sub.recv()
+      got += 1
+    assert got == 40
+    assert p.wait(10) == 0
+  finally:
+    sub.close(linger=0)

@@ -32,7 +32,7 @@ from itertools import groupby
 from typing import Any, Protocol
 
 from common.constants import LOCKSTEP_TIMEOUT
-from msgs.messaging import MalformedMessage, PubMaster, decode_event, drain_sock_raw, sub_sock_of
+from msgs.messaging import MalformedMessage, PubMaster, close_with_drain, decode_event, drain_sock_raw, sub_sock_of
 from runtime.graph import Ports
 from runtime.lib.ratekeeper import Ratekeeper
 
@@ -267,11 +267,13 @@ def run_lockstep_source(step: SourceStep, inputs: Inputs, pm: PubMaster, timeout
 
 
 def drive_source(daemon: str, step: SourceStep, inputs: Inputs, pm: PubMaster, lockstep: bool, timeout_s: float) -> None:
-  """A source's drivers: live on the monotonic clock, lockstep on the answers; both until it is finished."""
+  """A source's drivers: live on the monotonic clock, lockstep on the answers; both until it is
+  finished. Its last messages (the drive's end) are then drained before it exits."""
   if lockstep:
     run_lockstep_source(step, inputs, pm, timeout_s, daemon)
   else:
     run_live(step, inputs, pm, finished=lambda: step.finished)
+  close_with_drain(timeout_s)
 
 
 @dataclass(frozen=True)
