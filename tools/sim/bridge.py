@@ -12,8 +12,9 @@ Lockstep, on the simulation's clock, every 10 ms step k:
   - it reads those frames off the bus, as many as pandad's pandaStep says went (the car sees
     only what the panda let through), decodes them with opendbc and moves the car 10 ms
     (tools/sim/vehicle.py).
-The same road, start and stack give the same log on any machine. In lockstep it is a drive's
-source on the stack's shared driver (runtime/lib/step.py), as camerad is: `LockstepSim`.
+The same road, start and stack give the same log on any machine. It is a drive's source on the
+stack's shared drivers (runtime/lib/step.py), as camerad is: `LockstepSim` here, and in realtime
+`RealtimeSim` (tools/sim/realtime.py) on the live driver.
 """
 from __future__ import annotations
 
