@@ -32,15 +32,15 @@ from common.constants import MODEL_FREQ
 from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import SHM_DIR, VisionIpcServer
 from runtime import graph
-from runtime.graph import Ports, readers_arg
+from runtime.graph import Ports
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_readers, wait_for_start
 from runtime.lib.drive_laps import lap_seconds, span
 from runtime.lib.frame_out import can_event, frame_buffer, frame_state
-from runtime.lib.frame_schedule import SCHEDULES, PairedOffer
+from runtime.lib.frame_schedule import PairedOffer
 from runtime.lib.log_can import LogCan
 from runtime.lib.route import Route, open_drive
-from runtime.lib.step import DriveClock, Inputs, Message, add_driver_arguments, drive_source
+from runtime.lib.step import DriveClock, Inputs, Message, add_driver_arguments, add_source_arguments, drive_source
 
 DAEMON = "camerad"
 STREAM = "road"
@@ -57,11 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--drive", required=True, help="comma2k19-layout segment folder, or an openpilot route's segment folder")
   p.add_argument("--speed", type=float, default=1.0, help="replay speed in realtime mode")
   add_driver_arguments(p, "frame N+1 goes once every model has answered frame N", "the models' answers")
-  p.add_argument("--model-outputs", default="modelV2", help="the models' output services it reads (comma-separated; "
-                 "the process table's; none for the paper schedule in realtime): lockstep lets frame N+1 go once "
-                 "each has answered frame N; `paired` offers a frame once each has answered the last one offered")
-  p.add_argument("--schedule", choices=SCHEDULES, default="paper",
-                 help="realtime: which frames the models are offered (default: every frame; runs pass theirs)")
+  add_source_arguments(p, "paper")  # runs pass theirs
   p.add_argument("--start", type=float, default=0.0, help="s into the drive to start at")
   p.add_argument("--seconds", type=float, default=None, help="s of drive to replay")
   p.add_argument("--laps", type=int, default=1, help="play it this many times over, frame ids and times going on")
@@ -70,11 +66,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--decode-ahead-mb", type=float, default=None,
                  help="decode the drive before it starts when its frames take at most this many MB "
                  "(default: a quarter of the memory available; 0: never, decode as it plays)")
-  p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for the readers of its outputs")
-  p.add_argument("--readers", type=readers_arg, default="roadCameraBuffer=1,can=1", metavar="SERVICE=N,...",
-                 help="how many readers of each output to wait for before the first frame (the process table's)")
-  p.add_argument("--sync-file", default=None, help="start handshake with the manager: say ready, then play the first "
-                 "frame at the monotonic ns written into this file (shared with the CAN replay)")
   p.add_argument("--can-from-log", metavar="CAR", default=None,
                  help="also publish the drive's logged CAN as `can` (no CAN bus: lockstep, or none on this machine)")
   return p.parse_args(argv)

@@ -33,7 +33,8 @@ from typing import Any, Protocol
 
 from common.constants import LOCKSTEP_TIMEOUT
 from msgs.messaging import MalformedMessage, PubMaster, close_with_drain, decode_event, drain_sock_raw, sub_sock_of
-from runtime.graph import Ports
+from runtime.graph import Ports, readers_arg
+from runtime.lib.frame_schedule import SCHEDULES
 from runtime.lib.ratekeeper import Ratekeeper
 
 Message = tuple[str, Any]  # (service, the message builder)
@@ -108,6 +109,20 @@ def add_driver_arguments(p: argparse.ArgumentParser, lockstep: str, waits_for: s
   for this one) and how long a lockstep wait lasts (`waits_for`: for what)."""
   p.add_argument("--lockstep", action="store_true", help=f"the lockstep driver: {lockstep}")
   p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help=f"lockstep: s to wait for {waits_for}")
+
+
+def add_source_arguments(p: argparse.ArgumentParser, schedule: str) -> None:
+  """A drive source's options, alike for camerad and the simulator: the start handshake, the
+  readers it waits for, the answers it reads and which frames it offers (`schedule`: its default)."""
+  p.add_argument("--sync-file", default=None, help="start handshake with the manager: say ready, then start at the "
+                 "monotonic ns written into this file (shared by every drive process)")
+  p.add_argument("--readers", type=readers_arg, default="roadCameraBuffer=1,can=1", metavar="SERVICE=N,...",
+                 help="how many readers of each output to wait for before the first frame (the process table's)")
+  p.add_argument("--wait-subscriber", type=float, default=30.0, help="s to wait for those readers")
+  p.add_argument("--model-outputs", default="modelV2", help="the models' output services it reads (comma-separated; "
+                 "the process table's): lockstep lets frame N+1 go once each has answered frame N; `paired` offers "
+                 "a frame once each has answered the last one offered")
+  p.add_argument("--schedule", choices=SCHEDULES, default=schedule, help="realtime: which frames the models are offered")
 
 
 def run_live(step: Step, inputs: Inputs, pm: PubMaster, clock: Callable[[], int] = time.monotonic_ns,

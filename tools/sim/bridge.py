@@ -38,12 +38,10 @@ from common.constants import LOCKSTEP_TIMEOUT, T_IDXS, X_IDXS
 from msgs.messaging import PubMaster, new_message
 from msgs.visionipc import VisionIpcServer
 from runtime import graph
-from runtime.graph import readers_arg
 from runtime.lib.camera import FULL_H, FULL_W
 from runtime.lib.daemon import daemon_setup, fatal, wait_for_readers, wait_for_start
 from runtime.lib.frame_out import can_event, frame_buffer, frame_state
-from runtime.lib.frame_schedule import SCHEDULES
-from runtime.lib.step import Inputs, Message, drive_source
+from runtime.lib.step import Inputs, Message, add_source_arguments, drive_source
 from tools.sim.car_can import CarCan
 from tools.sim.road import from_file, return_path
 from tools.sim.vehicle import Vehicle
@@ -60,13 +58,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog=DAEMON, description=__doc__)
   p.add_argument("--config", type=Path, required=True, help="sim.json written by `dualpilot sim`")
   p.add_argument("--can", required=True, help="the bus pandad puts the commands on")
-  p.add_argument("--sync-file", default=None)
-  p.add_argument("--readers", type=readers_arg, default="roadCameraBuffer=1,can=1", metavar="SERVICE=N,...",
-                 help="how many readers of each output to wait for before the first step (the process table's)")
-  p.add_argument("--model-outputs", default="modelV2Supercombo")
-  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT)
-  p.add_argument("--wait-subscriber", type=float, default=30.0)
-  p.add_argument("--schedule", choices=SCHEDULES, default="paired", help="realtime: which frames the models are offered")
+  p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, help="lockstep: s to wait for each step's answers")
+  add_source_arguments(p, "paired")
   return p.parse_args(argv)
 
 
