@@ -50,7 +50,7 @@ from runtime.lib.controls import (
 from runtime.lib.controls_msgs import fill_car_control, fill_controls_state, fill_selfdrive_state
 from runtime.lib.daemon import daemon_setup, fatal, mark_ready
 from runtime.lib.lateral_mpc import LateralPlanner, Solution
-from runtime.lib.step import Inputs, Message, add_driver_arguments, drive_ticked
+from runtime.lib.step import Message, add_driver_arguments, drive_ticked, ticked_inputs
 
 DAEMON = "controlsd"
 CAN_TIMEOUT_S = 0.5
@@ -315,8 +315,7 @@ def main(argv: list[str] | None = None) -> int:
   daemon_setup(DAEMON, realtime=True)
   args = parse_args(argv)
   controls = Controlsd(args)
-  # live, only a plan ends a wait: the CAN waits in its socket and is parsed at the tick
-  inputs = Inputs(controls.ports, wakes=None if args.lockstep else controls.pulls)
+  inputs = ticked_inputs(controls, args.lockstep)  # live, the CAN waits for the plan's tick
   pm = PubMaster(controls.ports.outputs)
   mark_ready(DAEMON, pm, args.lockstep)  # lockstep: every output has a reader first
   drive_ticked(DAEMON, controls, inputs, pm, args.lockstep, args.lockstep_timeout, PLAN_LEAD_S)

@@ -184,6 +184,13 @@ class TickedStep(Step, Protocol):
   def give_up(self, t_ns: int) -> None: ...
 
 
+def ticked_inputs(step: TickedStep, lockstep: bool) -> Inputs:
+  """A ticked step's inputs. Live, only what `pulls` the tick ends a wait: the rest waits in its
+  socket and is taken at the tick, in the same wake-up. In lockstep every input ends one, for the
+  driver steps each at its own time."""
+  return Inputs(step.ports, wakes=None if lockstep else step.pulls)
+
+
 def run_live_ticked(step: TickedStep, inputs: Inputs, pm: PubMaster, lead_s: float) -> None:
   rk = Ratekeeper(step.rate_hz)
 
