@@ -118,7 +118,7 @@ def add_source_arguments(p: argparse.ArgumentParser, schedule: str) -> None:
                  "monotonic ns written into this file (shared by every drive process)")
   p.add_argument("--readers", type=readers_arg, default="roadCameraBuffer=1,can=1", metavar="SERVICE=N,...",
                  help="how many readers of each output to wait for before the first frame (the process table's)")
-  p.add_argument("--wait-subscriber", type=float, default=30.0, help="s to wait for those readers")
+  p.add_argument("--wait-subscriber", type=float, default=10.0, help="s to wait for those readers")
   p.add_argument("--model-outputs", default="modelV2", help="the models' output services it reads (comma-separated; "
                  "the process table's): lockstep lets frame N+1 go once each has answered frame N; `paired` offers "
                  "a frame once each has answered the last one offered")
