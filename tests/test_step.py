@@ -87,7 +87,6 @@ def test_an_input_that_wakes_nothing_waits_in_its_socket_for_the_next_wake_up():
 
 
 LAST_BURST = """
-import sys
 from msgs.messaging import PubMaster, new_message
 from runtime.graph import Ports
 from runtime.lib.step import Inputs, drive_source
@@ -103,7 +102,7 @@ class LastBurst:  # a source whose one step sends a burst and ends the drive, as
 
 pm = PubMaster(["can"])
 assert pm.wait_for_subscriber("can", 10)
-drive_source("test", LastBurst(), Inputs(LastBurst.ports), pm, sys.argv[1] == "lockstep", 5.0)
+drive_source("test", LastBurst(), Inputs(LastBurst.ports), pm, LOCKSTEP, 5.0)
 """
 
 
@@ -124,7 +123,7 @@ def test_a_source_that_ends_delivers_what_it_sent_last(spawn, driver):
   sub.setsockopt(zmq.RCVBUF, 4096)
   sub.setsockopt(zmq.SUBSCRIBE, b"")
   sub.connect(endpoint("can"))
-  p = spawn(LAST_BURST.replace("sys.argv[1]", repr(driver)))
+  p = spawn(f"LOCKSTEP = {driver == 'lockstep'}\n{LAST_BURST}")
   try:
     assert sub.poll(30_000), "the source never sent"
     time.sleep(0.5)  # it has sent the burst by now: without the drain it would be gone with it
