@@ -110,7 +110,7 @@ struct ControlsTrace {
   modelMonoTime @1 :UInt64;     # its logMonoTime, for latency chains
   canMonoTime @2 :UInt64;       # logMonoTime of the newest `can` parsed
   cumLagMs @3 :Float32;
-  loopTimeMs @4 :Float32;       # how long this 100 Hz step took, CAN parse to sendcan
+  loopTimeMs @4 :Float32;       # how long this 100 Hz step took, its CAN parse to its logs made
   desire @5 :UInt8;             # openpilot's Desire: 0 none, 3 laneChangeLeft, 4 laneChangeRight
   laneChangeState @6 :Log.LaneChangeState;
   desiredAccel @7 :Float32;     # m/s^2

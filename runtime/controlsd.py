@@ -114,6 +114,7 @@ class Controlsd:
     self.due: dict[int, int] = {}    # frameId -> when its plan is due (ns), until it comes
     self.planned: set[int] = set()   # frameIds whose plan came (maybe before their announcement)
     self.cs = None  # the car state of the CAN taken since the last tick
+    self.intake_s = 0.0  # the time spent taking inputs since the last tick: part of its loop time
     self.curvature = 0.0
     self.malformed = 0  # the inputs' malformed messages (the driver's count)
     self.last_can_ns = 0  # when the car's CAN last came, on the step's clock
@@ -135,6 +136,7 @@ class Controlsd:
   def step(self, events: list[Any], now_ns: int) -> list[Message]:
     """Take the inputs that came: the car's CAN parsed (live, at the tick: see main), the plans
     kept, the frames' announcements noted as plans due."""
+    t_start = time.perf_counter()
     for ev in events:  # every batch, in order: the parsers judge counters and timing per message
       which = ev.which()
       if which == "can":
@@ -148,6 +150,7 @@ class Controlsd:
         self.due[ev.roadCameraState.frameId] = ev.roadCameraState.timestampEof + self.plan_latency_ns
     if len(self.planned) > 1000:  # only recent frames can still be announced
       self.planned = set(sorted(self.planned)[-100:])
+    self.intake_s += time.perf_counter() - t_start
     return []
 
   def waiting_for(self, t_ns: int) -> list[int]:
@@ -217,8 +220,9 @@ class Controlsd:
   def tick(self, now_ns: int, lag_s: float, stamp: Callable[[], int]) -> Iterator[Message]:
     """One control step at `now_ns`: the CAN since the last one, the newest plan stamped by then
     (stale after --plan-timeout). Each message is stamped with `stamp()` as it is made, and goes
-    out before the next is made: sendcan first."""
-    t_start = time.perf_counter()
+    out before the next is made: sendcan first. Its loop time counts the inputs' intake since the
+    last tick: live, the CAN is parsed in the same wake-up, just before."""
+    t_start, self.intake_s = time.perf_counter() - self.intake_s, 0.0
     cs = self.car_state(now_ns)
     ev, came = self.plan_at(now_ns)
     step = self.control(cs, ev, ev is not None and now_ns - came < self.plan_timeout_ns, now_ns)
