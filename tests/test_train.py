@@ -291,6 +291,27 @@ def test_the_least_shift_lies_between_two_shifts_where_a_v_through_the_costs_is_
   assert float(least_shift(torch.zeros(1, 25))[0]) == 1.0  # flat costs say nothing: the middle of the first three
 
 
+def test_a_frames_match_counts_by_how_deep_its_least_cost_lies():
+  """A clear dip in flat costs is a sure match; a straight V of costs is 1.7 standard deviations
+  deep, a third sure; costs whose least is not a standard deviation below their mean tell nothing,
+  and nor does a least at either end of the shifts, however deep."""
+  from tools.lib.deepdive_torch import MATCH_SHIFTS, match_sureness
+
+  def normalised(c: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy((c - c.mean()) / c.std())[None]
+
+  k = np.arange(MATCH_SHIFTS, dtype=np.float64)
+  dip, spike = np.zeros(MATCH_SHIFTS), np.zeros(MATCH_SHIFTS)
+  dip[20], spike[20] = -1.0, 1.0
+  assert float(match_sureness(normalised(dip))) == 1.0
+  assert float(match_sureness(normalised(np.abs(k - 24)))) == pytest.approx((np.sqrt(3.0) - 1.0) / 2.0, abs=0.01)
+  assert float(match_sureness(normalised(spike))) == 0.0
+  for end in (0, MATCH_SHIFTS - 1):
+    at_end = np.zeros(MATCH_SHIFTS)
+    at_end[end] = -1.0
+    assert float(match_sureness(normalised(at_end))) == 0.0
+
+
 def test_the_matched_branch_reads_the_cars_speed_off_real_frames_to_about_one_per_cent(drives: Path):
   """Real rendered and HEVC-coded frames at 25 m/s: the road moves 1.25 m a frame. Each frame's
   costs alone can match best unshifted between dashes; their average over frames cannot. The
@@ -360,6 +381,7 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
     architecture,
     export_onnx,
     load_network,
+    match_sureness,
   )
   torch.manual_seed(0)
   net = SequencePlanningNetwork(backbone="convnet", tip_width=64, motion="matched").eval()
@@ -385,8 +407,12 @@ def test_the_matched_branch_keeps_its_costs_in_the_state_and_exports_as_torch_ru
     raw, h2 = net.raw(x, h1)
     hook.remove()
     memory = h2[1, :, -MATCH_SHIFTS:].clone()
-    assert torch.equal(memory, net.motion(x, torch.zeros(1, MATCH_SHIFTS))[0])  # this frame's costs, a tenth of them
-    assert float(memory.std()) == pytest.approx(MATCH_MEMORY, rel=0.1)  # normalised over the shifts
+    assert torch.equal(memory, net.motion(x, torch.zeros(1, MATCH_SHIFTS))[0])
+    costs, _ = net.motion.frame_costs(x)
+    assert float(costs.std()) == pytest.approx(1.0, rel=0.1)  # normalised over the shifts
+    sure = match_sureness(costs)
+    assert 0.0 < float(sure) < 1.0  # noise: a match, but not a sure one
+    np.testing.assert_allclose(memory.numpy(), (MATCH_MEMORY * sure * costs).numpy(), atol=1e-7)  # counted as sure as it is
     poisoned = h2.clone()
     poisoned[1, :, -MATCH_SHIFTS:] = 0
     _, h3 = net.raw(same, h2)  # a frame paired with itself leaves the average as it was

@@ -74,7 +74,9 @@ MOTION_PREFIXES = ("motion.", "motion_in.", "motion_scale.", "motion_calib.")  #
 MATCH_STEP_M = 0.05      # the matched kind's patch row spacing: half the learned kind's, a finer match
 MATCH_SHIFTS = 49        # 0-2.4 m between two frames, as the learned kind's
 MATCH_ROW_POWER = 3      # each row weighed by its pixels per metre to this power (BENCHMARKS.md, run W)
-MATCH_MEMORY = 0.1       # the matched kind: how much of the averaged costs each frame renews (0.5 s)
+MATCH_MEMORY = 0.15      # the matched kind: how much of the averaged costs a sure frame renews (0.33 s)
+MATCH_SURE = (1.0, 3.0)  # how far a frame's least cost lies below its mean, in standard deviations: from
+                         # the first it counts, at the second fully (a sure frame)
 MATCH_MIN_M = 0.05       # the least road moved a frame it reports (1 m/s): a car standing still has no log distance
 MATCH_SAME = 1e-3        # a patch point this close in both frames (normalised; one luma level is ~0.02) was copied
 MATCH_MIN_SHARE = 0.01   # a frame whose patch has fewer points that moved than this share tells nothing
@@ -147,6 +149,18 @@ def least_shift(costs: torch.Tensor) -> torch.Tensor:
   return k[:, 0].to(costs.dtype) + (0.5 * (a - c) / slope).clamp(-1.0, 1.0)
 
 
+def match_sureness(costs: torch.Tensor) -> torch.Tensor:
+  """(B, 1) how sure each frame's match is, 0-1, from its normalised costs (B, shifts): the depth
+  of their least below their mean, in standard deviations, from MATCH_SURE[0] (nothing) to
+  MATCH_SURE[1] (sure). A straight V of costs is 1.7 deep; a clear dip in flat costs deeper.
+  A least at the first or the last shift is not a match: nothing brackets it. The road moved
+  less or more than the shifts reach (under 1 m/s, over 48 m/s), or the match failed."""
+  lo, hi = MATCH_SURE
+  k = costs.argmin(1, keepdim=True)
+  bracketed = ((k > 0) & (k < costs.shape[1] - 1)).to(costs.dtype)
+  return bracketed * ((-costs.amin(1, keepdim=True) - lo) / (hi - lo)).clamp(0.0, 1.0)
+
+
 def sinh(v: torch.Tensor) -> torch.Tensor:
   """torch.sinh in operators the ONNX export has (it has no Sinh)."""
   return 0.5 * (v.exp() - (-v).exp())
@@ -211,7 +225,9 @@ class MatchedMotion(nn.Module):
   A point the same in both is one the video coder copied from the older frame: it has not
   moved with the road, and would match best unshifted. The costs (normalised) are averaged
   over frames, and the log of how far the road moved a frame is where their average is least.
-  Averaging the costs, not each frame's answer, outvotes a frame whose match failed."""
+  Averaging the costs, not each frame's answer, outvotes a frame whose match failed. Each frame
+  counts by how sure its match is (`match_sureness`): on a faint road the coder copies most of
+  it, and a frame's costs are then nearly flat, with no clear least."""
 
   def __init__(self):
     super().__init__()
@@ -221,19 +237,24 @@ class MatchedMotion(nn.Module):
     resolution = row_resolution(grid, MATCH_STEP_M)[:both.shape[1], None]
     self.register_buffer("weights", both * resolution ** MATCH_ROW_POWER, persistent=False)
 
-  def forward(self, x: torch.Tensor, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(the averaged costs to keep (B, shifts), the log metres moved (B, 1), 1 where they say
-    something (B, 1)) from the two frames and the averaged costs kept (zeros at a drive's start).
-    A frame paired with itself (a sequence's first), or one the coder copied nearly whole, tells
-    nothing of the speed, and leaves the average as it was."""
+  def frame_costs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(this frame's costs (B, shifts), normalised over the shifts; 1 where the two frames differ
+    enough to tell anything (B, 1))."""
     older, newer = ground_patches(x, self.grid)
     diffs = shifted_diffs(older, newer, MATCH_SHIFTS)
     moved_points = (diffs[:, 0] > MATCH_SAME).to(x.dtype)  # (B, n, cols)
     w = self.weights[None] * moved_points[:, None]
     c = (diffs * w).sum(dim=(2, 3)) / w.sum(dim=(2, 3)).clamp(min=1e-6)
     c = (c - c.mean(1, keepdim=True)) / (c.std(1, keepdim=True) + 1e-3)
-    two_frames = (moved_points.mean(dim=(1, 2))[:, None] > MATCH_MIN_SHARE).to(x.dtype)
-    memory = memory + MATCH_MEMORY * two_frames * (c - memory)
+    return c, (moved_points.mean(dim=(1, 2))[:, None] > MATCH_MIN_SHARE).to(x.dtype)
+
+  def forward(self, x: torch.Tensor, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(the averaged costs to keep (B, shifts), the log metres moved (B, 1), 1 where they say
+    something (B, 1)) from the two frames and the averaged costs kept (zeros at a drive's start).
+    A frame paired with itself (a sequence's first), or one the coder copied nearly whole, tells
+    nothing of the speed, and leaves the average as it was."""
+    c, two_frames = self.frame_costs(x)
+    memory = memory + MATCH_MEMORY * match_sureness(c) * two_frames * (c - memory)
     known = (memory.amax(1, keepdim=True) - memory.amin(1, keepdim=True) > 1e-6).to(x.dtype)
     moved = (least_shift(memory) * MATCH_STEP_M).clamp(min=MATCH_MIN_M)
     return memory, moved.log()[:, None], known
